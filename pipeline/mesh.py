@@ -1,0 +1,123 @@
+"""The strip as a closed triangle mesh (SPEC §3 Mesh).
+
+The 60 links are the model's kinematic resolution, not the mesh's: by default the mesh
+resamples the continuous backbone so that neither the tangent nor the cross-section turns by
+more than ``TOL.mesh_max_turn_rad`` between two stations; ``links`` asks for the coarse chain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.kinematics import Helix, cross_section, stations, turning_rate
+from pipeline.tolerances import TOL
+
+
+@dataclass(frozen=True)
+class MeshOptions:
+    """Export options of SPEC §3.
+
+    Parameters
+    ----------
+    links : int, optional
+        Segments of the mesh; by default enough that the strip turns at most 2° per segment.
+    thickness_scale : float
+        Factor on the strip's thickness (a 0.17 mm strip prints on few machines).
+    min_thickness_mm : float
+        Floor on the scaled thickness.
+    """
+
+    links: int | None = None
+    thickness_scale: float = 1.0
+    min_thickness_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.links is not None and (int(self.links) != self.links or self.links < 1):
+            raise ValueError(f"links must be a positive whole number, got {self.links!r}")
+        if not (np.isfinite(self.thickness_scale) and self.thickness_scale > 0):
+            raise ValueError(f"thickness_scale must be positive, got {self.thickness_scale!r}")
+        if not (np.isfinite(self.min_thickness_mm) and self.min_thickness_mm >= 0):
+            raise ValueError(f"min_thickness_mm must be >= 0, got {self.min_thickness_mm!r}")
+
+    def thickness(self, thickness_mm: float) -> float:
+        """The thickness the mesh is built with, mm."""
+        return max(thickness_mm * self.thickness_scale, self.min_thickness_mm)
+
+
+def mesh_stations(helix: Helix, options: MeshOptions = MeshOptions()) -> np.ndarray:
+    """Stations ``s`` of the mesh, shared by all frames of ``helix`` (one topology per run).
+
+    Returns
+    -------
+    s : (M,) float in [0, 1]
+    """
+    if options.links is not None:
+        return stations(options.links)
+    rate = float(turning_rate(helix).max())
+    return stations(max(1, int(np.ceil(rate / TOL.mesh_max_turn_rad))))
+
+
+def strip_faces(n_stations: int) -> np.ndarray:
+    """Triangles of a rectangular tube over ``n_stations`` cross-sections, both ends capped.
+
+    Vertex ``4i + j`` is corner ``j`` of station ``i``; corners run counter-clockwise about the
+    tangent, so every triangle winds outward.
+
+    >>> strip_faces(2).shape
+    (12, 3)
+    """
+    if n_stations < 2:
+        raise ValueError(f"a strip needs at least 2 stations, got {n_stations}")
+    i = np.arange(n_stations - 1)[:, None]
+    j = np.arange(4)[None, :]
+    a = 4 * i + j
+    b = 4 * i + (j + 1) % 4
+    c = b + 4
+    d = a + 4
+    # A twisted quad is not planar, and its diagonal bends it in or out by about a quarter of
+    # its twist times its width (on a 0.17 mm strip, percent of the volume). Opposite faces take
+    # mirror-image diagonals so that one bulges where the other dents and the volumes cancel.
+    mirrored = (j == 1) | (j == 2)
+    first = np.where(mirrored[..., None], np.stack((a, b, d), -1), np.stack((a, b, c), -1))
+    second = np.where(mirrored[..., None], np.stack((b, c, d), -1), np.stack((a, c, d), -1))
+    sides = np.stack((first, second), axis=2).reshape(-1, 3)
+    last = 4 * (n_stations - 1)
+    caps = np.array([[0, 2, 1], [0, 3, 2], [last, last + 1, last + 2], [last, last + 2, last + 3]])
+    return np.concatenate((sides, caps)).astype(np.int64)
+
+
+def strip_vertices(
+    helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: float
+) -> np.ndarray:
+    """Vertices of the strip for every frame, in the order ``strip_faces`` expects.
+
+    Returns
+    -------
+    vertices : (F, 4·M, 3) float, mm
+    """
+    corners = cross_section(helix, s, width_mm, thickness_mm)
+    return corners.reshape(corners.shape[0], -1, 3)
+
+
+def strip_mesh(
+    helix: Helix, width_mm: float, thickness_mm: float, options: MeshOptions = MeshOptions()
+) -> tuple[np.ndarray, np.ndarray]:
+    """The closed, outward-wound mesh of one shape.
+
+    Parameters
+    ----------
+    helix : Helix
+        A single frame (``helix.frames == 1``).
+
+    Returns
+    -------
+    vertices : (V, 3) float, mm
+    faces : (T, 3) int
+    """
+    if helix.frames != 1:
+        raise ValueError(f"strip_mesh takes one frame, got {helix.frames}; index the helix")
+    s = mesh_stations(helix, options)
+    vertices = strip_vertices(helix, s, width_mm, options.thickness(thickness_mm))[0]
+    return vertices, strip_faces(len(s))
