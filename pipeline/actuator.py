@@ -40,10 +40,10 @@ class Actuator:
     >>> a = Actuator(outer_diameter_mm=17.0, width_mm=1.0)
     >>> a.outer_radius_mm, a.q
     (8.0, -1)
-    >>> Actuator(outer_diameter_mm=8.5, width_mm=1.0)
+    >>> Actuator(outer_diameter_mm=8.5, width_mm=1.0)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    pipeline.actuator.GeometryError: the spiral overlaps itself at rest: radial pitch (r2 - r1)/coils = 0.75 mm is not larger than width_mm = 1 mm
+    pipeline.actuator.GeometryError: the spiral overlaps itself at rest: ... = 0.75 mm is not ...
     """
 
     outer_diameter_mm: float
@@ -112,4 +112,3 @@ class Actuator:
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
-

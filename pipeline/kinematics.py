@@ -100,9 +100,9 @@ def _station_grid(helix: Helix, s: np.ndarray) -> tuple[np.ndarray, ...]:
     s = np.asarray(s, dtype=np.float64)
     if s.ndim != 1:
         raise ValueError(f"s must have shape (M,), got {s.shape}")
-    col = np.newaxis
-    gamma = TWO_PI * helix.coils[:, col] * s
-    rho = helix.inner_radius_mm[:, col] + s * (helix.outer_radius_mm - helix.inner_radius_mm)[:, col]
+    r1 = helix.inner_radius_mm[:, None]
+    gamma = TWO_PI * helix.coils[:, None] * s
+    rho = r1 + s * (helix.outer_radius_mm[:, None] - r1)
     return gamma, rho, np.cos(gamma), np.sin(gamma)
 
 
@@ -247,8 +247,12 @@ def arc_length(r1: object, r2: object, coils: object, height: object) -> np.ndar
     d = (r2 - r1) * (r2 + r1) / cross
     with np.errstate(invalid="ignore", divide="ignore"):
         asinhc = np.where(d == 0, 1.0, np.arcsinh(d) / d)
-    return np.pi * coils * (r1 + r2) * ((r1 * r1 + r2 * r2 + b2) / (r1 * s1 + r2 * s2)
-                                        + b2 * asinhc / cross)
+    return (
+        np.pi
+        * coils
+        * (r1 + r2)
+        * ((r1 * r1 + r2 * r2 + b2) / (r1 * s1 + r2 * s2) + b2 * asinhc / cross)
+    )
 
 
 def dh_torsion(phi: object, q: int, axis: Literal["t", "b", "n"] = "t") -> np.ndarray:
@@ -305,9 +309,7 @@ def link_transforms(helix: Helix, s: np.ndarray) -> np.ndarray:
     return out
 
 
-def cross_section(
-    helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: float
-) -> np.ndarray:
+def cross_section(helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: float) -> np.ndarray:
     """Corners of the strip's rectangular cross-section at stations ``s`` (Eq. 17).
 
     The corners (0, ±w/2, ±h/2) in local (t, b, n) coordinates are turned by the lateral
@@ -402,13 +404,17 @@ def _tip_angle_to_rotation(tip: np.ndarray, coils: np.ndarray, q: int) -> np.nda
     return np.unwrap(psi)
 
 
-def _solve_coils(r1: float, r2: np.ndarray, height: np.ndarray, length: float) -> np.ndarray:
+def coils_for_length(r1: float, r2: np.ndarray, height: np.ndarray, length: float) -> np.ndarray:
     """The coil count l′ with L(r1, r2, l′, v) = length, by vectorised bisection.
+
+    ``r2`` and ``height`` are ``(F,)`` mm; a shape whose chord is not shorter than ``length``
+    has no root and gets ``TOL.min_coils``.
 
     L grows monotonically with l, from the chord √((r2 − r1)² + v²) at l → 0; and since a turn
     of the backbone is no shorter than its horizontal projection, L ≥ πl(r1 + r2), which bounds
     the root from above.
     """
+    r2 = np.asarray(r2, dtype=np.float64)
     lo = np.full_like(r2, TOL.min_coils)
     hi = np.maximum(length / (np.pi * (r1 + r2)), 2 * TOL.min_coils)
     for _ in range(TOL.coil_root_iterations):
@@ -489,7 +495,7 @@ def inverse_kinematics(
             scale = length / chord[~feasible]
             r2[~feasible] = r1 + (r2[~feasible] - r1) * scale
             height[~feasible] *= scale
-        turns = _solve_coils(r1, r2, height, length)
+        turns = coils_for_length(r1, r2, height, length)
         turns[~feasible] = TOL.min_coils
         residual = np.zeros_like(height)
     helix = Helix(

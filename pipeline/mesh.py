@@ -55,7 +55,8 @@ def mesh_stations(helix: Helix, options: MeshOptions = MeshOptions()) -> np.ndar
     """
     if options.links is not None:
         return stations(options.links)
-    rate = float(turning_rate(helix).max())
+    # the sampled rate averages over a sample's span; the margin covers a peak inside one
+    rate = 1.05 * float(turning_rate(helix).max())
     return stations(max(1, int(np.ceil(rate / TOL.mesh_max_turn_rad))))
 
 
@@ -88,9 +89,7 @@ def strip_faces(n_stations: int) -> np.ndarray:
     return np.concatenate((sides, caps)).astype(np.int64)
 
 
-def strip_vertices(
-    helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: float
-) -> np.ndarray:
+def strip_vertices(helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: float) -> np.ndarray:
     """Vertices of the strip for every frame, in the order ``strip_faces`` expects.
 
     Returns

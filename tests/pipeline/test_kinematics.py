@@ -38,8 +38,15 @@ def helices(draw, torsion=True):
 
 
 def _mirrored(h: Helix) -> Helix:
-    return Helix(h.inner_radius_mm, h.outer_radius_mm, h.coils, h.height_mm, -h.rotation_rad,
-                 h.torsion_factor, q=-h.q)
+    return Helix(
+        h.inner_radius_mm,
+        h.outer_radius_mm,
+        h.coils,
+        h.height_mm,
+        -h.rotation_rad,
+        h.torsion_factor,
+        q=-h.q,
+    )
 
 
 @given(helices())
@@ -64,8 +71,9 @@ def test_tangent_is_the_finite_difference_tangent(h):
 
 @given(helices(torsion=False))
 def test_closed_form_length_matches_quadrature(h):
-    r1, r2, l, v = (float(x[0]) for x in (h.inner_radius_mm, h.outer_radius_mm, h.coils,
-                                           h.height_mm))
+    r1, r2, l, v = (
+        float(x[0]) for x in (h.inner_radius_mm, h.outer_radius_mm, h.coils, h.height_mm)
+    )
     m, c = (r2 - r1) / (2 * np.pi * l), v / (2 * np.pi * l)
 
     def speed(g):
@@ -102,8 +110,9 @@ def test_at_rest_the_strip_lies_flat(h):
     assert np.all(np.abs(b[..., 2]) < 1e-12)
     m = (h.outer_radius_mm - h.inner_radius_mm)[:, None] / (2 * np.pi * h.coils[:, None])
     rho = np.linalg.norm(backbone(flat, S)[..., :2], axis=-1)
-    np.testing.assert_allclose(np.abs(np.sum(b * radial, axis=-1)), rho / np.hypot(rho, m),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.abs(np.sum(b * radial, axis=-1)), rho / np.hypot(rho, m), atol=1e-12
+    )
 
 
 @given(helices())
@@ -114,8 +123,9 @@ def test_right_handed_shape_is_the_mirror_image_of_the_left(h):
     corners = cross_section(h, S, 0.8, 0.17) @ MIRROR
     mirror_corners = cross_section(mirror, S, 0.8, 0.17)
     # the same rectangle at every station, its corners in the other order
-    for a, b in zip(np.sort(corners.round(9), axis=-2), np.sort(mirror_corners.round(9), axis=-2),
-                    strict=True):
+    for a, b in zip(
+        np.sort(corners.round(9), axis=-2), np.sort(mirror_corners.round(9), axis=-2), strict=True
+    ):
         np.testing.assert_allclose(a, b, atol=1e-8)
 
 
@@ -125,14 +135,21 @@ def test_ik_of_forward_recovers_the_parameters(h):
     truth = h
     length = float(arc_length(h.inner_radius_mm, h.outer_radius_mm, h.coils, h.height_mm)[0])
     tip = backbone(truth, np.array([1.0]))[:, 0]
-    rec = inverse_kinematics(tip, inner_radius_mm=float(h.inner_radius_mm[0]),
-                             outer_radius_mm=5.0, coils=3.0, q=h.q, rest_length_mm=length)
+    rec = inverse_kinematics(
+        tip,
+        inner_radius_mm=float(h.inner_radius_mm[0]),
+        outer_radius_mm=5.0,
+        coils=3.0,
+        q=h.q,
+        rest_length_mm=length,
+    )
     assert rec.feasible.all()
     np.testing.assert_allclose(rec.tip_residual_mm, 0.0, atol=1e-9)
     np.testing.assert_allclose(rec.arc_length_mm, length, rtol=1e-12)
     for name in ("outer_radius_mm", "coils", "height_mm"):
-        np.testing.assert_allclose(getattr(rec.helix, name), getattr(truth, name), rtol=1e-9,
-                                   atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(rec.helix, name), getattr(truth, name), rtol=1e-9, atol=1e-9, err_msg=name
+        )
     # ψ of a single frame is an angle: equal modulo 2π
     dpsi = np.angle(np.exp(1j * (rec.helix.rotation_rad - truth.rotation_rad)))
     np.testing.assert_allclose(dpsi, 0.0, atol=1e-9)
@@ -141,12 +158,18 @@ def test_ik_of_forward_recovers_the_parameters(h):
 def test_rotation_is_unwrapped_over_time_and_zero_at_rest():
     a = Actuator(outer_diameter_mm=17.0, width_mm=1.0)
     psi = np.linspace(0.0, 3 * np.pi, 200)  # turns more than half a revolution
-    shape = Helix(a.inner_radius_mm, a.outer_radius_mm, a.coils, np.linspace(0, -3, 200), psi,
-                  q=a.q)
+    shape = Helix(
+        a.inner_radius_mm, a.outer_radius_mm, a.coils, np.linspace(0, -3, 200), psi, q=a.q
+    )
     tip = backbone(shape, np.array([1.0]))[:, 0]
-    rec = inverse_kinematics(tip, inner_radius_mm=a.inner_radius_mm,
-                             outer_radius_mm=a.outer_radius_mm, coils=a.coils, q=a.q,
-                             model="fixed-radii")
+    rec = inverse_kinematics(
+        tip,
+        inner_radius_mm=a.inner_radius_mm,
+        outer_radius_mm=a.outer_radius_mm,
+        coils=a.coils,
+        q=a.q,
+        model="fixed-radii",
+    )
     np.testing.assert_allclose(rec.helix.rotation_rad, psi, atol=1e-9)
     assert rec.helix.rotation_rad[0] == pytest.approx(0.0, abs=1e-12)
 
@@ -154,9 +177,14 @@ def test_rotation_is_unwrapped_over_time_and_zero_at_rest():
 def test_fixed_radii_reports_the_radial_residual():
     a = Actuator(outer_diameter_mm=10.5, width_mm=0.8)
     tip = np.array([[a.outer_radius_mm + 0.3, 0.0, -1.0], [0.0, -(a.outer_radius_mm - 0.2), -2.0]])
-    rec = inverse_kinematics(tip, inner_radius_mm=a.inner_radius_mm,
-                             outer_radius_mm=a.outer_radius_mm, coils=a.coils, q=a.q,
-                             model="fixed-radii")
+    rec = inverse_kinematics(
+        tip,
+        inner_radius_mm=a.inner_radius_mm,
+        outer_radius_mm=a.outer_radius_mm,
+        coils=a.coils,
+        q=a.q,
+        model="fixed-radii",
+    )
     np.testing.assert_allclose(rec.tip_residual_mm, [0.3, 0.2], atol=1e-12)
     np.testing.assert_allclose(rec.helix.height_mm, [-1.0, -2.0])
     np.testing.assert_allclose(rec.helix.coils, a.coils)
@@ -166,8 +194,13 @@ def test_unreachable_tip_gives_the_nearest_straight_strip_and_its_residual():
     a = Actuator(outer_diameter_mm=8.5, width_mm=0.6)
     far = a.rest_length_mm + 5.0
     tip = np.array([[a.outer_radius_mm, 0.0, 0.0], [a.inner_radius_mm, 0.0, -far]])
-    rec = inverse_kinematics(tip, inner_radius_mm=a.inner_radius_mm,
-                             outer_radius_mm=a.outer_radius_mm, coils=a.coils, q=a.q)
+    rec = inverse_kinematics(
+        tip,
+        inner_radius_mm=a.inner_radius_mm,
+        outer_radius_mm=a.outer_radius_mm,
+        coils=a.coils,
+        q=a.q,
+    )
     assert rec.feasible.tolist() == [True, False]
     assert rec.tip_residual_mm[1] == pytest.approx(5.0, abs=1e-4)
     assert rec.arc_length_mm[1] == pytest.approx(a.rest_length_mm, rel=1e-6)
@@ -179,22 +212,35 @@ def test_ik_is_vectorised_over_many_frames():
     v = np.linspace(0.0, -8.0, 10_000)
     shape = Helix(a.inner_radius_mm, a.outer_radius_mm, a.coils, v, 0.0, q=a.q)
     tip = backbone(shape, np.array([1.0]))[:, 0]
-    rec = inverse_kinematics(tip, inner_radius_mm=a.inner_radius_mm,
-                             outer_radius_mm=a.outer_radius_mm, coils=a.coils, q=a.q)
+    rec = inverse_kinematics(
+        tip,
+        inner_radius_mm=a.inner_radius_mm,
+        outer_radius_mm=a.outer_radius_mm,
+        coils=a.coils,
+        q=a.q,
+    )
     np.testing.assert_allclose(rec.arc_length_mm, a.rest_length_mm, rtol=1e-12)
     np.testing.assert_allclose(backbone(rec.helix, np.array([1.0]))[:, 0], tip, atol=1e-9)
 
 
 def test_bad_inputs_are_refused_with_the_expected_shape():
     with pytest.raises(ValueError, match=r"tip_mm must have shape \(F, 3\), got \(4, 2\)"):
-        inverse_kinematics(np.zeros((4, 2)), inner_radius_mm=1.5, outer_radius_mm=8.0,
-                           coils=3.0, q=-1)
+        inverse_kinematics(
+            np.zeros((4, 2)), inner_radius_mm=1.5, outer_radius_mm=8.0, coils=3.0, q=-1
+        )
     with pytest.raises(ValueError, match="model must be one of"):
-        inverse_kinematics(np.zeros((1, 3)), inner_radius_mm=1.5, outer_radius_mm=8.0,
-                           coils=3.0, q=-1, model="stretchy")
+        inverse_kinematics(
+            np.zeros((1, 3)),
+            inner_radius_mm=1.5,
+            outer_radius_mm=8.0,
+            coils=3.0,
+            q=-1,
+            model="stretchy",
+        )
     with pytest.raises(ValueError, match="finite"):
-        inverse_kinematics(np.full((1, 3), np.nan), inner_radius_mm=1.5, outer_radius_mm=8.0,
-                           coils=3.0, q=-1)
+        inverse_kinematics(
+            np.full((1, 3), np.nan), inner_radius_mm=1.5, outer_radius_mm=8.0, coils=3.0, q=-1
+        )
     with pytest.raises(ValueError, match="q must be"):
         Helix(1.5, 8.0, 3.0, q=0)
 
@@ -205,8 +251,9 @@ def test_torsion_matrices_are_rotations_about_their_axes():
         for q in (-1, 1):
             T = dh_torsion(phi, q, axis)
             R = T[..., :3, :3]
-            np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2),
-                                       np.broadcast_to(np.eye(3), R.shape), atol=1e-14)
+            np.testing.assert_allclose(
+                R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-14
+            )
             np.testing.assert_allclose(np.linalg.det(R), 1.0)
             np.testing.assert_allclose(R[..., fixed, fixed], 1.0)
 
@@ -226,8 +273,7 @@ def test_cross_section_is_the_rectangle_turned_by_the_torsion(h):
     tnb = frames(h, S)
     theta = h.q * h.torsion_factor[:, None] * 2 * np.pi * h.coils[:, None] * S
     across = (corners[:, :, 0] - corners[:, :, 3]) / w
-    expected = (np.cos(theta)[..., None] * tnb[..., 2, :]
-                + np.sin(theta)[..., None] * tnb[..., 1, :])
+    expected = np.cos(theta)[..., None] * tnb[..., 2, :] + np.sin(theta)[..., None] * tnb[..., 1, :]
     np.testing.assert_allclose(across, expected, atol=1e-12)
 
 
@@ -237,8 +283,10 @@ def test_cross_section_is_the_rectangle_turned_by_the_torsion(h):
         ({"outer_diameter_mm": 8.5, "width_mm": 1.0}, "overlaps itself at rest.*0.75 mm.*1 mm"),
         ({"outer_diameter_mm": 17.0, "width_mm": -1.0}, "width_mm must be positive"),
         ({"outer_diameter_mm": 17.0, "width_mm": 1.0, "coils": 0}, "coils must be positive"),
-        ({"outer_diameter_mm": 17.0, "width_mm": 1.0, "thickness_mm": 0.0},
-         "thickness_mm must be positive"),
+        (
+            {"outer_diameter_mm": 17.0, "width_mm": 1.0, "thickness_mm": 0.0},
+            "thickness_mm must be positive",
+        ),
         ({"outer_diameter_mm": 3.0, "width_mm": 0.5}, "must be smaller than"),
         ({"outer_diameter_mm": 17.0, "width_mm": 1.0, "handedness": "up"}, "handedness"),
         ({"outer_diameter_mm": "17", "width_mm": 1.0}, "outer_diameter_mm must be a number"),
@@ -254,5 +302,6 @@ def test_impossible_actuators_are_refused(fields, message):
 def test_tip_at_rest_lies_on_plus_x():
     a = Actuator(outer_diameter_mm=17.0, width_mm=1.0)
     h = Helix(a.inner_radius_mm, a.outer_radius_mm, a.coils, q=a.q)
-    np.testing.assert_allclose(backbone(h, np.array([0.0, 1.0]))[0],
-                               [[1.5, 0, 0], [8.0, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(
+        backbone(h, np.array([0.0, 1.0]))[0], [[1.5, 0, 0], [8.0, 0, 0]], atol=1e-12
+    )

@@ -1,0 +1,459 @@
+"""Mesh file formats: binary STL, glTF 2.0 binary (.glb) and an animated .glb.
+
+Meshes are triangle meshes in millimetres: ``vertices : (V, 3) float, mm`` and
+``faces : (F, 3) int``, indices into ``vertices`` wound counter-clockwise seen from outside.
+Every writer returns bytes that depend on its arguments only (no timestamps, JSON with sorted
+keys and fixed separators, little-endian float32 buffers), so identical input gives identical
+bytes and later stages can cache on the digest.
+
+Units
+-----
+STL has no unit field; slicers and CAD programs read it as millimetres, which is what we write.
+
+glTF's unit is the metre. A .glb keeps its vertex data in millimetres (the accessors hold the
+same numbers as the STL, to float32 precision) and its one node carries
+``scale = [0.001, 0.001, 0.001]``. So every glTF reader shows the actuator at its real size, and
+so does trimesh, which applies node transforms when it loads a scene::
+
+    mesh = trimesh.load(path, file_type="glb", force="mesh")  # coordinates in metres
+    mesh.units                                                # "meters"
+    mesh.convert_units("mm")                                  # the STL's numbers again
+
+The .glb deliberately writes no ``extras: {"units": "mm"}``: trimesh copies a mesh's extras
+into ``mesh.units``, which would then label coordinates that it has scaled to metres as mm.
+Whoever wants millimetres for CAD or printing takes the STL.
+
+The animated .glb
+-----------------
+The base mesh is the rest shape; each kept keyframe is one morph target (the displacement of
+every vertex from rest) and one key of an animation on the node's ``weights``, with one-hot
+weights and LINEAR interpolation, so between two keys the viewer shows exactly the linear
+interpolation of their vertex positions. Keyframes that this interpolation reproduces within
+``max_error_mm`` are dropped. No NORMAL attribute is written: glTF readers then compute flat
+normals, right for a strip with sharp edges and still right while it moves.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.tolerances import TOL
+
+__all__ = ["STL_HEADER", "AnimationReport", "animated_glb_bytes", "glb_bytes", "stl_bytes"]
+
+STL_HEADER = b"helixlab binary STL, mm".ljust(80, b" ")
+
+_STL_FACET = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
+
+# glTF enumerations (glTF 2.0 §5)
+_FLOAT = 5126
+_UNSIGNED = {np.dtype("<u1"): 5121, np.dtype("<u2"): 5123, np.dtype("<u4"): 5125}
+_ARRAY_BUFFER = 34962
+_ELEMENT_ARRAY_BUFFER = 34963
+_TRIANGLES = 4
+
+_GLB_MAGIC = b"glTF"
+_CHUNK_JSON = 0x4E4F534A
+_CHUNK_BIN = 0x004E4942
+
+# the node scale that shows millimetre vertex data at its size in glTF's metres
+_MM_TO_M = 0.001
+
+_MATERIAL = {
+    "name": "helixlab strip",
+    "pbrMetallicRoughness": {
+        "baseColorFactor": [0.8, 0.78, 0.74, 1.0],
+        "metallicFactor": 0.0,
+        "roughnessFactor": 0.6,
+    },
+    "doubleSided": False,
+}
+
+
+@dataclass(frozen=True)
+class AnimationReport:
+    """What :func:`animated_glb_bytes` made of its frames.
+
+    Attributes
+    ----------
+    frames_in : int
+        Frames given.
+    keyframes_kept : int
+        Frames written as keyframes (morph targets); the first and last are always kept.
+    max_vertex_error_mm : float
+        Largest distance, over every dropped frame and vertex, between the frame and the linear
+        interpolation of its kept neighbours, mm; 0 when no frame was dropped.
+    bytes : int
+        Size of the .glb, bytes.
+    """
+
+    frames_in: int
+    keyframes_kept: int
+    max_vertex_error_mm: float
+    bytes: int
+
+
+def stl_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary STL of a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    faces : (F, 3) int
+        Indices into ``vertices``, counter-clockwise seen from outside.
+
+    Returns
+    -------
+    bytes
+        An 80-byte header, the facet count (uint32) and per facet its unit normal (from the
+        winding; zero where the face is degenerate), its three corners (float32, mm) and a
+        zero attribute word; little-endian.
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> box = trimesh.creation.box()
+    >>> data = stl_bytes(box.vertices, box.faces)
+    >>> len(data) == 80 + 4 + 50 * len(box.faces)
+    True
+    """
+    vertices, faces = _checked_mesh(vertices, faces)
+    corners = vertices[faces]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    degenerate = length[:, 0] < TOL.degenerate_face_mm2
+    normals = np.divide(normals, length, out=np.zeros_like(normals), where=~degenerate[:, None])
+
+    facets = np.zeros(len(faces), dtype=_STL_FACET)
+    facets["normal"] = normals
+    facets["vertices"] = corners
+    return STL_HEADER + struct.pack("<I", len(faces)) + facets.tobytes()
+
+
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray, *, name: str = "helixlab actuator") -> bytes:
+    """glTF 2.0 binary (.glb) of a triangle mesh: one scene, one node, one mesh.
+
+    Vertex data stay in millimetres and the node scales them to metres (see the module
+    docstring, "Units").
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    faces : (F, 3) int
+        Indices into ``vertices``, counter-clockwise seen from outside.
+    name : str
+        Name of the node and the mesh.
+
+    Returns
+    -------
+    bytes
+        The .glb file.
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> box = trimesh.creation.box()
+    >>> glb_bytes(box.vertices, box.faces)[:4]
+    b'glTF'
+    """
+    vertices, faces = _checked_mesh(vertices, faces)
+    gltf = _Gltf()
+    gltf.mesh_node(name, gltf.primitive(vertices, faces))
+    return gltf.glb()
+
+
+def animated_glb_bytes(
+    rest_vertices: np.ndarray,
+    faces: np.ndarray,
+    frame_vertices: np.ndarray,
+    times_s: np.ndarray,
+    *,
+    rest_time_s: float | None = None,
+    max_error_mm: float = TOL.keyframe_max_error_mm,
+    name: str = "helixlab actuator",
+) -> tuple[bytes, AnimationReport]:
+    """Animated .glb of a mesh moving from its rest shape through a sequence of frames.
+
+    The base mesh is the rest shape. Each kept keyframe is one morph target (displacement from
+    rest) and one key of a LINEAR animation of the node's morph weights (one-hot), whose time
+    is the experiment time. Frames are thinned greedily: from each kept frame the next kept
+    one is the farthest (found by doubling, then bisection) such that linear interpolation
+    between the two reproduces every vertex of every frame in between within
+    ``max_error_mm``. The first and last frame are always kept. The bound is checked on the
+    float64 input; float32 storage adds about 1e-6 of the coordinates' magnitude.
+
+    Parameters
+    ----------
+    rest_vertices : (V, 3) float, mm
+        The rest shape, the mesh a viewer shows without animation.
+    faces : (F, 3) int
+        Indices into the vertices, counter-clockwise seen from outside; the same in every frame.
+    frame_vertices : (K, V, 3) float, mm
+        The vertices in each frame.
+    times_s : (K,) float, s
+        Time of each frame; non-negative (glTF's animation clock starts at 0) and strictly
+        increasing, also once rounded to float32 as glTF stores it.
+    rest_time_s : float, s, optional
+        If given, a first key at this time shows the rest shape (all weights 0); it must come
+        before ``times_s[0]``.
+    max_error_mm : float, mm
+        Largest vertex error that dropping keyframes may cause.
+    name : str
+        Name of the node, the mesh and (with " motion") the animation.
+
+    Returns
+    -------
+    glb : bytes
+        The .glb file.
+    report : AnimationReport
+        Frames in, keyframes kept, the largest error thinning caused, the file size.
+
+    Examples
+    --------
+    A box sliding 10 mm along x at constant speed needs only its first and last frame:
+
+    >>> import trimesh
+    >>> box = trimesh.creation.box()
+    >>> times = np.linspace(0.0, 1.0, 11)
+    >>> frames = box.vertices + 10.0 * times[:, None, None] * [1.0, 0.0, 0.0]
+    >>> glb, report = animated_glb_bytes(box.vertices, box.faces, frames, times)
+    >>> report.frames_in, report.keyframes_kept, report.max_vertex_error_mm < 1e-12
+    (11, 2, True)
+    """
+    rest, faces = _checked_mesh(rest_vertices, faces)
+    frames = _as_finite(frame_vertices, "frame_vertices")
+    if frames.ndim != 3 or frames.shape[1:] != rest.shape:
+        raise ValueError(
+            f"frame_vertices must have shape (K, {len(rest)}, 3) to match rest_vertices, "
+            f"got {frames.shape}"
+        )
+    if len(frames) == 0:
+        raise ValueError("frame_vertices must hold at least one frame, got 0")
+    times = _as_finite(times_s, "times_s")
+    if times.shape != (len(frames),):
+        raise ValueError(
+            f"times_s must have shape ({len(frames)},), one time per frame, got {times.shape}"
+        )
+    _check_times(times)
+    if rest_time_s is not None:
+        rest_time = float(rest_time_s)
+        # compared as float32, as glTF stores them: equal keys are forbidden
+        if not 0 <= np.float32(rest_time) < np.float32(times[0]):
+            raise ValueError(
+                f"rest_time_s must lie in [0, times_s[0]) = [0, {times[0]}), got {rest_time}"
+            )
+    if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
+        raise ValueError(f"max_error_mm must be finite and >= 0, got {max_error_mm}")
+
+    kept, max_error = _thin_keyframes(frames, times, max_error_mm)
+
+    gltf = _Gltf()
+    primitive = gltf.primitive(rest, faces)
+    primitive["targets"] = [
+        {"POSITION": gltf.accessor(displacement, _ARRAY_BUFFER, bounds=True)}
+        for displacement in (frames[kept] - rest).astype("<f4")
+    ]
+    gltf.mesh_node(name, primitive, weights=[0.0] * len(kept))
+
+    key_times = times[kept]
+    weights = np.eye(len(kept), dtype="<f4")
+    if rest_time_s is not None:
+        key_times = np.concatenate([[rest_time], key_times])
+        weights = np.concatenate([np.zeros((1, len(kept)), dtype="<f4"), weights])
+    sampler = {
+        "input": gltf.accessor(key_times.astype("<f4"), bounds=True),
+        "interpolation": "LINEAR",
+        "output": gltf.accessor(weights.ravel()),
+    }
+    gltf.tree["animations"] = [
+        {
+            "name": f"{name} motion",
+            "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+            "samplers": [sampler],
+        }
+    ]
+    glb = gltf.glb()
+    report = AnimationReport(
+        frames_in=len(frames),
+        keyframes_kept=len(kept),
+        max_vertex_error_mm=max_error,
+        bytes=len(glb),
+    )
+    return glb, report
+
+
+def _thin_keyframes(
+    frames: np.ndarray, times: np.ndarray, max_error_mm: float
+) -> tuple[np.ndarray, float]:
+    """Indices of the frames to keep, and the largest vertex error dropping the others causes.
+
+    Whether a span is reproducible need not be monotone in its length, so the doubling and
+    bisection may stop short of the farthest possible keyframe; but every span they accept has
+    been checked frame by frame, so the error bound holds whatever the motion.
+    """
+    last = len(frames) - 1
+    kept = [0]
+    worst = 0.0
+    start = 0
+    while start < last:
+        good, good_error = start + 1, 0.0
+        bad = None
+        span = 2
+        while good < last:
+            end = min(start + span, last)
+            error = _span_error(frames, times, start, end)
+            if error > max_error_mm:
+                bad = end
+                break
+            good, good_error = end, error
+            span *= 2
+        while bad is not None and bad - good > 1:
+            middle = (good + bad) // 2
+            error = _span_error(frames, times, start, middle)
+            if error > max_error_mm:
+                bad = middle
+            else:
+                good, good_error = middle, error
+        kept.append(good)
+        worst = max(worst, good_error)
+        start = good
+    return np.asarray(kept), worst
+
+
+def _span_error(frames: np.ndarray, times: np.ndarray, start: int, end: int) -> float:
+    """Largest vertex distance between the frames strictly inside ``start..end`` and the linear
+    interpolation of frames ``start`` and ``end`` at their times, mm."""
+    u = (times[start + 1 : end] - times[start]) / (times[end] - times[start])
+    interpolated = frames[start] + u[:, None, None] * (frames[end] - frames[start])
+    deviation = frames[start + 1 : end] - interpolated
+    squared = np.einsum("kvi,kvi->kv", deviation, deviation)
+    return float(np.sqrt(squared.max()))
+
+
+def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
+    vertices = _as_finite(vertices, "vertices")
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise ValueError(f"vertices must have shape (V, 3) with V >= 1, got {vertices.shape}")
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
+    low, high = int(faces.min()), int(faces.max())
+    if low < 0 or high >= len(vertices):
+        raise ValueError(
+            f"face indices must lie in [0, {len(vertices)}) for {len(vertices)} vertices, "
+            f"got [{low}, {high}]"
+        )
+    return vertices, faces.astype(np.int64)
+
+
+def _as_finite(values: Any, what: str) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(values))[0])
+        raise ValueError(f"{what} must be finite, got {values[bad]} at {bad}")
+    return values
+
+
+def _check_times(times: np.ndarray) -> None:
+    if times[0] < 0:
+        raise ValueError(f"times_s must be >= 0 (glTF animation time starts at 0), got {times[0]}")
+    # glTF stores times as float32: two float64 times rounding to one float32 would be a
+    # repeated key, which glTF forbids
+    steps = np.flatnonzero(np.diff(times.astype(np.float32)) <= 0)
+    if len(steps):
+        i = int(steps[0]) + 1
+        raise ValueError(
+            f"times_s must be strictly increasing (also as float32), got "
+            f"times_s[{i}] = {times[i]} after times_s[{i - 1}] = {times[i - 1]}"
+        )
+
+
+class _Gltf:
+    """A glTF document under construction, with its one binary buffer."""
+
+    def __init__(self) -> None:
+        self.tree: dict[str, Any] = {
+            "asset": {"version": "2.0", "generator": "helixlab"},
+            "scene": 0,
+            "scenes": [{"nodes": [0]}],
+            "materials": [_MATERIAL],
+            "accessors": [],
+            "bufferViews": [],
+        }
+        self._chunks: list[bytes] = []
+        self._length = 0
+
+    def mesh_node(self, name: str, primitive: dict[str, Any], **mesh: Any) -> None:
+        """Make ``primitive`` the document's one mesh, on its one node, which scales the mm
+        vertex data to glTF's metres."""
+        self.tree["meshes"] = [{"name": name, "primitives": [primitive], **mesh}]
+        self.tree["nodes"] = [{"mesh": 0, "name": name, "scale": [_MM_TO_M] * 3}]
+
+    def primitive(self, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+        """A triangle primitive (POSITION and indices) with the document's material."""
+        # the largest value of an index type is reserved (primitive restart), hence <, not <=
+        index_type = next(dtype for dtype in _UNSIGNED if len(vertices) - 1 < np.iinfo(dtype).max)
+        return {
+            "attributes": {
+                "POSITION": self.accessor(vertices.astype("<f4"), _ARRAY_BUFFER, bounds=True)
+            },
+            "indices": self.accessor(faces.astype(index_type).ravel(), _ELEMENT_ARRAY_BUFFER),
+            "material": 0,
+            "mode": _TRIANGLES,
+        }
+
+    def accessor(self, data: np.ndarray, target: int | None = None, bounds: bool = False) -> int:
+        """Append ``data`` (SCALAR if 1-D, VEC3 if (n, 3)) in its own buffer view; its index.
+
+        ``bounds`` writes the accessor's min and max, which glTF requires for POSITION and
+        animation input."""
+        view: dict[str, Any] = {"buffer": 0, "byteOffset": self._length, "byteLength": data.nbytes}
+        if target is not None:
+            view["target"] = target
+        self.tree["bufferViews"].append(view)
+        raw = data.tobytes()
+        # 4-byte alignment keeps every view's offset a multiple of its component size
+        self._chunks.append(raw + bytes(-len(raw) % 4))
+        self._length += len(self._chunks[-1])
+
+        accessor: dict[str, Any] = {
+            "bufferView": len(self.tree["bufferViews"]) - 1,
+            "componentType": _UNSIGNED.get(data.dtype, _FLOAT),
+            "count": len(data),
+            "type": "SCALAR" if data.ndim == 1 else "VEC3",
+        }
+        if bounds:
+            accessor["min"] = _float_list(data.min(axis=0))
+            accessor["max"] = _float_list(data.max(axis=0))
+        self.tree["accessors"].append(accessor)
+        return len(self.tree["accessors"]) - 1
+
+    def glb(self) -> bytes:
+        """The document as .glb bytes: header, JSON chunk (space-padded), BIN chunk."""
+        binary = b"".join(self._chunks)
+        self.tree["buffers"] = [{"byteLength": len(binary)}]
+        text = json.dumps(self.tree, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        text_bytes = text.encode("utf-8")
+        text_bytes += b" " * (-len(text_bytes) % 4)
+        length = 12 + 8 + len(text_bytes) + 8 + len(binary)
+        return b"".join(
+            [
+                _GLB_MAGIC + struct.pack("<II", 2, length),
+                struct.pack("<II", len(text_bytes), _CHUNK_JSON),
+                text_bytes,
+                struct.pack("<II", len(binary), _CHUNK_BIN),
+                binary,
+            ]
+        )
+
+
+def _float_list(values: np.ndarray) -> list[float]:
+    """float32 values as JSON numbers that read back as exactly the same float32."""
+    return [float(v) for v in np.atleast_1d(values)]

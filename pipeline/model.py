@@ -1,0 +1,161 @@
+"""From a measured tip trajectory to a fitted model, a reconstructed helix and its meshes.
+
+The science behind ``helixlab model`` and the ``fit``, ``reconstruct`` and ``export`` stages:
+each function takes arrays and returns values or bytes; callers do the file I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline import meshio
+from pipeline.actuator import Actuator
+from pipeline.kinematics import Helix, Model, Reconstruction, backbone, inverse_kinematics, stations
+from pipeline.mesh import MeshOptions, mesh_stations, strip_faces, strip_mesh, strip_vertices
+
+MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+
+
+def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a tip track: ``t_s (F,)`` strictly increasing, ``tip_mm (F, 3)`` finite.
+
+    Returns both as float64 arrays.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    tip = np.asarray(tip_mm, dtype=np.float64)
+    if t.ndim != 1:
+        raise ValueError(f"t_s must have shape (F,), got {t.shape}")
+    if tip.shape != (len(t), 3):
+        raise ValueError(f"tip_mm must have shape ({len(t)}, 3), got {tip.shape}")
+    if len(t) < 2:
+        raise ValueError(f"a track needs at least 2 frames, got {len(t)}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t_s must be finite")
+    if not np.all(np.isfinite(tip)):
+        raise ValueError("tip_mm must be finite")
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0)) + 1
+        raise ValueError(
+            f"t_s must be strictly increasing: t_s[{i}] = {t[i]:g} <= t_s[{i - 1}] = {t[i - 1]:g}"
+        )
+    return t, tip
+
+
+def rest_helix(actuator: Actuator) -> Helix:
+    """The flat spiral as cut (v = 0, ψ = 0)."""
+    return Helix(
+        actuator.inner_radius_mm,
+        actuator.outer_radius_mm,
+        actuator.coils,
+        q=actuator.q,
+    )
+
+
+def reconstruct(
+    tip_mm: np.ndarray,
+    actuator: Actuator,
+    *,
+    model: Model = "fixed-length",
+    torsion_factor: float = 0.0,
+) -> Reconstruction:
+    """Per-frame helix of the actuator from its tip track (SPEC §3, inverse kinematics)."""
+    return inverse_kinematics(
+        tip_mm,
+        inner_radius_mm=actuator.inner_radius_mm,
+        outer_radius_mm=actuator.outer_radius_mm,
+        coils=actuator.coils,
+        q=actuator.q,
+        model=model,
+        torsion_factor=torsion_factor,
+        rest_length_mm=actuator.rest_length_mm,
+    )
+
+
+def reconstruction_document(
+    reconstruction: Reconstruction, t_s: np.ndarray, actuator: Actuator, links: int = 60
+) -> dict[str, Any]:
+    """The SPEC §6 ``reconstruction`` JSON, with the rest and final backbones as a chain.
+
+    ``links`` is the kinematic resolution: the backbones are given at its ``links + 1``
+    stations (the paper's 60-link chain), for plotting the shape.
+    """
+    s = stations(links)
+    final = reconstruction.helix[-1]
+    return {
+        "model": reconstruction.model,
+        "links": int(links),
+        "torsion_factor": float(reconstruction.helix.torsion_factor[0]),
+        "actuator": actuator.to_dict(),
+        "rest_length_mm": actuator.rest_length_mm,
+        "frames": reconstruction.frame_records(t_s),
+        "infeasible_frames": int(np.count_nonzero(~reconstruction.feasible)),
+        "rest_backbone_mm": backbone(rest_helix(actuator), s)[0],
+        "final_backbone_mm": backbone(final, s)[0],
+    }
+
+
+@dataclass(frozen=True)
+class MeshExport:
+    """Mesh files of one run and what making them measured."""
+
+    files: dict[str, bytes]
+    frame_index: int
+    animation: meshio.AnimationReport
+
+
+def frame_at(t_s: np.ndarray, time_s: float | None) -> int:
+    """Index of the frame nearest ``time_s``; the last frame when it is None."""
+    if time_s is None:
+        return len(t_s) - 1
+    if not np.isfinite(time_s):
+        raise ValueError(f"time_s must be finite, got {time_s}")
+    return int(np.argmin(np.abs(np.asarray(t_s) - time_s)))
+
+
+def export_meshes(
+    reconstruction: Reconstruction,
+    t_s: np.ndarray,
+    actuator: Actuator,
+    options: MeshOptions = MeshOptions(),
+    *,
+    time_s: float | None = None,
+) -> MeshExport:
+    """``final.stl``, ``final.glb``, ``animated.glb`` and ``rest.stl`` of a reconstructed run.
+
+    ``final`` is the shape at ``time_s`` (the nearest frame; by default the last). The
+    animation starts from the rest shape — at t = 0 when the first frame comes later — and
+    passes through every reconstructed frame at its experiment time.
+    """
+    t_s = np.asarray(t_s, dtype=np.float64)
+    if len(t_s) != reconstruction.helix.frames:
+        raise ValueError(f"t_s has {len(t_s)} frames, the reconstruction {reconstruction.helix.frames}")
+    index = frame_at(t_s, time_s)
+    width, thickness = actuator.width_mm, options.thickness(actuator.thickness_mm)
+    rest = rest_helix(actuator)
+
+    final_vertices, final_faces = strip_mesh(reconstruction.helix[index], width, thickness,
+                                             options)
+    rest_vertices, rest_faces = strip_mesh(rest, width, thickness, options)
+
+    # one topology for the whole animation: stations fine enough for its most curled frame
+    # (uniform stations, so the finer of two grids satisfies both)
+    s = max(mesh_stations(reconstruction.helix, options), mesh_stations(rest, options), key=len)
+    frames_vertices = strip_vertices(reconstruction.helix, s, width, thickness)
+    animated, report = meshio.animated_glb_bytes(
+        strip_vertices(rest, s, width, thickness)[0],
+        strip_faces(len(s)),
+        frames_vertices,
+        t_s,
+        rest_time_s=0.0 if t_s[0] > 0 else None,
+    )
+    files = {
+        "final.stl": meshio.stl_bytes(final_vertices, final_faces),
+        "final.glb": meshio.glb_bytes(final_vertices, final_faces),
+        "animated.glb": animated,
+        "rest.stl": meshio.stl_bytes(rest_vertices, rest_faces),
+    }
+    return MeshExport(files=files, frame_index=index, animation=report)

@@ -1,0 +1,114 @@
+"""The ``helixlab`` command line (SPEC §6b).
+
+Bad input to any command is one line on stderr naming the problem, exit status 2, and nothing
+half-written in the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from pipeline.actuator import Actuator
+from pipeline.fit import FailedFit, fit_trajectory
+from pipeline.kinematics import MODELS
+from pipeline.model import check_track, export_meshes, reconstruct, reconstruction_document
+from pipeline.serialize import canonical_json
+from services.files import InputError, read_json, read_tip_csv, write_folder
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        # one line, like every other refusal of this command
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"not finite: {text!r}")
+    return value
+
+
+def run_model(args: argparse.Namespace) -> None:
+    """Fit, reconstruct and mesh a measured tip trajectory."""
+    data = read_json(args.actuator, "actuator")
+    try:
+        actuator = Actuator.from_dict(data)
+    except ValueError as e:
+        raise InputError(f"actuator {args.actuator}: {e}") from None
+    t_s, tip, _lost = read_tip_csv(args.tip)
+    try:
+        t_s, tip = check_track(t_s, tip)
+    except ValueError as e:
+        raise InputError(f"tip track {args.tip}: {e}") from None
+    fit = fit_trajectory(t_s, tip, onset_s=args.onset_s, voltage_v=args.voltage_v)
+    if isinstance(fit, FailedFit):
+        raise InputError(f"tip track {args.tip}: the quintic cannot be fitted: {fit.reason}")
+    rec = reconstruct(tip, actuator, model=args.model)
+    meshes = export_meshes(rec, t_s, actuator)
+    files = {
+        "fit.json": canonical_json(fit.to_dict()),
+        "reconstruction.json": canonical_json(
+            reconstruction_document(rec, t_s, actuator, links=args.links)
+        ),
+        **meshes.files,
+    }
+    write_folder(args.out, files)
+    print(f"wrote {', '.join(files)} to {args.out}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="helixlab", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    model = commands.add_parser(
+        "model",
+        help="fitted model, reconstruction and meshes from a measured tip trajectory",
+        description="From a tip trajectory (CSV t_s,x_mm,y_mm,z_mm in the base frame) write "
+        "fit.json, reconstruction.json, final.stl, final.glb, animated.glb and rest.stl.",
+    )
+    model.add_argument("--actuator", type=Path, required=True, help="actuator.json (SPEC §5)")
+    model.add_argument("--tip", type=Path, required=True, help="tip trajectory CSV")
+    model.add_argument("--out", type=Path, required=True, help="output folder")
+    model.add_argument("--model", choices=MODELS, default="fixed-length")
+    model.add_argument("--links", type=_positive_int, default=60, help="kinematic links")
+    model.add_argument("--voltage-v", type=_finite_float, default=None)
+    model.add_argument("--onset-s", type=_finite_float, default=None,
+                       help="time of the voltage step; detected from the motion when left out")
+    model.set_defaults(run=run_model)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.run(args)
+    except (InputError, ValueError) as e:
+        message = " ".join(str(e).split())  # one line, whatever the message held
+        print(f"helixlab {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
