@@ -12,6 +12,7 @@ binormal, a right-handed orthonormal triple (b = t × n).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Literal
 
@@ -95,23 +96,105 @@ def stations(links: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, int(links) + 1)
 
 
-def _station_grid(helix: Helix, s: np.ndarray) -> tuple[np.ndarray, ...]:
-    """γ, ρ and the rest-frame trigonometry on an ``(F, M)`` grid."""
+Vec = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """Positions and frames at stations, as ``(M, F)`` component arrays (x, y, z).
+
+    Worked out in the cylindrical basis of each station: with α = ψ + qγ the station's polar
+    angle, Rz(ψ)·(ρ cos γ, qρ sin γ, ·) = ρ·e_r(α), and R′ = m·e_r + qρ·e_φ + c·z. In the
+    orthonormal, right-handed basis (e_r, e_φ, z) the cone generator is t_r = (r2 − r1, 0, v),
+    and t_r × R′ = qρ·(−v, 0, r2 − r1) (its e_φ part, v·m − (r2 − r1)·c, vanishes): the cone
+    normal n is one vector per frame in that basis. Only t and b vary along the chain.
+    """
+
+    position: Vec
+    t: Vec
+    n: Vec
+    b: Vec
+
+
+def _polar_trig(start: np.ndarray, rate: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """cos α and sin α, α = start + rate·s, on the ``(M, F)`` grid.
+
+    Stations are evenly spaced from 0 (``stations`` and the mesh's always are): then e^{iα}
+    is a running product of one phasor per frame, a complex multiply per point in place of
+    two transcendental calls, the largest cost of the chain. The product's rounding grows by
+    one ulp a station (3e-13 over 3,000 stations), far below a nanometre.
+    """
+    if len(s) > 2 and s[0] == 0.0 and np.all(np.abs(np.diff(s) - s[1]) <= 1e-15):
+        z = np.empty((len(s), len(start)), dtype=np.complex128)
+        z[0] = np.exp(1j * start)
+        z[1:] = np.exp(1j * rate * s[1])
+        np.cumprod(z, axis=0, out=z)
+        return np.ascontiguousarray(z.real), np.ascontiguousarray(z.imag)
+    alpha = start + s[:, None] * rate
+    return np.cos(alpha), np.sin(alpha)
+
+
+def _chain(helix: Helix, s: np.ndarray) -> _Chain:
+    # computed as (M, F), frames along the inner axis: broadcasting a per-frame parameter
+    # over stations is then one long loop, not F loops of M
+    s = s[:, None]
+    q = helix.q
+    r1 = helix.inner_radius_mm
+    dr = helix.outer_radius_mm - r1
+    height = helix.height_mm
+    two_pi_l = TWO_PI * helix.coils
+    cos_a, sin_a = _polar_trig(helix.rotation_rad, q * two_pi_l, s[:, 0])
+    rho = r1 + s * dr
+    m, c = dr / two_pi_l, height / two_pi_l
+
+    x, y = rho * cos_a, rho * sin_a
+    # n = normalise(t_r x t) = q(-v, 0, r2 - r1)/|.|, the same at every station
+    generator = np.hypot(dr, height)
+    flat = generator < TOL.degenerate_cross
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n_r, n_z = -q * height / generator, q * dr / generator
+    if np.any(flat):
+        # a flat circle (r1 = r2, v = 0) has no cone; the plane's normal, the limit of the
+        # radial generator's e_r x t there, stands in
+        n_r, n_z = np.where(flat, 0.0, n_r), np.where(flat, float(q), n_z)
+
+    # t = R'/|R'| = (m·e_r + qρ·e_phi + c·z)/|R'|, with ρ·e_r = (x, y) and ρ·e_phi = (-y, x)
+    inv = 1.0 / np.sqrt(rho * rho + (m * m + c * c))
+    t = ((m * cos_a - q * y) * inv, (m * sin_a + q * x) * inv, c * inv)
+    # b = t x n = (qρ n_z·e_r + (c n_r - m n_z)·e_phi - qρ n_r·z)/|R'|
+    across = c * n_r - m * n_z
+    b = (
+        (q * n_z * x - across * sin_a) * inv,
+        (q * n_z * y + across * cos_a) * inv,
+        (-q * n_r) * rho * inv,
+    )
+    n = (n_r * cos_a, n_r * sin_a, np.broadcast_to(n_z, cos_a.shape))
+    return _Chain((x, y, s * height), t, n, b)
+
+
+#: points (frames × stations) evaluated at a time, so that each temporary of the chain stays
+#: in cache instead of being a fresh multi-megabyte allocation
+CHUNK_POINTS = 8192
+
+
+def _evaluate(
+    helix: Helix, s: np.ndarray, vectors: Callable[[Helix, np.ndarray], tuple[Vec, ...]]
+) -> np.ndarray:
+    """``(F, M, V, 3)`` of the V vectors ``vectors(helix, s)`` gives as ``(M, F)`` components,
+    computed a chunk of frames at a time; one vector gives ``(F, M, 3)``."""
     s = np.asarray(s, dtype=np.float64)
     if s.ndim != 1:
         raise ValueError(f"s must have shape (M,), got {s.shape}")
-    r1 = helix.inner_radius_mm[:, None]
-    gamma = TWO_PI * helix.coils[:, None] * s
-    rho = r1 + s * (helix.outer_radius_mm[:, None] - r1)
-    return gamma, rho, np.cos(gamma), np.sin(gamma)
-
-
-def _rotate_z(v: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """Rotate ``(F, M, 3)`` vectors by ψ ``(F,)`` about z."""
-    c = np.cos(psi)[:, None]
-    sn = np.sin(psi)[:, None]
-    x, y = v[..., 0], v[..., 1]
-    return np.stack((c * x - sn * y, sn * x + c * y, v[..., 2]), axis=-1)
+    step = max(1, CHUNK_POINTS // len(s))
+    out = None
+    for start in range(0, helix.frames, step):
+        part = vectors(helix[start : start + step], s)
+        if out is None:
+            out = np.empty((helix.frames, len(s), len(part), 3))
+        for i, v in enumerate(part):
+            for k in range(3):
+                out[start : start + step, :, i, k] = v[k].T
+    return out[:, :, 0, :] if out.shape[2] == 1 else out
 
 
 def backbone(helix: Helix, s: np.ndarray) -> np.ndarray:
@@ -137,27 +220,7 @@ def backbone(helix: Helix, s: np.ndarray) -> np.ndarray:
     array([[[1.5, 0. , 0. ],
             [8. , 0. , 0. ]]])
     """
-    _, rho, cos_g, sin_g = _station_grid(helix, s)
-    z = helix.height_mm[:, None] * np.asarray(s)
-    local = np.stack((rho * cos_g, helix.q * rho * sin_g, z), axis=-1)
-    return _rotate_z(local, helix.rotation_rad)
-
-
-def _derivative(helix: Helix, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R′(γ) (before ψ) and the grid trigonometry, ``(F, M, 3)``."""
-    _, rho, cos_g, sin_g = _station_grid(helix, s)
-    two_pi_l = TWO_PI * helix.coils[:, None]
-    m = (helix.outer_radius_mm - helix.inner_radius_mm)[:, None] / two_pi_l
-    c = helix.height_mm[:, None] / two_pi_l
-    d = np.stack(
-        (
-            m * cos_g - rho * sin_g,
-            helix.q * (m * sin_g + rho * cos_g),
-            np.broadcast_to(c, rho.shape),
-        ),
-        axis=-1,
-    )
-    return d, np.stack((cos_g, sin_g), axis=-1)
+    return _evaluate(helix, s, lambda h, s: (_chain(h, s).position,))
 
 
 def tangents(helix: Helix, s: np.ndarray) -> np.ndarray:
@@ -167,9 +230,7 @@ def tangents(helix: Helix, s: np.ndarray) -> np.ndarray:
     -------
     t : (F, M, 3) float, unit
     """
-    d, _ = _derivative(helix, s)
-    t = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    return _rotate_z(t, helix.rotation_rad)
+    return _evaluate(helix, s, lambda h, s: (_chain(h, s).t,))
 
 
 def frames(helix: Helix, s: np.ndarray) -> np.ndarray:
@@ -185,26 +246,31 @@ def frames(helix: Helix, s: np.ndarray) -> np.ndarray:
     frames : (F, M, 3, 3) float
         Rows t, n, b; each a right-handed orthonormal triple.
     """
-    d, trig = _derivative(helix, s)
-    t = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    dr = (helix.outer_radius_mm - helix.inner_radius_mm)[:, None]
-    cos_g, sin_g = trig[..., 0], trig[..., 1]
-    height = np.broadcast_to(helix.height_mm[:, None], cos_g.shape)
-    t_r = np.stack((dr * cos_g, helix.q * dr * sin_g, height), axis=-1)
-    radial = np.stack((cos_g, helix.q * sin_g, np.zeros_like(cos_g)), axis=-1)
-    cross = np.cross(t_r, t)
-    norm = np.linalg.norm(cross, axis=-1, keepdims=True)
-    degenerate = norm < TOL.degenerate_cross
-    if np.any(degenerate):
-        cross = np.where(degenerate, np.cross(radial, t), cross)
-        norm = np.linalg.norm(cross, axis=-1, keepdims=True)
-    n = cross / norm
-    b = np.cross(t, n)
-    tnb = np.stack((t, n, b), axis=-2)
-    psi = helix.rotation_rad
-    c, sn = np.cos(psi)[:, None, None], np.sin(psi)[:, None, None]
-    x, y = tnb[..., 0], tnb[..., 1]
-    return np.stack((c * x - sn * y, sn * x + c * y, tnb[..., 2]), axis=-1)
+
+    def tnb(h: Helix, s: np.ndarray) -> tuple[Vec, ...]:
+        chain = _chain(h, s)
+        return chain.t, chain.n, chain.b
+
+    return _evaluate(helix, s, tnb)
+
+
+def link_poses(helix: Helix, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and frames of the chain's links together, in one pass over the stations.
+
+    Returns
+    -------
+    positions : (F, M, 3) float, mm
+        As ``backbone``.
+    frames : (F, M, 3, 3) float
+        As ``frames``: rows t, n, b.
+    """
+
+    def poses(h: Helix, s: np.ndarray) -> tuple[Vec, ...]:
+        chain = _chain(h, s)
+        return chain.position, chain.t, chain.n, chain.b
+
+    out = _evaluate(helix, s, poses)
+    return out[:, :, 0, :], out[:, :, 1:, :]
 
 
 def arc_length(r1: object, r2: object, coils: object, height: object) -> np.ndarray:
@@ -236,23 +302,37 @@ def arc_length(r1: object, r2: object, coils: object, height: object) -> np.ndar
     >>> round(float(arc_length(1.5, 8.0, 1e-9, 3.0)), 9)  # no coils left: the chord
     7.158910532
     """
+    return _length_and_slope(r1, r2, coils, height)[0]
+
+
+def _length_and_slope(
+    r1: object, r2: object, coils: object, height: object
+) -> tuple[np.ndarray, np.ndarray]:
+    """L and dL/dl, from one set of the closed form's terms.
+
+    With A = (2πl)² and K = (r2 − r1)² + v², L = ∫₀¹ √(Aρ² + K) ds, so
+    dL/dl = (L − K·J)/l where J = ∫₀¹ ds/√(Aρ² + K) = asinhc(D)(r1 + r2)/(2πl (r2 S1 + r1 S2)).
+    """
     r1, r2, coils, height = np.broadcast_arrays(
         *(np.asarray(x, dtype=np.float64) for x in (r1, r2, coils, height))
     )
     two_pi_l = TWO_PI * coils
-    b2 = ((r2 - r1) / two_pi_l) ** 2 + (height / two_pi_l) ** 2
+    k = (r2 - r1) ** 2 + height**2
+    b2 = k / two_pi_l**2
     s1 = np.sqrt(r1 * r1 + b2)
     s2 = np.sqrt(r2 * r2 + b2)
     cross = r2 * s1 + r1 * s2
     d = (r2 - r1) * (r2 + r1) / cross
     with np.errstate(invalid="ignore", divide="ignore"):
         asinhc = np.where(d == 0, 1.0, np.arcsinh(d) / d)
-    return (
+    length = (
         np.pi
         * coils
         * (r1 + r2)
         * ((r1 * r1 + r2 * r2 + b2) / (r1 * s1 + r2 * s2) + b2 * asinhc / cross)
     )
+    j = asinhc * (r1 + r2) / (two_pi_l * cross)
+    return length, (length - k * j) / coils
 
 
 def dh_torsion(phi: object, q: int, axis: Literal["t", "b", "n"] = "t") -> np.ndarray:
@@ -313,8 +393,10 @@ def cross_section(helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: fl
     """Corners of the strip's rectangular cross-section at stations ``s`` (Eq. 17).
 
     The corners (0, ±w/2, ±h/2) in local (t, b, n) coordinates are turned by the lateral
-    torsion Tx(φ), φ = kγ, and placed by M(γ): p = r·Tx(φ)·M(γ). They are ordered
-    counter-clockwise about +t, so a prism swept through them winds outward.
+    torsion Tx(φ), φ = kγ, and placed by M(γ): p = r·Tx(φ)·M(γ). Written out, Tx turns the
+    width direction from b towards n by qφ, which is what is computed here, by components
+    (``link_transforms`` and ``dh_torsion`` give the matrices themselves). The corners are
+    ordered counter-clockwise about +t, so a prism swept through them winds outward.
 
     Returns
     -------
@@ -323,12 +405,24 @@ def cross_section(helix: Helix, s: np.ndarray, width_mm: float, thickness_mm: fl
     if not (width_mm > 0 and thickness_mm > 0):
         raise ValueError(f"width and thickness must be positive, got {width_mm}, {thickness_mm}")
     w, h = width_mm / 2, thickness_mm / 2
-    # (b, n) = (+,+), (+,-), (-,-), (-,+): counter-clockwise about t = n x b
-    local = np.array([[0, w, h, 1], [0, w, -h, 1], [0, -w, -h, 1], [0, -w, h, 1]], dtype=float)
-    gamma = TWO_PI * helix.coils[:, None] * np.asarray(s, dtype=np.float64)
-    twist = dh_torsion(helix.torsion_factor[:, None] * gamma, helix.q, "t")
-    placed = np.einsum("cj,fmjk,fmkl->fmcl", local, twist, link_transforms(helix, s))
-    return placed[..., :3]
+
+    def corners(helix: Helix, s: np.ndarray) -> tuple[Vec, ...]:
+        chain = _chain(helix, s)
+        position, n, b = chain.position, chain.n, chain.b
+        if np.any(helix.torsion_factor != 0):
+            theta = s[:, None] * (helix.q * helix.torsion_factor * TWO_PI * helix.coils)
+            cos_t, sin_t = np.cos(theta), np.sin(theta)
+            across = tuple(cos_t * bk + sin_t * nk for bk, nk in zip(b, n, strict=True))
+            through = tuple(cos_t * nk - sin_t * bk for bk, nk in zip(b, n, strict=True))
+        else:
+            across, through = b, n
+        # (b, n) = (+,+), (+,-), (-,-), (-,+): counter-clockwise about t = n x b
+        return tuple(
+            tuple(p + dw * a + dh * c for p, a, c in zip(position, across, through, strict=True))
+            for dw, dh in ((w, h), (w, -h), (-w, -h), (-w, h))
+        )
+
+    return _evaluate(helix, s, corners)
 
 
 def turning_rate(helix: Helix, samples_per_coil: int = 128) -> np.ndarray:
@@ -405,26 +499,30 @@ def _tip_angle_to_rotation(tip: np.ndarray, coils: np.ndarray, q: int) -> np.nda
 
 
 def coils_for_length(r1: float, r2: np.ndarray, height: np.ndarray, length: float) -> np.ndarray:
-    """The coil count l′ with L(r1, r2, l′, v) = length, by vectorised bisection.
+    """The coil count l′ with L(r1, r2, l′, v) = length, by vectorised Newton iteration.
 
     ``r2`` and ``height`` are ``(F,)`` mm; a shape whose chord is not shorter than ``length``
     has no root and gets ``TOL.min_coils``.
 
-    L grows monotonically with l, from the chord √((r2 − r1)² + v²) at l → 0; and since a turn
-    of the backbone is no shorter than its horizontal projection, L ≥ πl(r1 + r2), which bounds
-    the root from above.
+    L(l) = ∫₀¹ √((2πlρ)² + K) ds is increasing and convex in l (the norm of an affine function
+    of l), from the chord √K at l → 0. Newton's tangent lies under a convex function, so after
+    the first step every iterate is at or above the root and falls monotonically onto it.
+    The start takes the mean radius: L ≈ √((πl(r1 + r2))² + K).
     """
     r2 = np.asarray(r2, dtype=np.float64)
-    lo = np.full_like(r2, TOL.min_coils)
-    hi = np.maximum(length / (np.pi * (r1 + r2)), 2 * TOL.min_coils)
+    height = np.asarray(height, dtype=np.float64)
+    chord2 = (r2 - r1) ** 2 + height**2
+    coils = np.sqrt(np.maximum(length**2 - chord2, 0.0)) / (np.pi * (r1 + r2))
+    coils = np.maximum(coils, TOL.min_coils)
     for _ in range(TOL.coil_root_iterations):
-        mid = 0.5 * (lo + hi)
-        short = arc_length(r1, r2, mid, height) < length
-        lo = np.where(short, mid, lo)
-        hi = np.where(short, hi, mid)
-        if np.all(hi - lo <= TOL.coil_root_rtol * hi):
+        value, slope = _length_and_slope(r1, r2, coils, height)
+        step = (value - length) / slope
+        coils = np.maximum(coils - step, TOL.min_coils)
+        # a shape already at its fewest coils and still too long has no root to approach
+        stuck = (coils == TOL.min_coils) & (value >= length)
+        if np.all((np.abs(step) <= TOL.coil_root_rtol * coils) | stuck):
             break
-    return 0.5 * (lo + hi)
+    return coils
 
 
 def inverse_kinematics(

@@ -15,6 +15,7 @@ from pipeline.kinematics import (
     dh_torsion,
     frames,
     inverse_kinematics,
+    link_transforms,
     stations,
     tangents,
 )
@@ -305,3 +306,15 @@ def test_tip_at_rest_lies_on_plus_x():
     np.testing.assert_allclose(
         backbone(h, np.array([0.0, 1.0]))[0], [[1.5, 0, 0], [8.0, 0, 0]], atol=1e-12
     )
+
+
+@given(helices())
+@settings(max_examples=30)
+def test_cross_section_is_eq_17_r_times_tx_times_m(h):
+    """The component form equals the paper's matrix product p = r·Tx(φ)·M(γ)."""
+    w, th = 0.8, 0.17
+    local = np.array([[0, w, th, 2], [0, w, -th, 2], [0, -w, -th, 2], [0, -w, th, 2]]) / 2
+    gamma = 2 * np.pi * h.coils[:, None] * S
+    tx = dh_torsion(h.torsion_factor[:, None] * gamma, h.q, "t")
+    literal = np.einsum("cj,fmjk,fmkl->fmcl", local, tx, link_transforms(h, S))[..., :3]
+    np.testing.assert_allclose(cross_section(h, S, w, th), literal, atol=1e-12)

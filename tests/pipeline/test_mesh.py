@@ -23,9 +23,12 @@ WIDTH, THICKNESS = 0.6, 0.17
 
 @st.composite
 def shapes(draw):
+    # r2 clear of r1: with r1 = r2 and v = 0 the strip is a circle lying on itself, its two
+    # ends in one place, and no closed mesh of it exists
+    r1 = draw(st.floats(0.5, 3.0))
     return Helix(
-        inner_radius_mm=draw(st.floats(0.5, 3.0)),
-        outer_radius_mm=draw(st.floats(3.0, 12.0)),
+        inner_radius_mm=r1,
+        outer_radius_mm=draw(st.floats(max(3.0, r1 + 0.5), 12.0)),
         coils=draw(st.floats(1.0, 5.0)),
         height_mm=draw(st.floats(-15.0, 15.0)),
         rotation_rad=draw(st.floats(-np.pi, np.pi)),
