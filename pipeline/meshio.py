@@ -25,12 +25,15 @@ Whoever wants millimetres for CAD or printing takes the STL.
 
 The animated .glb
 -----------------
-The base mesh is the rest shape; each kept keyframe is one morph target (the displacement of
-every vertex from rest) and one key of an animation on the node's ``weights``, with one-hot
-weights and LINEAR interpolation, so between two keys the viewer shows exactly the linear
-interpolation of their vertex positions. Keyframes that this interpolation reproduces within
-``max_error_mm`` are dropped. No NORMAL attribute is written: glTF readers then compute flat
-normals, right for a strip with sharp edges and still right while it moves.
+The base mesh is the rest shape. The frames' displacements from it span few dimensions (the
+helix has five parameters), so the morph targets are a basis of them — their leading
+principal directions, as few as reproduce every vertex of every frame within
+``max_error_mm`` — and each frame is one key of a LINEAR animation of the node's ``weights``:
+that frame's coordinates in the basis. Weights are linear in the vertices, so between two keys
+a viewer shows exactly the linear interpolation of the two frames. A run of 600 frames of 2,500
+vertices takes about ten targets, whether its frames are smooth or carry tracking noise (which
+no thinning of keyframes could drop). No NORMAL attribute is written: glTF readers then
+compute flat normals, right for a strip with sharp edges and still right while it moves.
 """
 
 from __future__ import annotations
@@ -82,18 +85,22 @@ class AnimationReport:
     Attributes
     ----------
     frames_in : int
-        Frames given.
-    keyframes_kept : int
-        Frames written as keyframes (morph targets); the first and last are always kept.
+        Frames given; every one is a key of the animation.
+    keys : int
+        Keys of the animation: the frames, and the rest shape when ``rest_time_s`` was given.
+    targets : int
+        Morph targets, the basis the frames are written in.
     max_vertex_error_mm : float
-        Largest distance, over every dropped frame and vertex, between the frame and the linear
-        interpolation of its kept neighbours, mm; 0 when no frame was dropped.
+        Largest distance, over every frame and vertex, between the frame and its expression in
+        the basis, mm (measured in float64; float32 storage adds about 1e-7 of the
+        coordinates' magnitude).
     bytes : int
         Size of the .glb, bytes.
     """
 
     frames_in: int
-    keyframes_kept: int
+    keys: int
+    targets: int
     max_vertex_error_mm: float
     bytes: int
 
@@ -179,13 +186,10 @@ def animated_glb_bytes(
 ) -> tuple[bytes, AnimationReport]:
     """Animated .glb of a mesh moving from its rest shape through a sequence of frames.
 
-    The base mesh is the rest shape. Each kept keyframe is one morph target (displacement from
-    rest) and one key of a LINEAR animation of the node's morph weights (one-hot), whose time
-    is the experiment time. Frames are thinned greedily: from each kept frame the next kept
-    one is the farthest (found by doubling, then bisection) such that linear interpolation
-    between the two reproduces every vertex of every frame in between within
-    ``max_error_mm``. The first and last frame are always kept. The bound is checked on the
-    float64 input; float32 storage adds about 1e-6 of the coordinates' magnitude.
+    The base mesh is the rest shape; the morph targets are the fewest leading principal
+    directions of the frames' displacements from it that reproduce every vertex of every frame
+    within ``max_error_mm``; each frame is a key of a LINEAR animation of the node's weights
+    (its coordinates in that basis) at its experiment time.
 
     Parameters
     ----------
@@ -202,7 +206,7 @@ def animated_glb_bytes(
         If given, a first key at this time shows the rest shape (all weights 0); it must come
         before ``times_s[0]``.
     max_error_mm : float, mm
-        Largest vertex error that dropping keyframes may cause.
+        Largest vertex error the basis may leave.
     name : str
         Name of the node, the mesh and (with " motion") the animation.
 
@@ -211,19 +215,19 @@ def animated_glb_bytes(
     glb : bytes
         The .glb file.
     report : AnimationReport
-        Frames in, keyframes kept, the largest error thinning caused, the file size.
+        Frames in, keys, targets, the largest error the basis leaves, the file size.
 
     Examples
     --------
-    A box sliding 10 mm along x at constant speed needs only its first and last frame:
+    A box sliding 10 mm along x needs one target, however many frames it takes:
 
     >>> import trimesh
     >>> box = trimesh.creation.box()
     >>> times = np.linspace(0.0, 1.0, 11)
-    >>> frames = box.vertices + 10.0 * times[:, None, None] * [1.0, 0.0, 0.0]
+    >>> frames = box.vertices + 10.0 * times[:, None, None] ** 2 * [1.0, 0.0, 0.0]
     >>> glb, report = animated_glb_bytes(box.vertices, box.faces, frames, times)
-    >>> report.frames_in, report.keyframes_kept, report.max_vertex_error_mm < 1e-12
-    (11, 2, True)
+    >>> report.frames_in, report.keys, report.targets, report.max_vertex_error_mm < 1e-9
+    (11, 11, 1, True)
     """
     rest, faces = _checked_mesh(rest_vertices, faces)
     frames = _as_finite(frame_vertices, "frame_vertices")
@@ -250,25 +254,24 @@ def animated_glb_bytes(
     if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
         raise ValueError(f"max_error_mm must be finite and >= 0, got {max_error_mm}")
 
-    kept, max_error = _thin_keyframes(frames, times, max_error_mm)
+    basis, weights, max_error = _shape_basis(frames - rest, max_error_mm)
 
     gltf = _Gltf()
     primitive = gltf.primitive(rest, faces)
     primitive["targets"] = [
-        {"POSITION": gltf.accessor(displacement, _ARRAY_BUFFER, bounds=True)}
-        for displacement in (frames[kept] - rest).astype("<f4")
+        {"POSITION": gltf.accessor(target, _ARRAY_BUFFER, bounds=True)}
+        for target in basis.astype("<f4")
     ]
-    gltf.mesh_node(name, primitive, weights=[0.0] * len(kept))
+    gltf.mesh_node(name, primitive, weights=[0.0] * len(basis))
 
-    key_times = times[kept]
-    weights = np.eye(len(kept), dtype="<f4")
+    key_times, key_weights = times, weights
     if rest_time_s is not None:
-        key_times = np.concatenate([[rest_time], key_times])
-        weights = np.concatenate([np.zeros((1, len(kept)), dtype="<f4"), weights])
+        key_times = np.concatenate([[rest_time], times])
+        key_weights = np.concatenate([np.zeros((1, len(basis))), weights])
     sampler = {
         "input": gltf.accessor(key_times.astype("<f4"), bounds=True),
         "interpolation": "LINEAR",
-        "output": gltf.accessor(weights.ravel()),
+        "output": gltf.accessor(key_weights.astype("<f4").ravel()),
     }
     gltf.tree["animations"] = [
         {
@@ -280,59 +283,83 @@ def animated_glb_bytes(
     glb = gltf.glb()
     report = AnimationReport(
         frames_in=len(frames),
-        keyframes_kept=len(kept),
+        keys=len(key_times),
+        targets=len(basis),
         max_vertex_error_mm=max_error,
         bytes=len(glb),
     )
     return glb, report
 
 
-def _thin_keyframes(
-    frames: np.ndarray, times: np.ndarray, max_error_mm: float
-) -> tuple[np.ndarray, float]:
-    """Indices of the frames to keep, and the largest vertex error dropping the others causes.
+def _shape_basis(
+    displacements: np.ndarray, max_error_mm: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The fewest principal directions that express every frame within ``max_error_mm``.
 
-    Whether a span is reproducible need not be monotone in its length, so the doubling and
-    bisection may stop short of the farthest possible keyframe; but every span they accept has
-    been checked frame by frame, so the error bound holds whatever the motion.
+    Parameters
+    ----------
+    displacements : (K, V, 3) float, mm
+
+    Returns
+    -------
+    basis : (C, V, 3) float, mm
+        Orthogonal directions, each scaled by the largest coordinate of a frame along it, so
+        that the weights lie in [-1, 1]; C ≥ 1.
+    weights : (K, C) float
+        Each frame's coordinates in the basis.
+    max_error_mm : float
+        The largest vertex distance between a frame and ``weights @ basis``.
+
+    The directions come from a seeded randomised range finder with two power iterations
+    (deterministic, and a few matrix products instead of the SVD of a K × 3V matrix); the
+    search doubles the rank it asks for until the bound holds, up to the full rank, where
+    the frames are reproduced exactly.
     """
-    last = len(frames) - 1
-    kept = [0]
-    worst = 0.0
-    start = 0
-    while start < last:
-        good, good_error = start + 1, 0.0
-        bad = None
-        span = 2
-        while good < last:
-            end = min(start + span, last)
-            error = _span_error(frames, times, start, end)
-            if error > max_error_mm:
-                bad = end
-                break
-            good, good_error = end, error
-            span *= 2
-        while bad is not None and bad - good > 1:
-            middle = (good + bad) // 2
-            error = _span_error(frames, times, start, middle)
-            if error > max_error_mm:
-                bad = middle
-            else:
-                good, good_error = middle, error
-        kept.append(good)
-        worst = max(worst, good_error)
-        start = good
-    return np.asarray(kept), worst
+    frames, shape = len(displacements), displacements.shape[1:]
+    flat = displacements.reshape(frames, -1)
+    full = min(flat.shape)
+    rank = 8
+    while True:
+        directions = _principal_directions(flat, min(rank + 8, full))
+        coordinates = flat @ directions.T
+        if _basis_error(flat, coordinates, directions) <= max_error_mm or len(directions) == full:
+            break
+        rank *= 2
+    # the fewest leading directions within the bound, by bisection on the count (each count
+    # tried is measured, so the bound holds even where the error is not monotone in it)
+    good, bad = len(directions), 0
+    while good - bad > 1:
+        middle = (good + bad) // 2
+        if _basis_error(flat, coordinates[:, :middle], directions[:middle]) <= max_error_mm:
+            good = middle
+        else:
+            bad = middle
+    count = max(good, 1)
+    coordinates, directions = coordinates[:, :count], directions[:count]
+    # targets carry the amplitude, so weights lie in [-1, 1]
+    amplitude = np.abs(coordinates).max(axis=0)
+    amplitude[amplitude == 0] = 1.0
+    return (
+        (directions * amplitude[:, None]).reshape(count, *shape),
+        coordinates / amplitude,
+        _basis_error(flat, coordinates, directions),
+    )
 
 
-def _span_error(frames: np.ndarray, times: np.ndarray, start: int, end: int) -> float:
-    """Largest vertex distance between the frames strictly inside ``start..end`` and the linear
-    interpolation of frames ``start`` and ``end`` at their times, mm."""
-    u = (times[start + 1 : end] - times[start]) / (times[end] - times[start])
-    interpolated = frames[start] + u[:, None, None] * (frames[end] - frames[start])
-    deviation = frames[start + 1 : end] - interpolated
-    squared = np.einsum("kvi,kvi->kv", deviation, deviation)
-    return float(np.sqrt(squared.max()))
+def _principal_directions(flat: np.ndarray, rank: int) -> np.ndarray:
+    """``(rank, D)`` orthonormal leading principal directions of the rows of ``flat (K, D)``."""
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(flat @ rng.standard_normal((flat.shape[1], rank)))
+    for _ in range(2):
+        q, _ = np.linalg.qr(flat @ (flat.T @ q))
+    _, _, directions = np.linalg.svd(q.T @ flat, full_matrices=False)
+    return directions
+
+
+def _basis_error(flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray) -> float:
+    """Largest vertex distance between the rows of ``flat`` and ``coordinates @ directions``."""
+    residual = (flat - coordinates @ directions).reshape(len(flat), -1, 3)
+    return float(np.sqrt(np.max(np.sum(residual * residual, axis=-1))))
 
 
 def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -275,23 +275,25 @@ def test_animation_is_valid_and_small(motion, tmp_path):
     assert_valid(tmp_path, motion["glb"])
 
 
-def test_animation_keys_match_the_frames(motion):
+def test_animation_keys_are_the_frames_in_a_few_targets(motion):
     report, times = motion["report"], motion["times"]
     gltf, binary = read_glb(motion["glb"])
     mesh = gltf["meshes"][0]
     (primitive,) = mesh["primitives"]
-    assert len(primitive["targets"]) == report.keyframes_kept < report.frames_in
-    assert mesh["weights"] == [0.0] * report.keyframes_kept
+    assert report.keys == report.frames_in == 600
+    # the strip's motion has a handful of parameters, and so a handful of targets
+    assert len(primitive["targets"]) == report.targets <= 16
+    assert mesh["weights"] == [0.0] * report.targets
     (animation,) = gltf["animations"]
     (channel,) = animation["channels"]
     assert channel["target"] == {"node": 0, "path": "weights"}
     (sampler,) = animation["samplers"]
     assert sampler["interpolation"] == "LINEAR"
     keys = accessor(gltf, binary, sampler["input"])
-    assert keys[0] == np.float32(times[0]) and keys[-1] == np.float32(times[-1])
+    np.testing.assert_array_equal(keys, times.astype(np.float32))
     assert gltf["accessors"][sampler["input"]]["max"] == [float(np.float32(times[-1]))]
     weights = accessor(gltf, binary, sampler["output"]).reshape(len(keys), -1)
-    np.testing.assert_array_equal(weights, np.eye(report.keyframes_kept))
+    assert np.abs(weights).max() == pytest.approx(1.0)
 
 
 def test_animation_reproduces_every_frame(motion):
@@ -300,8 +302,23 @@ def test_animation_reproduces_every_frame(motion):
     shown = animated_positions(motion["glb"], motion["times"])
     error = np.linalg.norm(shown - motion["frames"], axis=-1).max()
     assert error <= TOL.keyframe_max_error_mm + FLOAT32_SLACK_MM
-    # the measured error is the thinning's, not an upper bound far above it
+    # the measured error is the basis's, not an upper bound far above it
     assert error >= report.max_vertex_error_mm - FLOAT32_SLACK_MM
+
+
+def test_noisy_frames_still_take_few_targets(strip):
+    rest, faces = strip
+    rng = np.random.default_rng(3)
+    times = np.arange(300) / 30.0
+    ease = 1 - np.exp(-times)
+    # tracking noise in the shape parameters, as a reconstruction from measured tips has
+    frames = strip_vertices(
+        -8.0 * ease + rng.normal(0, 0.01, 300), 0.6 * ease + rng.normal(0, 1e-3, 300), 3.0
+    )
+    glb, report = animated_glb_bytes(rest, faces, frames, times)
+    assert report.targets <= 16 and report.bytes < 1_000_000
+    error = np.linalg.norm(animated_positions(glb, times) - frames, axis=-1).max()
+    assert error <= TOL.keyframe_max_error_mm + FLOAT32_SLACK_MM
 
 
 def test_animation_base_mesh_is_the_rest_shape(motion):
@@ -314,18 +331,27 @@ def test_animation_is_deterministic(motion):
     assert glb == motion["glb"]
 
 
-def test_still_frames_keep_two_keyframes(box, tmp_path):
+def test_still_frames_take_one_target(box, tmp_path):
     vertices, faces = box
     frames = np.repeat(vertices[None] + [0.0, 0.0, 2.0], 50, axis=0)
     glb, report = animated_glb_bytes(vertices, faces, frames, np.linspace(0.0, 5.0, 50))
-    assert (report.frames_in, report.keyframes_kept, report.max_vertex_error_mm) == (50, 2, 0.0)
+    assert (report.frames_in, report.keys, report.targets) == (50, 50, 1)
+    assert report.max_vertex_error_mm < 1e-12
     assert_valid(tmp_path, glb)
 
 
-def test_one_frame_is_one_keyframe(box, tmp_path):
+def test_no_motion_at_all_is_one_zero_target(box, tmp_path):
+    vertices, faces = box
+    glb, report = animated_glb_bytes(vertices, faces, np.repeat(vertices[None], 5, 0), range(5))
+    assert (report.targets, report.max_vertex_error_mm) == (1, 0.0)
+    np.testing.assert_allclose(animated_positions(glb, np.arange(5.0)), [vertices] * 5, atol=1e-6)
+    assert_valid(tmp_path, glb)
+
+
+def test_one_frame_is_one_key(box, tmp_path):
     vertices, faces = box
     glb, report = animated_glb_bytes(vertices, faces, vertices[None] + 1.0, [2.0])
-    assert (report.frames_in, report.keyframes_kept) == (1, 1)
+    assert (report.frames_in, report.keys, report.targets) == (1, 1, 1)
     np.testing.assert_allclose(animated_positions(glb, np.array([2.0]))[0], vertices + 1.0)
     assert_valid(tmp_path, glb)
 
@@ -338,10 +364,9 @@ def test_rest_time_adds_a_zero_weight_key(box, tmp_path):
     gltf, binary = read_glb(glb)
     sampler = gltf["animations"][0]["samplers"][0]
     keys = accessor(gltf, binary, sampler["input"])
-    assert len(keys) == report.keyframes_kept + 1 and keys[0] == 0.25
+    assert len(keys) == report.keys == 22 and keys[0] == 0.25
     weights = accessor(gltf, binary, sampler["output"]).reshape(len(keys), -1)
     assert not weights[0].any()
-    np.testing.assert_array_equal(weights[1:], np.eye(report.keyframes_kept))
     shown = animated_positions(glb, np.concatenate([[0.25], times]))
     np.testing.assert_allclose(shown[0], vertices, rtol=0, atol=1e-6)
     assert np.abs(shown[1:] - frames).max() <= TOL.keyframe_max_error_mm + FLOAT32_SLACK_MM
@@ -354,7 +379,7 @@ def test_rest_time_adds_a_zero_weight_key(box, tmp_path):
     count=st.integers(1, 40),
     max_error_mm=st.sampled_from([0.0, 0.001, 0.01, 0.1]),
 )
-def test_thinning_bound_holds_for_any_motion(seed, count, max_error_mm):
+def test_error_bound_holds_for_any_motion(seed, count, max_error_mm):
     rng = np.random.default_rng(seed)
     rest = rng.normal(size=(6, 3))
     # a random walk: smooth stretches, kinks and still stretches all occur
@@ -365,10 +390,11 @@ def test_thinning_bound_holds_for_any_motion(seed, count, max_error_mm):
 
     glb, report = animated_glb_bytes(rest, faces, frames, times, max_error_mm=max_error_mm)
     gltf, binary = read_glb(glb)
-    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == report.keyframes_kept
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == report.targets
     keys = accessor(gltf, binary, gltf["animations"][0]["samplers"][0]["input"])
     assert keys[0] == np.float32(times[0]) and keys[-1] == np.float32(times[-1])
-    assert report.max_vertex_error_mm <= max_error_mm
+    # at full rank (a bound of 0) the basis is exact up to float64 rounding
+    assert report.max_vertex_error_mm <= max_error_mm + 1e-12
     error = np.linalg.norm(animated_positions(glb, times) - frames, axis=-1).max()
     assert error <= max_error_mm + FLOAT32_SLACK_MM
 
