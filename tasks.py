@@ -31,7 +31,7 @@ def sh(*args: str | Path, **kwargs) -> None:
 
 def setup(extras: str) -> None:
     """Create .venv and install the project (with ``extras``) unless it already is."""
-    if sys.version_info < (3, 11):
+    if sys.version_info < (3, 11):  # noqa: UP036 (any python3 may run this file)
         sys.exit(f"helixlab needs Python 3.11 or later, this is {sys.version.split()[0]}")
     if not (BIN / "python").exists():
         venv.create(VENV, with_pip=True)
@@ -39,7 +39,8 @@ def setup(extras: str) -> None:
     stamp = VENV / f".installed-{digest[:16]}"
     if not stamp.exists():
         sh(BIN / "python", "-m", "pip", "install", "--quiet", "--upgrade", "pip")
-        sh(BIN / "python", "-m", "pip", "install", "--quiet", "-e", f".[{extras}]" if extras else ".")
+        target = f".[{extras}]" if extras else "."
+        sh(BIN / "python", "-m", "pip", "install", "--quiet", "-e", target)
         for old in VENV.glob(".installed-*"):
             old.unlink()
         stamp.touch()
@@ -48,8 +49,18 @@ def setup(extras: str) -> None:
 def run() -> int:
     setup("")
     for case in sorted(p for p in EXAMPLES.iterdir() if (p / "tip.csv").exists()):
-        sh(BIN / "helixlab", "model", "--actuator", case / "actuator.json",
-           "--tip", case / "tip.csv", "--voltage-v", "1.5", "--out", OUT / case.name)
+        sh(
+            BIN / "helixlab",
+            "model",
+            "--actuator",
+            case / "actuator.json",
+            "--tip",
+            case / "tip.csv",
+            "--voltage-v",
+            "1.5",
+            "--out",
+            OUT / case.name,
+        )
     print(f"\nmodels of {len(list(OUT.iterdir()))} example runs are in {OUT.relative_to(ROOT)}/")
     return 0
 

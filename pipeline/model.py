@@ -132,13 +132,13 @@ def export_meshes(
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     if len(t_s) != reconstruction.helix.frames:
-        raise ValueError(f"t_s has {len(t_s)} frames, the reconstruction {reconstruction.helix.frames}")
+        frames = reconstruction.helix.frames
+        raise ValueError(f"t_s has {len(t_s)} frames, the reconstruction {frames}")
     index = frame_at(t_s, time_s)
     width, thickness = actuator.width_mm, options.thickness(actuator.thickness_mm)
     rest = rest_helix(actuator)
 
-    final_vertices, final_faces = strip_mesh(reconstruction.helix[index], width, thickness,
-                                             options)
+    final_vertices, final_faces = strip_mesh(reconstruction.helix[index], width, thickness, options)
     rest_vertices, rest_faces = strip_mesh(rest, width, thickness, options)
 
     # one topology for the whole animation: stations fine enough for its most curled frame

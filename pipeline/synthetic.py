@@ -68,7 +68,7 @@ def tip_track(
     truth : Helix
         ``F`` frames.
     """
-    t_s = np.arange(int(round(duration_s * fps)) + 1) / fps
+    t_s = np.arange(round(duration_s * fps) + 1) / fps
     truth = response.helix(actuator, t_s)
     tip = backbone(truth, np.array([1.0]))[:, 0]
     rng = np.random.default_rng(seed)

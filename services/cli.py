@@ -92,8 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--model", choices=MODELS, default="fixed-length")
     model.add_argument("--links", type=_positive_int, default=60, help="kinematic links")
     model.add_argument("--voltage-v", type=_finite_float, default=None)
-    model.add_argument("--onset-s", type=_finite_float, default=None,
-                       help="time of the voltage step; detected from the motion when left out")
+    model.add_argument(
+        "--onset-s",
+        type=_finite_float,
+        default=None,
+        help="time of the voltage step; detected from the motion when left out",
+    )
     model.set_defaults(run=run_model)
     return parser
 

@@ -81,7 +81,8 @@ def test_paper_chain_of_sixty_links_loses_the_volume_spec_states():
 def test_thickness_options_scale_the_volume():
     h = Helix(1.5, 8.0, 3.0, -3.0, q=-1)
     thin = trimesh.Trimesh(*strip_mesh(h, WIDTH, THICKNESS)).volume
-    scaled = trimesh.Trimesh(*strip_mesh(h, WIDTH, THICKNESS, MeshOptions(thickness_scale=3))).volume
+    thick = MeshOptions(thickness_scale=3)
+    scaled = trimesh.Trimesh(*strip_mesh(h, WIDTH, THICKNESS, thick)).volume
     floored = trimesh.Trimesh(
         *strip_mesh(h, WIDTH, THICKNESS, MeshOptions(min_thickness_mm=1.0))
     ).volume
