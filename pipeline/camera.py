@@ -1,0 +1,197 @@
+"""Calibrated cameras in OpenCV's conventions (SPEC §2, §5).
+
+A world point X (base frame, mm) maps to camera coordinates x = R·X + t, then through the
+distortion ``dist = [k1, k2, p1, p2, k3]`` and the intrinsics K to pixels: exactly
+``cv2.projectPoints(X, cv2.Rodrigues(R)[0], t, K, dist)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+#: how far from orthonormal (max |RᵀR − I|) and from det +1 a rotation may be
+ROTATION_ATOL = 1e-6
+
+
+class CalibrationError(ValueError):
+    """A camera that cannot be; the message names the camera and the field."""
+
+
+def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{where} must be numbers of shape {shape}") from None
+    if a.shape != shape:
+        raise CalibrationError(f"{where} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CalibrationError(f"{where} must be finite")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated camera.
+
+    Parameters
+    ----------
+    K : (3, 3) float
+        Intrinsics, pixels: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]].
+    dist : (5,) float
+        Distortion [k1, k2, p1, p2, k3].
+    R : (3, 3) float
+        Rotation world → camera, orthonormal with det +1.
+    t : (3,) float, mm
+        Translation world → camera.
+    image_size : (2,) int
+        Width and height, pixels.
+    offset_s : float
+        When this camera's first frame happened on the reference (side) camera's clock.
+    name : str
+        ``side`` or ``iso``, for messages.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    image_size: tuple[int, int]
+    offset_s: float = 0.0
+    name: str = "camera"
+
+    def __post_init__(self) -> None:
+        where = f"cameras.{self.name}"
+        K = _matrix(self.K, (3, 3), f"{where}.K")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise CalibrationError(f"{where}.K must have positive focal lengths fx, fy")
+        if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+            raise CalibrationError(f"{where}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        dist = _matrix(self.dist, (5,), f"{where}.dist")
+        R = _matrix(self.R, (3, 3), f"{where}.R")
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL:
+            raise CalibrationError(f"{where}.R must be orthonormal (RᵀR = I)")
+        if abs(np.linalg.det(R) - 1) > ROTATION_ATOL:
+            raise CalibrationError(f"{where}.R must be a rotation (det +1), not a reflection")
+        t = _matrix(self.t, (3,), f"{where}.t")
+        size = np.asarray(self.image_size)
+        if size.shape != (2,) or not np.all(np.isfinite(size.astype(float))):
+            raise CalibrationError(f"{where}.image_size must be [width, height]")
+        if np.any(size <= 0) or np.any(size != np.round(size)):
+            raise CalibrationError(f"{where}.image_size must be two positive whole numbers")
+        if not np.isfinite(self.offset_s):
+            raise CalibrationError(f"{where}.offset_s must be finite")
+        for name, value in (("K", K), ("dist", dist), ("R", R), ("t", t)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "image_size", (int(size[0]), int(size[1])))
+        object.__setattr__(self, "offset_s", float(self.offset_s))
+
+    @property
+    def rvec(self) -> np.ndarray:
+        """The rotation as a Rodrigues vector (3,)."""
+        return cv2.Rodrigues(self.R)[0].ravel()
+
+    @property
+    def centre_mm(self) -> np.ndarray:
+        """The camera's optical centre in the world, mm: −Rᵀt."""
+        return -self.R.T @ self.t
+
+    def to_camera(self, points_mm: np.ndarray) -> np.ndarray:
+        """World points (N, 3) to camera coordinates (N, 3), mm."""
+        return np.asarray(points_mm, dtype=np.float64) @ self.R.T + self.t
+
+    def project(self, points_mm: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of world points (N, 3), distortion included.
+
+        Points behind the camera (z ≤ 0 in camera coordinates) come out NaN: they are not
+        seen, and OpenCV would mirror them into the image.
+        """
+        points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.zeros((0, 2))
+        pixels, _ = cv2.projectPoints(points, self.rvec, self.t, self.K, self.dist)
+        pixels = pixels.reshape(-1, 2)
+        pixels[self.to_camera(points)[:, 2] <= 0] = np.nan
+        return pixels
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Normalised image coordinates (N, 2) (x/z, y/z in camera coordinates) of pixels."""
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if len(pixels) == 0:
+            return np.zeros((0, 2))
+        return cv2.undistortPoints(pixels, self.K, self.dist).reshape(-1, 2)
+
+    def projection_matrix(self) -> np.ndarray:
+        """P = [R | t] (3, 4) for normalised coordinates (K and distortion removed)."""
+        return np.hstack([self.R, self.t[:, None]])
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], name: str) -> Camera:
+        """From SPEC §5's camera object; unknown or missing fields are refused by name."""
+        if not isinstance(data, Mapping):
+            raise CalibrationError(f"cameras.{name} must be an object")
+        known = {"K", "dist", "R", "t", "image_size", "offset_s"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise CalibrationError(f"cameras.{name}: unknown field(s) {', '.join(unknown)}")
+        missing = sorted({"K", "dist", "R", "t", "image_size"} - set(data))
+        if missing:
+            raise CalibrationError(f"cameras.{name}: missing field(s) {', '.join(missing)}")
+        offset = data.get("offset_s", 0.0)
+        if offset is None:
+            offset = 0.0
+        if isinstance(offset, bool) or not isinstance(offset, int | float):
+            raise CalibrationError(f"cameras.{name}.offset_s must be a number")
+        return cls(
+            K=data["K"],
+            dist=data["dist"],
+            R=data["R"],
+            t=data["t"],
+            image_size=data["image_size"],
+            offset_s=offset,
+            name=name,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "K": self.K.tolist(),
+            "dist": self.dist.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "image_size": list(self.image_size),
+            "offset_s": self.offset_s,
+        }
+
+
+def look_at(
+    eye_mm: np.ndarray,
+    target_mm: np.ndarray,
+    up: np.ndarray,
+    *,
+    focal_px: float,
+    image_size: tuple[int, int],
+    name: str = "camera",
+    offset_s: float = 0.0,
+) -> Camera:
+    """A distortion-free camera at ``eye_mm`` looking at ``target_mm``, ``up`` up in the image.
+
+    >>> cam = look_at([0, -150, 0], [0, 0, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> cam.project(np.zeros((1, 3))).round(6)
+    array([[320., 240.]])
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye_mm, target_mm, up))
+    forward = target - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    R = np.stack([right, down, forward])  # camera x right, y down, z forward (OpenCV)
+    w, h = image_size
+    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1]])
+    return Camera(K=K, dist=np.zeros(5), R=R, t=-R @ eye, image_size=(w, h), name=name,
+                  offset_s=offset_s)
