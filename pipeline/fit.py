@@ -82,7 +82,11 @@ def _polynomial(coefficients: np.ndarray, x: np.ndarray) -> np.ndarray:
     return (x[:, None] ** np.arange(coefficients.shape[1])) @ coefficients.T
 
 
-def _as_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
+def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a tip track: ``t_s (N,)`` finite, strictly increasing; ``tip_mm (N, 3)`` finite.
+
+    Returns both as float64 arrays; a bad one raises ValueError naming the first bad entry.
+    """
     t = np.asarray(t_s, dtype=np.float64)
     if t.ndim != 1:
         raise ValueError(f"t_s must have shape (N,), got {t.shape}")
@@ -310,7 +314,7 @@ def fit_trajectory(
     squares at the solution: s²(JᵀJ)⁻¹, with J = √w·X the Jacobian of the weighted residuals,
     w = 1/√(1 + (r/f)²) the soft-L1 weights and s² = Σwr²/(n − P).
     """
-    t, p = _as_track(t_s, tip_mm)
+    t, p = check_track(t_s, tip_mm)
     degree = operator.index(degree)
     if degree < 1:
         raise ValueError(f"degree must be at least 1, got {degree}")
@@ -473,7 +477,7 @@ def detect_onset(t_s: object, tip_mm: object) -> float:
     >>> round(detect_onset(t, tip), 2)
     1.01
     """
-    t, p = _as_track(t_s, tip_mm)
+    t, p = check_track(t_s, tip_mm)
     n = len(t)
     # the rest window, at most a quarter of the run, needs three samples for two differences
     if n < 12:

@@ -19,32 +19,6 @@ from pipeline.mesh import MeshOptions, mesh_stations, strip_faces, strip_mesh, s
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 
 
-def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a tip track: ``t_s (F,)`` strictly increasing, ``tip_mm (F, 3)`` finite.
-
-    Returns both as float64 arrays.
-    """
-    t = np.asarray(t_s, dtype=np.float64)
-    tip = np.asarray(tip_mm, dtype=np.float64)
-    if t.ndim != 1:
-        raise ValueError(f"t_s must have shape (F,), got {t.shape}")
-    if tip.shape != (len(t), 3):
-        raise ValueError(f"tip_mm must have shape ({len(t)}, 3), got {tip.shape}")
-    if len(t) < 2:
-        raise ValueError(f"a track needs at least 2 frames, got {len(t)}")
-    if not np.all(np.isfinite(t)):
-        raise ValueError("t_s must be finite")
-    if not np.all(np.isfinite(tip)):
-        raise ValueError("tip_mm must be finite")
-    steps = np.diff(t)
-    if np.any(steps <= 0):
-        i = int(np.argmax(steps <= 0)) + 1
-        raise ValueError(
-            f"t_s must be strictly increasing: t_s[{i}] = {t[i]:g} <= t_s[{i - 1}] = {t[i - 1]:g}"
-        )
-    return t, tip
-
-
 def rest_helix(actuator: Actuator) -> Helix:
     """The flat spiral as cut (v = 0, ψ = 0)."""
     return Helix(

@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import NoReturn
 
 from pipeline.actuator import Actuator
-from pipeline.fit import FailedFit, fit_trajectory
+from pipeline.fit import FailedFit, check_track, fit_trajectory
 from pipeline.kinematics import MODELS
-from pipeline.model import check_track, export_meshes, reconstruct, reconstruction_document
+from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
 from services.files import InputError, read_json, read_tip_csv, write_folder
 
