@@ -193,5 +193,6 @@ def look_at(
     R = np.stack([right, down, forward])  # camera x right, y down, z forward (OpenCV)
     w, h = image_size
     K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1]])
-    return Camera(K=K, dist=np.zeros(5), R=R, t=-R @ eye, image_size=(w, h), name=name,
-                  offset_s=offset_s)
+    return Camera(
+        K=K, dist=np.zeros(5), R=R, t=-R @ eye, image_size=(w, h), name=name, offset_s=offset_s
+    )
