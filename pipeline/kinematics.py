@@ -78,6 +78,14 @@ class Helix:
     def frames(self) -> int:
         return self.coils.shape[0]
 
+    def _rows(self, part: slice) -> Helix:
+        """The frames ``part``, as views, without validating again what already was valid."""
+        rows = object.__new__(Helix)
+        for f in fields(self):
+            value = getattr(self, f.name)
+            object.__setattr__(rows, f.name, value if f.name == "q" else value[part])
+        return rows
+
     def __getitem__(self, index: int | slice | np.ndarray) -> Helix:
         """The same helix restricted to some frames."""
         take = np.arange(self.frames)[index]
@@ -188,7 +196,7 @@ def _evaluate(
     step = max(1, CHUNK_POINTS // len(s))
     out = None
     for start in range(0, helix.frames, step):
-        part = vectors(helix[start : start + step], s)
+        part = vectors(helix._rows(slice(start, start + step)), s)
         if out is None:
             out = np.empty((helix.frames, len(s), len(part), 3))
         for i, v in enumerate(part):
