@@ -52,5 +52,69 @@ class Tolerances:
     # noise σ never taken below this (mm), so noise-free data still has a finite threshold
     onset_noise_floor_mm: float = 1e-6
 
+    # -- vision ----------------------------------------------------------------------------
+    # a checkerboard calibration whose RMS reprojection error (per camera or stereo) is over
+    # this is refused: corners found to a tenth of a pixel calibrate well under it
+    calibration_max_rms_px: float = 1.0
+    # fewest image pairs with the board found in both views; Zhang's method needs three views
+    # of a plane for fx, fy, cx, cy, and the distortion wants more
+    calibration_min_pairs: int = 3
+    # a camera whose focal length comes out uncertain (1σ, relative) beyond this is refused:
+    # a dozen well-tilted views give 0.1–0.5 %, views all alike several per cent
+    calibration_max_focal_uncertainty: float = 0.02
+    # cornerSubPix stops after this many iterations or a step below this, px
+    corner_iterations: int = 100
+    corner_eps_px: float = 1e-4
+    # cornerSubPix's half-window as a fraction of the corner spacing (the window must not
+    # reach the next corner), and its bounds, px
+    corner_window_fraction: float = 0.4
+    corner_window_min_px: int = 2
+    corner_window_max_px: int = 11
+    # undistorting pixels: OpenCV's default is 5 fixed iterations, which leaves a visible
+    # error towards the corners of a distorted image; iterate until the step is below eps
+    undistort_iterations: int = 50
+    undistort_eps: float = 1e-12
+    # Gauss–Newton steps of the reprojection error after the DLT; the DLT starts within a
+    # fraction of a pixel, so two or three steps reach float resolution
+    triangulation_iterations: int = 10
+    triangulation_step_mm: float = 1e-10
+    # a DLT solution whose homogeneous weight is below this (relative) is at infinity:
+    # parallel rays, nothing to triangulate
+    triangulation_min_weight: float = 1e-12
+    # quality gates of a triangulated track (SPEC §6 `quality`)
+    quality_max_rms_px: float = 2.0
+    quality_max_lost_fraction: float = 0.10
+
+    # -- tracking --------------------------------------------------------------------------
+    # marker: half-size of the search window around the predicted position once locked on,
+    # px, to which the last frame's motion is added
+    marker_window_px: int = 12
+    # each lost frame multiplies a search window by this, until it covers the whole frame
+    window_growth: float = 2.0
+    # fewest pixels in the HSV range that count as a marker; smaller blobs are noise
+    marker_min_area_px: int = 4
+    # the centroid weighs each pixel by its chroma (max − min of B, G, R: proportional to the
+    # marker's coverage of the pixel over a grey background) less this floor, grey levels,
+    # which holds the background's noise and codec ringing out of it
+    marker_chroma_floor: float = 16.0
+    # the blob is widened by this many px before weighing: the anti-aliased rim falls below
+    # the HSV range but carries its share of the marker
+    marker_rim_px: int = 2
+    # markerless: Lucas–Kanade window, px (odd), and pyramid levels above the full size
+    lk_window_px: int = 15
+    lk_levels: int = 1
+    lk_iterations: int = 20
+    lk_epsilon_px: float = 0.01
+    # an LK step whose forward–backward error is over this is refused, px
+    lk_fb_max_px: float = 0.5
+    # how far the tip may move from its predicted position between two frames, px: sets the
+    # size of the crops LK works on
+    lk_margin_px: int = 12
+    # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
+    # and the half-size of the search window around the prediction once locked on, px
+    template_half_px: int = 10
+    template_min_score: float = 0.7
+    template_window_px: int = 32
+
 
 TOL = Tolerances()

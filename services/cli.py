@@ -17,6 +17,7 @@ from pipeline.fit import FailedFit, check_track, fit_trajectory
 from pipeline.kinematics import MODELS
 from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
+from services import synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
 
 EXIT_BAD_INPUT = 2
@@ -99,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="time of the voltage step; detected from the motion when left out",
     )
     model.set_defaults(run=run_model)
+
+    synth.add_parser(commands)
     return parser
 
 
