@@ -82,8 +82,11 @@ def _polynomial(coefficients: np.ndarray, x: np.ndarray) -> np.ndarray:
     return (x[:, None] ** np.arange(coefficients.shape[1])) @ coefficients.T
 
 
-def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a tip track: ``t_s (N,)`` finite, strictly increasing; ``tip_mm (N, 3)`` finite.
+def check_track(
+    t_s: object, tip_mm: object, *, columns: int | None = 3, name: str = "tip_mm"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a track: ``t_s (N,)`` finite, strictly increasing; ``tip_mm (N, columns)``
+    finite (any number of columns when ``columns`` is None).
 
     Returns both as float64 arrays; a bad one raises ValueError naming the first bad entry.
     """
@@ -91,11 +94,12 @@ def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
     if t.ndim != 1:
         raise ValueError(f"t_s must have shape (N,), got {t.shape}")
     p = np.asarray(tip_mm, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"tip_mm must have shape (N, 3), got {p.shape}")
+    shape = f"(N, {columns if columns is not None else 'D'})"
+    if p.ndim != 2 or (columns is not None and p.shape[1] != columns) or p.shape[1] < 1:
+        raise ValueError(f"{name} must have shape {shape}, got {p.shape}")
     if len(p) != len(t):
         raise ValueError(
-            f"tip_mm must have shape (N, 3) with N = len(t_s) = {len(t)}, got {p.shape}"
+            f"{name} must have shape {shape} with N = len(t_s) = {len(t)}, got {p.shape}"
         )
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
@@ -103,7 +107,7 @@ def check_track(t_s: object, tip_mm: object) -> tuple[np.ndarray, np.ndarray]:
     bad = np.argwhere(~np.isfinite(p))
     if bad.size:
         i, j = bad[0]
-        raise ValueError(f"tip_mm must be finite: tip_mm[{i}, {j}]={p[i, j]}")
+        raise ValueError(f"{name} must be finite: {name}[{i}, {j}]={p[i, j]}")
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         i = back[0] + 1
@@ -427,7 +431,7 @@ def _hinge_rss(t: np.ndarray, s: np.ndarray, onsets: np.ndarray) -> np.ndarray:
     return np.where(quadratic[:, 2] <= 0, rss_quadratic, rss_line)
 
 
-def detect_onset(t_s: object, tip_mm: object) -> float:
+def detect_onset(t_s: object, tip_mm: object, *, unit: str = "mm") -> float:
     """Time the tip leaves its rest position, s (SPEC §4).
 
     Rest and noise come from an early window: the first ``TOL.onset_rest_min_samples``
@@ -453,8 +457,10 @@ def detect_onset(t_s: object, tip_mm: object) -> float:
     ----------
     t_s : (N,) float, s
         Sample times, finite and strictly increasing.
-    tip_mm : (N, 3) float, mm
-        Tip positions, finite.
+    tip_mm : (N, D) float
+        Tip positions, finite: 3D in mm, or a camera's pixel track (N, 2).
+    unit : str
+        The positions' unit, for the messages.
 
     Returns
     -------
@@ -477,7 +483,7 @@ def detect_onset(t_s: object, tip_mm: object) -> float:
     >>> round(detect_onset(t, tip), 2)
     1.01
     """
-    t, p = check_track(t_s, tip_mm)
+    t, p = check_track(t_s, tip_mm, columns=None)
     n = len(t)
     # the rest window, at most a quarter of the run, needs three samples for two differences
     if n < 12:
@@ -498,8 +504,8 @@ def detect_onset(t_s: object, tip_mm: object) -> float:
     if not runs.any():
         raise OnsetNotFoundError(
             f"the tip never leaves its rest position: no {persist} consecutive samples are "
-            f"more than {TOL.onset_threshold_sigma:g}σ = {threshold:.3g} mm from it "
-            f"(σ = {sigma:.3g} mm, from the first {n_rest} samples)"
+            f"more than {TOL.onset_threshold_sigma:g}σ = {threshold:.3g} {unit} from it "
+            f"(σ = {sigma:.3g} {unit}, from the first {n_rest} samples)"
         )
     crossing = int(np.argmax(runs))
 

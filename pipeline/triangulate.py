@@ -24,10 +24,6 @@ from pipeline.camera import Camera
 from pipeline.fit import OnsetNotFoundError, detect_onset
 from pipeline.tolerances import TOL
 
-#: an orthonormal basis (rows) of the plane normal to (1, 1, 1): see :func:`estimate_offset`
-_PLANE_111 = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]])
-_PLANE_111 /= np.linalg.norm(_PLANE_111, axis=1, keepdims=True)
-
 
 def _times(t: Any, name: str) -> np.ndarray:
     a = np.asarray(t, dtype=np.float64)
@@ -137,11 +133,11 @@ def _onset(t_s: Any, px: Any, view: str) -> float:
     p = _pixels(px, f"{view}_px", len(t))
     seen = np.all(np.isfinite(p), axis=1)
     try:
-        return detect_onset(t[seen], p[seen] @ _PLANE_111)
+        return detect_onset(t[seen], p[seen], unit="px")
     except OnsetNotFoundError as error:
         raise OnsetNotFoundError(
             f"no motion onset in the {view} view ({int(seen.sum())} of {len(t)} frames "
-            f"tracked; figures in px): {error}"
+            f"tracked): {error}"
         ) from None
 
 
@@ -153,12 +149,6 @@ def estimate_offset(t_side_s: Any, side_px: Any, t_iso_s: Any, iso_px: Any) -> O
     pixel track (its lost frames left out): rest and noise from the first samples, a
     noise-scaled threshold that must hold for a few samples, then a hinge fit that places the
     onset between frames.
-
-    ``detect_onset`` takes 3D tracks and pools its noise estimate over their axes, so the
-    pixels go in embedded in the plane normal to (1, 1, 1): distances, which the rest of it
-    works on, are kept, and both pixel axes' noise reaches every axis (an (u, v, 0)
-    embedding would pool a noiseless axis and halve σ). For noise of σ px per pixel axis the
-    pooled σ is √(2/3)·σ, so the threshold is about 4 pixel σ rather than 5.
 
     Parameters
     ----------

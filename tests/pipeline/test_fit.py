@@ -239,8 +239,10 @@ def test_bad_input_raises(t_s, tip_mm, kwargs, match):
 
 
 def test_detect_onset_checks_its_input_too():
-    with pytest.raises(ValueError, match=r"tip_mm must have shape \(N, 3\), got \(5, 2\)"):
-        detect_onset(np.arange(5.0), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match=r"tip_mm must have shape \(N, D\), got \(5,\)"):
+        detect_onset(np.arange(5.0), np.zeros(5))
+    with pytest.raises(ValueError, match=r"with N = len\(t_s\) = 5"):
+        detect_onset(np.arange(5.0), np.zeros((4, 2)))
 
 
 def test_displacement_u_wants_a_vector():
