@@ -712,7 +712,9 @@ def fit_voltage_model(fits: Sequence[TrajectoryFit], voltages_v: Sequence[float]
                 f"fits[{i}] has anchored={fit.anchored}"
             )
 
-    voltage_degree = min(2, len(np.unique(volts)) - 1)
+    # voltages a rounding error apart are one voltage (a near-singular fit otherwise)
+    distinct = np.unique(np.round(volts, TOL.voltage_decimals))
+    voltage_degree = min(2, len(distinct) - 1)
     design = volts[:, None] ** np.arange(voltage_degree + 1.0)
     targets = np.column_stack(
         [np.stack([fit.coefficients_u.ravel() for fit in fits]), [fit.window_s for fit in fits]]

@@ -29,6 +29,8 @@ class Tolerances:
 
     # -- parametric fit --------------------------------------------------------------------
     ci_level: float = 0.95
+    # voltages equal to this many decimals (1 mV) count as one in the voltage model
+    voltage_decimals: int = 3
     # singular values of the scaled basis below this fraction of the largest make the fit
     # rank-deficient: past a condition number of 1e12 fewer than 4 of 16 digits survive
     fit_rcond: float = 1e-12
