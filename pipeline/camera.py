@@ -14,6 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.tolerances import TOL
+
 #: how far from orthonormal (max |RᵀR − I|) and from det +1 a rotation may be
 ROTATION_ATOL = 1e-6
 
@@ -120,11 +122,25 @@ class Camera:
         return pixels
 
     def undistort(self, pixels: np.ndarray) -> np.ndarray:
-        """Normalised image coordinates (N, 2) (x/z, y/z in camera coordinates) of pixels."""
-        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-        if len(pixels) == 0:
-            return np.zeros((0, 2))
-        return cv2.undistortPoints(pixels, self.K, self.dist).reshape(-1, 2)
+        """Normalised image coordinates (N, 2) (x/z, y/z in camera coordinates) of pixels.
+
+        Iterated until the step is below ``TOL.undistort_eps`` (OpenCV's default of 5 fixed
+        iterations leaves a visible error towards the corners of a distorted image); NaN
+        rows, lost frames, stay NaN.
+        """
+        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        out = np.full(px.shape, np.nan)
+        seen = np.all(np.isfinite(px), axis=1)
+        if seen.any():
+            criteria = (
+                cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                TOL.undistort_iterations,
+                TOL.undistort_eps,
+            )
+            out[seen] = cv2.undistortPoints(
+                px[seen].reshape(-1, 1, 2), self.K, self.dist, criteria=criteria
+            ).reshape(-1, 2)
+        return out
 
     def projection_matrix(self) -> np.ndarray:
         """P = [R | t] (3, 4) for normalised coordinates (K and distortion removed)."""

@@ -181,27 +181,6 @@ def estimate_offset(t_side_s: Any, side_px: Any, t_iso_s: Any, iso_px: Any) -> O
 # -- triangulation --------------------------------------------------------------------------
 
 
-def undistort(camera: Camera, pixels: Any) -> np.ndarray:
-    """Normalised image coordinates (N, 2) of pixels (N, 2), NaN rows kept NaN.
-
-    Unlike ``Camera.undistort`` (OpenCV's 5 fixed iterations) this iterates to
-    ``TOL.undistort_eps``, so a distorted camera's far corners come out right too.
-    """
-    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-    out = np.full(px.shape, np.nan)
-    seen = np.all(np.isfinite(px), axis=1)
-    if seen.any():
-        criteria = (
-            cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-            TOL.undistort_iterations,
-            TOL.undistort_eps,
-        )
-        out[seen] = cv2.undistortPoints(
-            px[seen].reshape(-1, 1, 2), camera.K, camera.dist, criteria=criteria
-        ).reshape(-1, 2)
-    return out
-
-
 @dataclass(frozen=True, eq=False)
 class Triangulation:
     """Per-frame 3D tips of two views.
@@ -301,7 +280,7 @@ def triangulate(side: Camera, iso: Camera, side_px: Any, iso_px: Any) -> Triangu
     seen = np.flatnonzero(~missing)
     if seen.size:
         observed = np.concatenate([s_px[seen], i_px[seen]], axis=1)
-        h = _dlt(side, iso, undistort(side, s_px[seen]), undistort(iso, i_px[seen]))
+        h = _dlt(side, iso, side.undistort(s_px[seen]), iso.undistort(i_px[seen]))
         at_infinity = np.abs(h[:, 3]) <= TOL.triangulation_min_weight * np.linalg.norm(h, axis=1)
         X = h[:, :3] / np.where(at_infinity, 1.0, h[:, 3])[:, None]
         for _ in range(TOL.triangulation_iterations):
@@ -363,7 +342,7 @@ def side_only(side: Camera, side_px: Any, plane_y_mm: float = 0.0) -> np.ndarray
     plane = float(plane_y_mm)
     if not math.isfinite(plane):
         raise ValueError(f"plane_y_mm must be finite, got {plane_y_mm}")
-    xy = undistort(side, px)
+    xy = side.undistort(px)
     rays = np.column_stack([xy, np.ones(len(xy))]) @ side.R
     centre = side.centre_mm
     with np.errstate(divide="ignore", invalid="ignore"):
