@@ -89,28 +89,34 @@ class Tolerances:
 
     # -- tracking --------------------------------------------------------------------------
     # marker: half-size of the search window around the predicted position once locked on,
-    # px, to which the last frame's motion is added
+    # px, to which the last frame's motion is added: a 5–8 px dot and a frame's change of
+    # speed fit in it; a blob that still reaches its edge is looked for again in a wider one
     marker_window_px: int = 12
     # each lost frame multiplies a search window by this, until it covers the whole frame
     window_growth: float = 2.0
     # fewest pixels in the HSV range that count as a marker; smaller blobs are noise
     marker_min_area_px: int = 4
     # the centroid weighs each pixel by its chroma (max − min of B, G, R: proportional to the
-    # marker's coverage of the pixel over a grey background) less this floor, grey levels,
-    # which holds the background's noise and codec ringing out of it
+    # marker's share of the pixel over a grey background) less this floor, grey levels, which
+    # keeps noise and codec ringing around the dot out of it (0.17 px RMS through MPEG-4 with
+    # it, 0.21 px without)
     marker_chroma_floor: float = 16.0
     # the blob is widened by this many px before weighing: the anti-aliased rim falls below
     # the HSV range but carries its share of the marker
     marker_rim_px: int = 2
-    # markerless: Lucas–Kanade window, px (odd), and pyramid levels above the full size
+    # weight of each new frame in the running mean of the marker's area
+    marker_area_smoothing: float = 0.2
+    # markerless: Lucas–Kanade window, px (odd), and pyramid levels above the full size;
+    # the prediction from the last frame's motion leaves LK little to find, so one level
+    # and a small window do, on crops small enough to cost less than decoding the frame
     lk_window_px: int = 15
     lk_levels: int = 1
     lk_iterations: int = 20
     lk_epsilon_px: float = 0.01
     # an LK step whose forward–backward error is over this is refused, px
     lk_fb_max_px: float = 0.5
-    # how far the tip may move from its predicted position between two frames, px: sets the
-    # size of the crops LK works on
+    # how far the tip may be from its predicted position, px, beyond LK's own reach: sets
+    # the size of the crops LK works on
     lk_margin_px: int = 12
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
     # and the half-size of the search window around the prediction once locked on, px

@@ -1,0 +1,325 @@
+"""Reading experiment videos: frame times from the container, and every way a file is refused.
+
+Real files are written to a temporary folder: MP4 by :func:`write_video`, AVI and raw MJPEG
+by OpenCV's writer. OpenCV cannot write irregular timestamps, so variable-frame-rate MP4s are
+made by rewriting the time-to-sample table (``stts``) of one it wrote: the frames stay, their
+durations change. PyAV, where installed (an optional test dependency), writes what neither
+can: H.264 with B-frames at irregular times, an MP4 with its index first, a sound-only file.
+"""
+
+from __future__ import annotations
+
+import fractions
+import struct
+import tracemalloc
+
+import cv2
+import numpy as np
+import pytest
+
+from services.video import (
+    MAX_UNTIMED_RUN,
+    VideoError,
+    VideoFrame,
+    probe_video,
+    read_frames,
+    write_video,
+)
+
+WIDTH, HEIGHT = 160, 120
+
+
+def frames(count: int, width: int = WIDTH, height: int = HEIGHT):
+    """Frames that tell each other apart: a bright square moving one step per frame."""
+    for i in range(count):
+        image = np.full((height, width, 3), 60, np.uint8)
+        image[20:50, 10 + 4 * i : 40 + 4 * i] = (200, 180, 160)
+        yield image
+
+
+def write_cv2(path, fourcc: str, count: int, fps: float = 30.0):
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (WIDTH, HEIGHT))
+    assert writer.isOpened()
+    for image in frames(count):
+        writer.write(image)
+    writer.release()
+    return path
+
+
+def cut_in_half(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    return path
+
+
+@pytest.fixture
+def mp4(tmp_path):
+    path = tmp_path / "run.mp4"
+    write_video(path, frames(24), fps=30.0)
+    return path
+
+
+def test_a_constant_rate_mp4_is_probed_and_read_with_its_times(mp4):
+    info = probe_video(mp4, expected_size=[WIDTH, HEIGHT])
+    assert (info.path, info.frame_count, info.width, info.height) == (mp4, 24, WIDTH, HEIGHT)
+    assert info.fps == pytest.approx(30.0, rel=1e-9)
+    assert info.duration_s == pytest.approx(24 / 30.0, rel=1e-9)
+    assert info.timestamps_source == "container" and info.untimed_frames == 0
+    read = list(read_frames(mp4, expected_size=(WIDTH, HEIGHT)))
+    assert [frame.index for frame in read] == list(range(24))
+    np.testing.assert_allclose([frame.t_s for frame in read], np.arange(24) / 30.0, atol=1e-9)
+    for frame, original in zip(read, frames(24), strict=True):
+        assert isinstance(frame, VideoFrame)
+        assert frame.image.shape == (HEIGHT, WIDTH, 3) and frame.image.dtype == np.uint8
+        assert np.abs(frame.image.astype(int) - original).mean() < 3
+
+
+def test_frames_come_one_at_a_time(tmp_path):
+    path = tmp_path / "long.mp4"
+    write_video(path, frames(30, 320, 240), fps=30.0)
+    frame_bytes = 320 * 240 * 3
+    tracemalloc.start()
+    try:
+        count = sum(1 for _ in read_frames(path))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert count == 30
+    assert peak < 4 * frame_bytes  # a held frame or two, never the video
+
+
+def test_a_raw_stream_has_no_timestamps_and_is_timed_by_its_frame_rate(tmp_path):
+    # raw MJPEG stores no rate either: FFmpeg reads it at its default 25 fps
+    path = write_cv2(tmp_path / "run.mjpeg", "MJPG", 10)
+    info = probe_video(path)
+    assert info.timestamps_source == "frame-rate"
+    assert info.frame_count == 10 and info.fps == 25.0
+    np.testing.assert_allclose([f.t_s for f in read_frames(path)], np.arange(10) / 25.0)
+
+
+def test_an_avi_is_timed_by_its_container(tmp_path):
+    path = write_cv2(tmp_path / "run.avi", "MJPG", 12, fps=24.0)
+    info = probe_video(path)
+    assert info.timestamps_source == "container" and info.fps == pytest.approx(24.0)
+    np.testing.assert_allclose([f.t_s for f in read_frames(path)], np.arange(12) / 24.0)
+
+
+# -- variable frame rate --------------------------------------------------------------------
+
+
+def retime_mp4(path, durations) -> int:
+    """Give the frames of an MP4 that OpenCV wrote new durations, in its track's time units.
+
+    The ``stts`` box inside ``moov/trak/mdia/minf/stbl`` is replaced by one entry per frame
+    and the sizes of the boxes around it follow; OpenCV writes ``moov`` after the frame data,
+    so no chunk offset moves. Returns the track's timescale (units per second).
+    """
+    data = bytearray(path.read_bytes())
+
+    def children(start: int, end: int) -> dict[bytes, tuple[int, int]]:
+        found, offset = {}, start
+        while offset + 8 <= end:
+            size, kind = struct.unpack_from(">I4s", data, offset)
+            found[kind] = (offset, size)
+            offset += size
+        return found
+
+    top = children(0, len(data))
+    assert top[b"moov"][0] > top[b"mdat"][0]
+    chain = [top[b"moov"]]
+    for kind in (b"trak", b"mdia", b"minf", b"stbl", b"stts"):
+        offset, size = chain[-1]
+        inside = children(offset + 8, offset + size)
+        if kind == b"minf":
+            header = inside[b"mdhd"][0]
+            timescale = struct.unpack_from(">I", data, header + (28 if data[header + 8] else 20))[0]
+        chain.append(inside[kind])
+    offset, size = chain[-1]
+    ((count, duration),) = [struct.unpack_from(">II", data, offset + 16)]
+    assert struct.unpack_from(">I", data, offset + 12)[0] == 1 and count == len(durations)
+    assert sum(durations) == count * duration  # the edit list keeps the track's length
+    table = struct.pack(">I4sII", 16 + 8 * count, b"stts", 0, count)
+    table += b"".join(struct.pack(">II", 1, d) for d in durations)
+    data[offset : offset + size] = table
+    for parent, parent_size in chain[:-1]:
+        struct.pack_into(">I", data, parent, parent_size + len(table) - size)
+    path.write_bytes(bytes(data))
+    return timescale
+
+
+def test_a_variable_frame_rate_mp4_comes_out_with_its_own_times(tmp_path):
+    path = tmp_path / "phone.mp4"
+    write_video(path, frames(12), fps=30.0)
+    # 512 units of 1/15360 s per frame at 30 fps; the same total, unevenly shared
+    durations = [512, 256, 1280, 512, 1024, 512, 384, 256, 256, 512, 384, 256]
+    timescale = retime_mp4(path, durations)
+    expected = np.concatenate([[0], np.cumsum(durations[:-1])]) / timescale
+    info = probe_video(path)
+    assert info.timestamps_source == "container" and info.untimed_frames == 0
+    assert info.fps == pytest.approx(11 / expected[-1])
+    read = list(read_frames(path))
+    np.testing.assert_allclose([f.t_s for f in read], expected, atol=1e-9)
+    # the frames themselves are untouched, in order
+    columns = [np.flatnonzero(f.image[35, :, 0] > 130)[0] for f in read]
+    np.testing.assert_array_equal(np.diff(columns), 4)
+
+
+def test_repeated_timestamps_are_placed_between_their_neighbours(tmp_path):
+    path = tmp_path / "repeats.mp4"
+    write_video(path, frames(12), fps=30.0)
+    # a zero duration gives the next frame the same timestamp: frames 4, 8 and 9 repeat
+    # their predecessor's, and go evenly between the timestamps around them
+    durations = [512, 512, 512, 0, 1024, 512, 512, 0, 0, 1536, 512, 512]
+    timescale = retime_mp4(path, durations)
+    info = probe_video(path)
+    assert info.timestamps_source == "container" and info.untimed_frames == 3
+    times = [f.t_s for f in read_frames(path)]
+    np.testing.assert_allclose(times, np.arange(12) * 512 / timescale, atol=1e-9)
+
+
+def test_a_long_run_without_timestamps_is_timed_at_the_mean_interval(tmp_path):
+    path = tmp_path / "stuck.mp4"
+    stuck = MAX_UNTIMED_RUN + 2
+    count = 4 + stuck + 1
+    write_video(path, frames(count), fps=30.0)
+    timescale = retime_mp4(path, [512] * 3 + [0] * stuck + [512 * (stuck + 1), 512])
+    times = np.array([f.t_s for f in read_frames(path)])
+    # the first MAX_UNTIMED_RUN + 1 of the run go at the mean interval; the one left waiting
+    # when the next timestamp comes is placed between them
+    placed = 4 + MAX_UNTIMED_RUN + 1
+    np.testing.assert_allclose(times[:placed], np.arange(placed) * 512 / timescale, atol=1e-9)
+    assert times[placed] == pytest.approx((times[placed - 1] + times[-1]) / 2)
+    assert times[-1] == pytest.approx((count - 1) * 512 / timescale)
+
+
+def encode_with_pyav(path, codec: str, pts_ms, **options):
+    """Frames at ``pts_ms`` (ms) through PyAV, or a skip where it is not installed."""
+    av = pytest.importorskip("av")
+    millisecond = fractions.Fraction(1, 1000)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=30, options=options)
+        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        stream.time_base = stream.codec_context.time_base = millisecond
+        for image, pts in zip(frames(len(pts_ms)), pts_ms, strict=True):
+            frame = av.VideoFrame.from_ndarray(image, format="bgr24")
+            frame.pts, frame.time_base = pts, millisecond
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def test_a_variable_frame_rate_h264_with_b_frames_comes_out_in_presentation_order(tmp_path):
+    # as phones write: frames are stored in decoding order, shown in another
+    path = tmp_path / "phone.mp4"
+    pts_ms = [0, 33, 66, 100, 150, 183, 200, 300, 333, 366, 400, 410, 420, 430, 500, 533, 700]
+    encode_with_pyav(path, "libx264", pts_ms, bf="2", preset="ultrafast")
+    info = probe_video(path)
+    assert info.timestamps_source == "container" and info.untimed_frames == 0
+    assert info.frame_count == len(pts_ms)
+    read = list(read_frames(path))
+    np.testing.assert_allclose([f.t_s for f in read], np.array(pts_ms) / 1000, atol=1e-9)
+    columns = [np.flatnonzero(f.image[35, :, 0] > 130)[0] for f in read]
+    assert np.all(np.diff(columns) > 0)
+
+
+# -- refusals --------------------------------------------------------------------------------
+
+
+def test_a_text_file_named_mp4_is_not_a_video(tmp_path):
+    path = tmp_path / "notes.mp4"
+    path.write_text("frame 1: tip at 320, 240\n" * 20)
+    with pytest.raises(VideoError, match=r"notes\.mp4: not a video"):
+        probe_video(path)
+    with pytest.raises(VideoError, match="not a video"):
+        next(read_frames(path))
+
+
+def test_an_empty_or_missing_file_is_not_a_video(tmp_path):
+    empty = tmp_path / "empty.mp4"
+    empty.touch()
+    with pytest.raises(VideoError, match=r"empty\.mp4: not a video: the file is empty"):
+        probe_video(empty)
+    with pytest.raises(VideoError, match=r"gone\.mp4: no such file"):
+        probe_video(tmp_path / "gone.mp4")
+    with pytest.raises(VideoError, match="not a video"):
+        probe_video(tmp_path)
+
+
+def test_a_file_without_a_video_stream_is_not_a_video(tmp_path):
+    av = pytest.importorskip("av")
+    path = tmp_path / "sound.m4a"
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("aac", rate=8000)
+        frame = av.AudioFrame.from_ndarray(
+            np.zeros((1, 1024), np.float32), format="fltp", layout="mono"
+        )
+        frame.sample_rate = 8000
+        for packet in [*stream.encode(frame), *stream.encode()]:
+            container.mux(packet)
+    with pytest.raises(VideoError, match=r"sound\.m4a: not a video"):
+        probe_video(path)
+
+
+def test_a_single_frame_video_is_refused(tmp_path):
+    path = tmp_path / "still.mp4"
+    write_video(path, frames(1), fps=30.0)
+    with pytest.raises(VideoError, match=r"still\.mp4: only 1 frame decodes, at least 2"):
+        probe_video(path)
+    reader = read_frames(path)
+    assert next(reader).index == 0
+    with pytest.raises(VideoError, match="only 1 frame"):
+        next(reader)
+
+
+def test_an_mp4_cut_in_half_is_truncated(mp4):
+    # OpenCV writes the frame index (moov) last: half a file has none
+    cut_in_half(mp4)
+    with pytest.raises(VideoError, match=r"run\.mp4: truncated: read 0 frames; .*'moov'"):
+        probe_video(mp4)
+
+
+def test_an_avi_cut_in_half_is_truncated_after_the_frames_that_remain(tmp_path):
+    path = cut_in_half(write_cv2(tmp_path / "run.avi", "MJPG", 30))
+    with pytest.raises(VideoError, match=r"run\.avi: truncated: read (\d+) of the 30 frames"):
+        probe_video(path)
+    reader = read_frames(path)
+    read = []
+    with pytest.raises(VideoError, match=r"truncated: read (\d+) of the 30") as refused:
+        for frame in reader:
+            read.append(frame)
+    assert 0 < len(read) < 30
+    assert f"read {len(read)} of the 30 frames" in str(refused.value)
+
+
+def test_a_faststart_mp4_cut_in_half_is_truncated_with_its_frame_count(tmp_path):
+    # with the index first, as phones and editors write, the file claims all its frames
+    av = pytest.importorskip("av")
+    path = tmp_path / "phone.mp4"
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w", options={"movflags": "faststart"}) as container:
+        stream = container.add_stream("mpeg4", rate=30)
+        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        for _ in range(30):
+            noise = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(noise, format="bgr24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    cut_in_half(path)
+    with pytest.raises(VideoError, match=r"phone\.mp4: truncated: read \d+ of the 30 frames"):
+        probe_video(path)
+
+
+def test_frames_of_another_size_than_the_cameras_are_refused(mp4):
+    with pytest.raises(VideoError, match=r"run\.mp4: frames are 160×120 px, .* 640×480 px"):
+        probe_video(mp4, expected_size=[640, 480])
+    with pytest.raises(VideoError, match="the camera's image_size is 120×160 px"):
+        next(read_frames(mp4, expected_size=(120, 160)))
+
+
+def test_write_video_refuses_what_it_cannot_encode(tmp_path):
+    with pytest.raises(ValueError, match="no frames"):
+        write_video(tmp_path / "none.mp4", [], fps=30.0)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        write_video(tmp_path / "grey.mp4", [np.zeros((8, 8), np.uint8)], fps=30.0)
