@@ -13,12 +13,16 @@ from pathlib import Path
 from typing import NoReturn
 
 from pipeline.actuator import Actuator
+from pipeline.calibration import cameras_from_metadata
 from pipeline.fit import FailedFit, check_track, fit_trajectory
 from pipeline.kinematics import MODELS
 from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
+from pipeline.stereo import track_csv, track_document
 from services import synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
+from services.metadata import parse_metadata, stage_defaults
+from services.stages import stage_params, track_camera
 
 EXIT_BAD_INPUT = 2
 
@@ -77,6 +81,44 @@ def run_model(args: argparse.Namespace) -> None:
     print(f"wrote {', '.join(files)} to {args.out}")
 
 
+def run_track(args: argparse.Namespace) -> None:
+    """Track the tip in both videos and triangulate it (SPEC §6b ``helixlab track``)."""
+    try:
+        text = Path(args.metadata).read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read metadata {args.metadata}: {e.strerror}") from None
+    try:
+        metadata = parse_metadata(text)
+    except ValueError as e:
+        raise InputError(f"metadata {args.metadata}: {e}") from None
+    if metadata.cameras is None:
+        raise InputError(
+            f"metadata {args.metadata}: calibration_id names a calibration of the service; "
+            "give the cameras themselves to track from the command line"
+        )
+    cameras = metadata.cameras.model_dump()
+    params = stage_params(stage_defaults(metadata, cameras))
+    documents = {
+        camera: track_camera(Path(path), camera, params["track"], lambda fraction: None)
+        for camera, path in (("side", args.side), ("iso", args.iso))
+    }
+    triangulate = params["triangulate"]
+    document = track_document(
+        documents["side"],
+        documents["iso"],
+        cameras_from_metadata(cameras),
+        iso_offset_s=triangulate.iso_offset_s,
+        max_rms_px=triangulate.max_rms_px,
+        max_lost_fraction=triangulate.max_lost_fraction,
+    )
+    write_folder(
+        args.out, {"track.csv": track_csv(document), "track.json": canonical_json(document)}
+    )
+    quality = document["quality"]
+    verdict = "passed" if quality["passed"] else "failed: " + "; ".join(quality["reasons"])
+    print(f"wrote track.csv, track.json to {args.out} (quality {verdict})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="helixlab", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -100,6 +142,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="time of the voltage step; detected from the motion when left out",
     )
     model.set_defaults(run=run_model)
+
+    track = commands.add_parser(
+        "track",
+        help="3D tip track from the side and iso videos",
+        description="Track the tip in both videos, put them on one clock and triangulate: "
+        "DIR/track.csv (t_s,x_mm,y_mm,z_mm, pixels, error, confidence) and DIR/track.json.",
+    )
+    track.add_argument("--side", type=Path, required=True, help="the side camera's video")
+    track.add_argument("--iso", type=Path, required=True, help="the iso camera's video")
+    track.add_argument("--metadata", type=Path, required=True, help="metadata.json (SPEC §5)")
+    track.add_argument("--out", type=Path, required=True, help="output folder")
+    track.set_defaults(run=run_track)
 
     synth.add_parser(commands)
     return parser

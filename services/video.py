@@ -29,6 +29,7 @@ nothing checked), and when its frames are not the camera's ``image_size``.
 from __future__ import annotations
 
 import math
+import os
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -37,6 +38,11 @@ from typing import Literal
 
 import cv2
 import numpy as np
+
+# FFmpeg's and OpenCV's own log lines would reach the terminal beside helixlab's one-line
+# refusals, which give their reasons; set before the first capture opens the backend
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
 TimestampsSource = Literal["container", "frame-rate"]
 

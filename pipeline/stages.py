@@ -1,0 +1,384 @@
+"""The job's versioned stages (SPEC §1): each a name, a version, a params model and a pure run.
+
+A stage reads named artifacts (bytes, or the path of a video it is handed) and returns named
+artifacts as bytes, serialised canonically so that a rerun is byte-identical. Its cache key
+is the sha256 of a canonical dump of its name, version, params and sorted input digests —
+nothing else — so changing what a stage outputs means bumping its version (the golden-digest
+tests in ``tests/pipeline/test_stages.py`` fail loudly when that is forgotten).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.actuator import Actuator
+from pipeline.calibration import cameras_from_metadata
+from pipeline.fit import FailedFit, fit_trajectory
+from pipeline.kinematics import MODELS, Helix, Reconstruction
+from pipeline.mesh import MeshOptions
+from pipeline.model import MESH_NAMES, export_meshes, reconstruct, reconstruction_document
+from pipeline.serialize import canonical_json
+from pipeline.stereo import track_csv, track_document
+from pipeline.tolerances import TOL
+
+Progress = Callable[[float], None]
+
+MEDIA_TYPES = {
+    ".json": "application/json",
+    ".csv": "text/csv",
+    ".stl": "model/stl",
+    ".glb": "model/gltf-binary",
+}
+
+
+class StageFailed(ValueError):
+    """The stage cannot produce its outputs from these inputs; the message says why."""
+
+
+def media_type(name: str) -> str:
+    """The media type of an artifact, by its name's suffix."""
+    suffix = name[name.rfind(".") :] if "." in name else ""
+    return MEDIA_TYPES.get(suffix, "application/octet-stream")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One versioned stage.
+
+    Attributes
+    ----------
+    name, version :
+        Identity; bump ``version`` whenever the outputs for the same inputs change.
+    params :
+        A frozen dataclass whose defaults are the stage's; ``params_from_dict`` validates.
+    inputs, outputs :
+        Artifact names read and written.
+    run :
+        ``run(inputs, params, progress) -> {output name: bytes}``; ``progress(fraction)``.
+    """
+
+    name: str
+    version: int
+    params: type[Any]
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    run: Callable[[Mapping[str, Any], Any, Progress], dict[str, bytes]]
+
+    def cache_key(self, params: Any, input_digests: Mapping[str, str]) -> str:
+        """sha256 of the canonical (name, version, params, sorted input digests)."""
+        missing = set(self.inputs) - set(input_digests)
+        if missing:
+            raise ValueError(f"stage {self.name} needs input(s) {', '.join(sorted(missing))}")
+        dump = {
+            "stage": self.name,
+            "version": self.version,
+            "params": dataclasses.asdict(params),
+            "inputs": {name: input_digests[name] for name in sorted(self.inputs)},
+        }
+        return hashlib.sha256(canonical_json(dump)).hexdigest()
+
+
+# -- params ---------------------------------------------------------------------------------
+
+
+def _check(value: Any, annotation: Any, where: str) -> Any:
+    """``value`` as the annotated type, or ValueError naming ``where``."""
+    origin = typing.get_origin(annotation)
+    if origin in (types.UnionType, typing.Union):
+        options = typing.get_args(annotation)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _check(value, option, where)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(errors[0] if errors else f"{where} must not be null")
+    if origin is typing.Literal:
+        choices = typing.get_args(annotation)
+        if value not in choices:
+            raise ValueError(f"{where} must be one of {', '.join(map(repr, choices))}")
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} must be a whole number")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where} must be a number")
+        if not np.isfinite(value):
+            raise ValueError(f"{where} must be finite")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a string")
+        return value
+    if origin is tuple:
+        item = typing.get_args(annotation)[0]
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{where} must be a list")
+        return tuple(_check(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    if annotation is dict or origin is dict:
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{where} must be an object")
+        return dict(value)
+    raise TypeError(f"unsupported params annotation {annotation!r} at {where}")
+
+
+def params_from_dict(cls: type[Any], data: Mapping[str, Any], where: str = "params") -> Any:
+    """An instance of the params dataclass ``cls`` from JSON-like ``data``.
+
+    Unknown names and wrong types are refused with a ValueError naming the field (e.g.
+    ``params.fit.degree must be a whole number``); missing names take their defaults.
+    """
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where} must be an object")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    required = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    for name in required:
+        if name not in data:
+            raise ValueError(f"{where}.{name} is required")
+    values = {name: _check(data[name], hints[name], f"{where}.{name}") for name in data}
+    return cls(**values)
+
+
+# -- ingest and track (their runs read videos: services.stages) ------------------------------
+
+VIDEO_INPUTS = ("side.video", "iso.video")
+
+
+@dataclass(frozen=True)
+class IngestParams:
+    side_size: tuple[int, ...]
+    iso_size: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    side_size: tuple[int, ...]
+    iso_size: tuple[int, ...]
+    method: typing.Literal["marker", "markerless"] = "marker"
+    hsv_low: tuple[int, ...] = (0, 120, 80)
+    hsv_high: tuple[int, ...] = (10, 255, 255)
+    initial_tip_px_side: tuple[float, ...] | None = None
+    initial_tip_px_iso: tuple[float, ...] | None = None
+    interpolate_max_gap: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method == "markerless" and (
+            self.initial_tip_px_side is None or self.initial_tip_px_iso is None
+        ):
+            raise ValueError("params.track: markerless tracking needs initial_tip_px for both")
+        if not 0 <= self.interpolate_max_gap <= 30:
+            raise ValueError("params.track.interpolate_max_gap must be 0 to 30 frames")
+
+
+# -- triangulate ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TriangulateParams:
+    cameras: dict[str, Any]
+    iso_offset_s: float | None = None
+    max_rms_px: float = TOL.quality_max_rms_px
+    max_lost_fraction: float = TOL.quality_max_lost_fraction
+
+    def __post_init__(self) -> None:
+        cameras_from_metadata(self.cameras)
+
+
+def run_triangulate(
+    inputs: Mapping[str, Any], params: TriangulateParams, progress: Progress
+) -> dict[str, bytes]:
+    try:
+        document = track_document(
+            json.loads(inputs["side_track.json"]),
+            json.loads(inputs["iso_track.json"]),
+            cameras_from_metadata(params.cameras),
+            iso_offset_s=params.iso_offset_s,
+            max_rms_px=params.max_rms_px,
+            max_lost_fraction=params.max_lost_fraction,
+        )
+    except ValueError as e:  # no onset to estimate the offset from, in one view or both
+        raise StageFailed(str(e)) from None
+    progress(1.0)
+    return {"track.json": canonical_json(document), "track.csv": track_csv(document)}
+
+
+TRIANGULATE = Stage(
+    "triangulate",
+    1,
+    TriangulateParams,
+    ("side_track.json", "iso_track.json"),
+    ("track.json", "track.csv"),
+    run_triangulate,
+)
+
+
+# -- fit ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FitParams:
+    degree: int = 5
+    anchored: bool = False
+    robust: bool = False
+    onset_s: float | None = None
+    window_s: float | None = None
+    voltage_v: float | None = None
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.degree <= 9:
+            raise ValueError(f"params.fit.degree must be between 1 and 9, got {self.degree}")
+        if self.window_s is not None and self.window_s <= 0:
+            raise ValueError(f"params.fit.window_s must be positive, got {self.window_s}")
+
+
+def _tracked(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Times and tips of the frames of a track document that have a 3D tip."""
+    # a side-only frame has no y: it counts as lost for the 3D model
+    rows = [
+        (f["t_s"], f["tip_mm"])
+        for f in track["frames"]
+        if f.get("tip_mm") is not None and None not in f["tip_mm"]
+    ]
+    if len(rows) < 2:
+        raise StageFailed(f"{len(rows)} frame(s) with a 3D tip; at least 2 are needed")
+    return np.array([t for t, _ in rows]), np.array([p for _, p in rows], dtype=np.float64)
+
+
+def run_fit(inputs: Mapping[str, Any], params: FitParams, progress: Progress) -> dict[str, bytes]:
+    t_s, tip = _tracked(json.loads(inputs["track.json"]))
+    fit = fit_trajectory(
+        t_s,
+        tip,
+        onset_s=params.onset_s,
+        window_s=params.window_s,
+        degree=params.degree,
+        anchored=params.anchored,
+        robust=params.robust,
+        voltage_v=params.voltage_v,
+    )
+    if isinstance(fit, FailedFit):
+        raise StageFailed(f"the tip trajectory cannot be fitted: {fit.reason}")
+    progress(1.0)
+    return {"fit.json": canonical_json(fit.to_dict())}
+
+
+FIT = Stage("fit", 1, FitParams, ("track.json",), ("fit.json",), run_fit)
+
+
+# -- reconstruct ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReconstructParams:
+    actuator: dict[str, Any]
+    model: typing.Literal["fixed-length", "fixed-radii"] = "fixed-length"
+    links: int = 60
+    torsion_factor: float = 0.0
+
+    def __post_init__(self) -> None:
+        Actuator.from_dict(self.actuator)
+        if self.model not in MODELS:
+            raise ValueError(f"params.reconstruct.model must be one of {', '.join(MODELS)}")
+        if not 1 <= self.links <= 10_000:
+            raise ValueError(f"params.reconstruct.links must be 1 to 10000, got {self.links}")
+
+
+def run_reconstruct(
+    inputs: Mapping[str, Any], params: ReconstructParams, progress: Progress
+) -> dict[str, bytes]:
+    actuator = Actuator.from_dict(params.actuator)
+    t_s, tip = _tracked(json.loads(inputs["track.json"]))
+    rec = reconstruct(tip, actuator, model=params.model, torsion_factor=params.torsion_factor)
+    progress(1.0)
+    document = reconstruction_document(rec, t_s, actuator, links=params.links)
+    return {"reconstruction.json": canonical_json(document)}
+
+
+RECONSTRUCT = Stage(
+    "reconstruct",
+    1,
+    ReconstructParams,
+    ("track.json",),
+    ("reconstruction.json",),
+    run_reconstruct,
+)
+
+
+def reconstruction_from_document(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray]:
+    """The reconstruction and frame times a ``reconstruction.json`` holds."""
+    actuator = Actuator.from_dict(document["actuator"])
+    frames = document["frames"]
+    column = {k: np.array([f[k] for f in frames], dtype=np.float64) for k in frames[0]}
+    helix = Helix(
+        actuator.inner_radius_mm,
+        column["outer_radius_mm"],
+        column["coils"],
+        column["height_mm"],
+        column["rotation_rad"],
+        column["torsion_factor"],
+        q=actuator.q,
+    )
+    feasible = np.ones(len(frames), dtype=bool)
+    rec = Reconstruction(
+        document["model"], helix, column["arc_length_mm"], column["tip_residual_mm"], feasible
+    )
+    return rec, column["t_s"]
+
+
+# -- export ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExportParams:
+    actuator: dict[str, Any]
+    links: int | None = None
+    thickness_scale: float = 1.0
+    min_thickness_mm: float = 0.0
+    time_s: float | None = None
+
+    def __post_init__(self) -> None:
+        Actuator.from_dict(self.actuator)
+        self.mesh_options()
+
+    def mesh_options(self) -> MeshOptions:
+        return MeshOptions(self.links, self.thickness_scale, self.min_thickness_mm)
+
+
+def run_export(
+    inputs: Mapping[str, Any], params: ExportParams, progress: Progress
+) -> dict[str, bytes]:
+    actuator = Actuator.from_dict(params.actuator)
+    rec, t_s = reconstruction_from_document(json.loads(inputs["reconstruction.json"]))
+    export = export_meshes(rec, t_s, actuator, params.mesh_options(), time_s=params.time_s)
+    progress(1.0)
+    return dict(export.files)
+
+
+EXPORT = Stage("export", 1, ExportParams, ("reconstruction.json",), MESH_NAMES, run_export)

@@ -1,0 +1,173 @@
+"""From the two cameras' pixel tracks to the 3D tip track of SPEC §6 (``GET .../track``).
+
+The iso track is put on the side camera's clock (by the iso camera's ``offset_s``, or by the
+offset the motion onsets in both views give), both views are triangulated frame by frame,
+frames the iso view lost fall back to the paper's side-only reading (x and z at the bending
+plane, y empty and flagged), and the quality gates say whether the track can be trusted.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.tracking import Track
+from pipeline.triangulate import (
+    align_to_reference,
+    assess,
+    estimate_offset,
+    side_only,
+    triangulate,
+)
+
+TRACK_CSV_COLUMNS = (
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "side_u_px",
+    "side_v_px",
+    "iso_u_px",
+    "iso_v_px",
+    "reprojection_error_px",
+    "confidence",
+)
+
+
+def camera_track_document(
+    camera: str, t_s: np.ndarray, track: Track, timestamps_source: str
+) -> dict[str, Any]:
+    """One camera's pixel track as a JSON document (the ``track`` stage's output)."""
+    px = [
+        None if lost else [float(u), float(v)]
+        for (u, v), lost in zip(track.px, track.lost, strict=True)
+    ]
+    return {
+        "camera": camera,
+        "t_s": np.asarray(t_s, dtype=np.float64).tolist(),
+        "px": px,
+        "confidence": track.confidence.tolist(),
+        "lost": track.lost.tolist(),
+        "interpolated": track.interpolated.tolist(),
+        "timestamps_source": timestamps_source,
+    }
+
+
+def _columns(document: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
+    t = np.asarray(document["t_s"], dtype=np.float64)
+    px = np.array(
+        [p if p is not None else [math.nan, math.nan] for p in document["px"]], dtype=np.float64
+    ).reshape(-1, 2)
+    confidence = np.asarray(document["confidence"], dtype=np.float64)
+    interpolated = np.asarray(document["interpolated"], dtype=bool)
+    return t, px, confidence, interpolated
+
+
+def _nearest(t_ref: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` of the frame of ``t`` nearest each time of ``t_ref``."""
+    index = np.clip(np.searchsorted(t, t_ref), 1, max(len(t) - 1, 1))
+    before = np.clip(index - 1, 0, len(t) - 1)
+    index = np.clip(index, 0, len(t) - 1)
+    nearer = np.where(np.abs(t[before] - t_ref) <= np.abs(t[index] - t_ref), before, index)
+    return values[nearer]
+
+
+def track_document(
+    side_track: Mapping[str, Any],
+    iso_track: Mapping[str, Any],
+    cameras: Mapping[str, Camera],
+    *,
+    iso_offset_s: float | None = None,
+    max_rms_px: float,
+    max_lost_fraction: float,
+) -> dict[str, Any]:
+    """SPEC §6's track document from the two cameras' pixel tracks.
+
+    ``iso_offset_s`` None estimates the offset from the motion onsets (``iso_offset_estimated``
+    says so). Frames are the side camera's; ``lost`` is a frame with no 3D tip at all;
+    ``side_only`` a frame whose tip is the side-only reading (``tip_mm`` y is null).
+    """
+    side, iso = cameras["side"], cameras["iso"]
+    t_side, side_px, side_conf, side_interp = _columns(side_track)
+    t_iso, iso_px, iso_conf, iso_interp = _columns(iso_track)
+    estimated = iso_offset_s is None
+    if estimated:
+        offset = estimate_offset(t_side, side_px, t_iso, iso_px).offset_s
+    else:
+        offset = float(iso_offset_s)
+    iso_on_side = align_to_reference(t_side, t_iso, iso_px, offset)
+    conf_on_side = _nearest(t_side, t_iso + offset, iso_conf)
+    interp_on_side = _nearest(t_side, t_iso + offset, iso_interp)
+
+    tri = triangulate(side, iso, side_px, iso_on_side)
+    valid = tri.valid
+    fallback = ~valid & np.isfinite(side_px).all(axis=1) & ~np.isfinite(iso_on_side).all(axis=1)
+    plane = side_only(side, side_px[fallback]) if fallback.any() else np.zeros((0, 3))
+    lost = ~valid & ~fallback
+    lost_fraction = float(np.mean(~valid)) if len(valid) else 1.0
+    quality = assess(tri, lost_fraction, max_rms_px, max_lost_fraction)
+
+    frames = []
+    fallback_rows = iter(plane)
+    for k, t in enumerate(t_side):
+        if valid[k]:
+            tip = [float(x) for x in tri.tip_mm[k]]
+        elif fallback[k]:
+            x, _, z = next(fallback_rows)
+            tip = [float(x), None, float(z)] if np.isfinite([x, z]).all() else None
+        else:
+            tip = None
+        s_px = side_px[k] if np.isfinite(side_px[k]).all() else None
+        i_px = iso_on_side[k] if np.isfinite(iso_on_side[k]).all() else None
+        error = tri.combined_error_px[k]
+        frames.append(
+            {
+                "t_s": float(t),
+                "tip_mm": tip,
+                "side_px": None if s_px is None else [float(v) for v in s_px],
+                "iso_px": None if i_px is None else [float(v) for v in i_px],
+                "reprojection_error_px": float(error) if np.isfinite(error) else None,
+                "confidence": float(min(side_conf[k], conf_on_side[k])) if valid[k] else 0.0,
+                "lost": bool(lost[k] or tip is None),
+                "interpolated": bool(side_interp[k] or interp_on_side[k]),
+                "side_only": bool(fallback[k] and tip is not None),
+            }
+        )
+    return {
+        "frames": frames,
+        "iso_offset_s": offset,
+        "iso_offset_estimated": estimated,
+        "quality": quality.to_dict(),
+        "timestamps_source": {
+            "side": side_track.get("timestamps_source"),
+            "iso": iso_track.get("timestamps_source"),
+        },
+    }
+
+
+def track_csv(document: Mapping[str, Any]) -> bytes:
+    """SPEC §6b's ``track.csv``: one row per frame, empty cells where a frame was lost."""
+
+    def cell(value: Any, digits: int = 6) -> str:
+        return "" if value is None else f"{value:.{digits}f}"
+
+    out = io.StringIO()
+    out.write(",".join(TRACK_CSV_COLUMNS) + "\n")
+    for f in document["frames"]:
+        tip = f["tip_mm"] or [None, None, None]
+        side = f["side_px"] or [None, None]
+        iso = f["iso_px"] or [None, None]
+        cells = [
+            cell(f["t_s"]),
+            *(cell(v) for v in tip),
+            *(cell(v, 3) for v in (*side, *iso)),
+            cell(f["reprojection_error_px"], 3),
+            cell(f["confidence"], 3),
+        ]
+        out.write(",".join(cells) + "\n")
+    return out.getvalue().encode()

@@ -1,0 +1,399 @@
+"""Running a job: its stages in order, each cached by key, under a lease with a heartbeat.
+
+The job's row is the truth. A worker claims it by an atomic update (queued, or running with a
+lapsed lease), renews the lease while it works, and records every stage as it goes; a job
+whose worker died is claimed again and resumes after its last succeeded stage. Stage outputs
+are content-addressed artifacts, stored once however often they are made.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime, timedelta
+from importlib import metadata as package_metadata
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session, sessionmaker
+
+from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type
+from services.blobs import BlobStore
+from services.db import session_scope
+from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
+from services.stages import PIPELINE, stage_params
+
+LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
+PROGRESS_EVERY_S = 0.5
+
+
+def library_versions() -> dict[str, str]:
+    versions = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = package_metadata.version(name)
+        except package_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def _aware(value: datetime | None) -> datetime | None:
+    # SQLite hands back naive datetimes for what was stored as UTC
+    return value.replace(tzinfo=UTC) if value is not None and value.tzinfo is None else value
+
+
+class LeaseLost(RuntimeError):
+    """Another worker holds the job now; this one stops without recording anything more."""
+
+
+@dataclass
+class RunnerContext:
+    """What a worker needs: sessions, the blob store and its lease timing."""
+
+    sessions: sessionmaker[Session]
+    blobs: BlobStore
+    lease_s: float
+    heartbeat_s: float
+    max_attempts: int
+    worker_id: str
+
+
+def store_artifact(session: Session, name: str, data: bytes) -> str:
+    """Insert the artifact unless its digest is there already; its digest."""
+    import hashlib
+
+    digest = hashlib.sha256(data).hexdigest()
+    values = {"digest": digest, "media_type": media_type(name), "size": len(data), "data": data}
+    dialect = session.get_bind().dialect.name
+    insert = pg_insert if dialect == "postgresql" else sqlite_insert
+    session.execute(insert(Artifact).values(**values).on_conflict_do_nothing())
+    return digest
+
+
+def claim(ctx: RunnerContext, job_id: str) -> bool:
+    """Take the job's lease if it is free; False when another worker has it or it is done."""
+    now = utcnow()
+    with session_scope(ctx.sessions) as session:
+        result = session.execute(
+            update(Job)
+            .where(
+                Job.id == job_id,
+                Job.attempts < ctx.max_attempts,
+                (Job.status == "queued")
+                | ((Job.status == "running") & (Job.lease_expires_at < now)),
+            )
+            .values(
+                status="running",
+                lease_owner=ctx.worker_id,
+                lease_expires_at=now + timedelta(seconds=ctx.lease_s),
+                attempts=Job.attempts + 1,
+                started_at=now,
+            )
+        )
+        return result.rowcount == 1
+
+
+class _Heartbeat:
+    """Renews the lease every ``heartbeat_s`` until stopped; notices when it was lost."""
+
+    def __init__(self, ctx: RunnerContext, job_id: str) -> None:
+        self.ctx, self.job_id = ctx, job_id
+        self.lost = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name=f"lease {job_id}", daemon=True)
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.ctx.heartbeat_s):
+            try:
+                with session_scope(self.ctx.sessions) as session:
+                    renewed = session.execute(
+                        update(Job)
+                        .where(
+                            Job.id == self.job_id,
+                            Job.lease_owner == self.ctx.worker_id,
+                            Job.status == "running",
+                        )
+                        .values(lease_expires_at=utcnow() + timedelta(seconds=self.ctx.lease_s))
+                    ).rowcount
+            except Exception:  # the database is away for a moment: try again next beat
+                continue
+            if renewed != 1:
+                self.lost.set()
+                return
+
+
+def _progress_writer(
+    ctx: RunnerContext, stage_run_id: int, heartbeat: _Heartbeat
+) -> Callable[[float], None]:
+    last = [0.0]
+
+    def report(fraction: float) -> None:
+        if heartbeat.lost.is_set():
+            raise LeaseLost("the job's lease was taken over")
+        now = time.monotonic()
+        if now - last[0] < PROGRESS_EVERY_S and fraction < 1.0:
+            return
+        last[0] = now
+        try:
+            with session_scope(ctx.sessions) as session:
+                session.execute(
+                    update(StageRun)
+                    .where(StageRun.id == stage_run_id)
+                    .values(progress=max(0.0, min(1.0, float(fraction))))
+                )
+        except Exception:  # progress is best effort; the stage's result is what counts
+            pass
+
+    return report
+
+
+def _inputs(
+    session: Session, ctx: RunnerContext, stage: Stage, digests: Mapping[str, str]
+) -> dict[str, Any]:
+    values: dict[str, Any] = {}
+    for name in stage.inputs:
+        if name in VIDEO_INPUTS:
+            values[name] = ctx.blobs.path(digests[name])
+        else:
+            artifact = session.get(Artifact, digests[name])
+            if artifact is None:
+                raise RuntimeError(f"artifact {name} ({digests[name]}) is missing")
+            values[name] = artifact.data
+    return values
+
+
+def execute(ctx: RunnerContext, job_id: str) -> None:
+    """Run job ``job_id`` if this worker can claim it; every outcome lands in its rows."""
+    if not claim(ctx, job_id):
+        return
+    with _Heartbeat(ctx, job_id) as heartbeat:
+        try:
+            _run_stages(ctx, job_id, heartbeat)
+        except LeaseLost:
+            return
+        except StageFailed as e:
+            _finish(ctx, job_id, "failed", str(e))
+        except Exception as e:  # a fault, not the data's: try again while attempts remain
+            reason = f"{type(e).__name__}: {e}".strip()
+            traceback.print_exc()
+            _retry_or_fail(ctx, job_id, reason)
+
+
+def _finish(ctx: RunnerContext, job_id: str, status: str, error: str | None) -> None:
+    with session_scope(ctx.sessions) as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.lease_owner == ctx.worker_id)
+            .values(status=status, error=error, finished_at=utcnow(), lease_expires_at=None)
+        )
+
+
+def _retry_or_fail(ctx: RunnerContext, job_id: str, reason: str) -> None:
+    with session_scope(ctx.sessions) as session:
+        job = session.get(Job, job_id)
+        if job is None or job.lease_owner != ctx.worker_id:
+            return
+        if job.attempts >= ctx.max_attempts:
+            job.status, job.finished_at = "failed", utcnow()
+            job.error = f"failed after {job.attempts} attempts: {reason}"
+        else:
+            # queued again; the sweeper hands it to the queue
+            job.status, job.error = "queued", reason
+            job.queued_at = utcnow() - timedelta(days=1)
+        job.lease_expires_at = None
+
+
+def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
+    with session_scope(ctx.sessions) as session:
+        job = session.get(Job, job_id)
+        experiment = session.get(Experiment, job.experiment_id)
+        side = session.get(Upload, experiment.side_upload_id)
+        iso = session.get(Upload, experiment.iso_upload_id)
+        params = stage_params(experiment.stage_defaults, job.params)
+        force = job.kind == "reproduce"
+        digests = {"side.video": side.digest, "iso.video": iso.digest}
+        done = {
+            run.name: run
+            for run in session.scalars(select(StageRun).where(StageRun.job_id == job_id))
+        }
+
+    for position, stage in enumerate(PIPELINE):
+        if heartbeat.lost.is_set():
+            raise LeaseLost("the job's lease was taken over")
+        stage_params_ = params[stage.name]
+        key = stage.cache_key(stage_params_, digests)
+        previous = done.get(stage.name)
+        if previous is not None and previous.status == "succeeded" and previous.cache_key == key:
+            digests.update(previous.outputs)  # resumed after a lost worker: already done
+            continue
+        digests.update(_run_stage(ctx, job_id, position, stage, stage_params_, digests, key,
+                                  force, heartbeat))
+
+    with session_scope(ctx.sessions) as session:
+        job = session.get(Job, job_id)
+        if job.lease_owner != ctx.worker_id:
+            raise LeaseLost("the job's lease was taken over")
+        _record_results(session, job, digests)
+        if force:
+            job.reproduction = _reproduction(session, job)
+        job.status, job.error, job.finished_at = "succeeded", None, utcnow()
+        job.lease_expires_at = None
+
+
+def _run_stage(
+    ctx: RunnerContext,
+    job_id: str,
+    position: int,
+    stage: Stage,
+    params: Any,
+    digests: Mapping[str, str],
+    key: str,
+    force: bool,
+    heartbeat: _Heartbeat,
+) -> dict[str, str]:
+    inputs_used = {name: digests[name] for name in stage.inputs}
+    with session_scope(ctx.sessions) as session:
+        run = session.scalar(
+            select(StageRun).where(StageRun.job_id == job_id, StageRun.name == stage.name)
+        )
+        if run is None:
+            run = StageRun(job_id=job_id, name=stage.name, position=position)
+            session.add(run)
+        run.version, run.cache_key, run.params = stage.version, key, asdict(params)
+        run.inputs, run.outputs, run.error = inputs_used, {}, None
+        run.status, run.progress, run.cache_hit = "running", 0.0, False
+        run.started_at, run.finished_at, run.duration_s = utcnow(), None, None
+        run.library_versions = library_versions()
+        cached = None
+        if not force:
+            cached = session.scalar(
+                select(StageRun)
+                .where(StageRun.cache_key == key, StageRun.status == "succeeded")
+                .order_by(StageRun.id)
+                .limit(1)
+            )
+        if cached is not None:
+            run.status, run.progress, run.cache_hit = "succeeded", 1.0, True
+            run.outputs = dict(cached.outputs)
+            run.finished_at, run.duration_s = utcnow(), 0.0
+            return dict(cached.outputs)
+        session.flush()
+        run_id = run.id
+        values = _inputs(session, ctx, stage, digests)
+
+    started = time.perf_counter()
+    try:
+        outputs = stage.run(values, params, _progress_writer(ctx, run_id, heartbeat))
+    except LeaseLost:
+        raise
+    except Exception as e:
+        failed = isinstance(e, StageFailed | ValueError)
+        reason = str(e) if failed else f"{type(e).__name__}: {e}"
+        with session_scope(ctx.sessions) as session:
+            session.execute(
+                update(StageRun)
+                .where(StageRun.id == run_id)
+                .values(status="failed", error=reason, finished_at=utcnow(),
+                        duration_s=time.perf_counter() - started)
+            )
+        if failed:
+            raise StageFailed(f"stage {stage.name} failed: {reason}") from e
+        raise
+    seconds = time.perf_counter() - started
+    with session_scope(ctx.sessions) as session:
+        if heartbeat.lost.is_set():
+            raise LeaseLost("the job's lease was taken over")
+        written = {name: store_artifact(session, name, data) for name, data in outputs.items()}
+        session.execute(
+            update(StageRun)
+            .where(StageRun.id == run_id)
+            .values(status="succeeded", progress=1.0, outputs=written, finished_at=utcnow(),
+                    duration_s=seconds)
+        )
+    return written
+
+
+def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> None:
+    """Index the job's fitted model and meshes, once however often they are made."""
+    experiment = session.get(Experiment, job.experiment_id)
+    dialect = session.get_bind().dialect.name
+    insert = pg_insert if dialect == "postgresql" else sqlite_insert
+    session.execute(
+        insert(ParameterSet)
+        .values(
+            experiment_id=experiment.id,
+            job_id=job.id,
+            fit_digest=digests["fit.json"],
+            reconstruction_digest=digests["reconstruction.json"],
+            outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
+            voltage_v=experiment.voltage_v,
+            degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
+            created_at=utcnow(),
+        )
+        .on_conflict_do_nothing()
+    )
+    options_key = DEFAULT_OPTIONS_KEY
+    for name in ("final.stl", "final.glb", "animated.glb", "rest.stl"):
+        session.execute(
+            insert(Mesh)
+            .values(
+                experiment_id=experiment.id,
+                reconstruction_digest=digests["reconstruction.json"],
+                name=name,
+                options_key=options_key,
+                artifact_digest=digests[name],
+            )
+            .on_conflict_do_nothing()
+        )
+
+
+def _reproduction(session: Session, job: Job) -> dict[str, Any]:
+    """Per artifact of this forced rerun, whether its digest matches the run it reproduces."""
+    reference = session.scalar(
+        select(Job)
+        .where(Job.experiment_id == job.experiment_id, Job.status == "succeeded",
+               Job.id != job.id, Job.kind == "run")
+        .order_by(Job.finished_at.desc())
+        .limit(1)
+    )
+    mine = {r.name: r for r in session.scalars(select(StageRun).where(StageRun.job_id == job.id))}
+    theirs = {}
+    if reference is not None:
+        runs = session.scalars(select(StageRun).where(StageRun.job_id == reference.id))
+        theirs = {r.name: r for r in runs}
+    artifacts = []
+    for stage in PIPELINE:
+        run = mine[stage.name]
+        before = theirs.get(stage.name)
+        for name in stage.outputs:
+            digest = before.outputs.get(name) if before is not None else None
+            again = run.outputs.get(name)
+            artifacts.append(
+                {"stage": stage.name, "name": name, "digest": digest,
+                 "reproduced_digest": again, "match": digest is not None and digest == again}
+            )
+    return {
+        "reference_job_id": reference.id if reference is not None else None,
+        "all_match": bool(artifacts) and all(a["match"] for a in artifacts),
+        "artifacts": artifacts,
+    }
+
+
+DEFAULT_OPTIONS_KEY = "0" * 64

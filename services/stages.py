@@ -1,0 +1,130 @@
+"""The whole job, stage by stage: the two that read videos, then ``pipeline.stages``'s.
+
+``ingest`` and ``track`` open the video files they are handed (the blob store's paths); the
+rest are pure. ``stage_params`` turns an experiment's metadata and a run's overrides into
+every stage's validated params.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pipeline.serialize import canonical_json
+from pipeline.stages import (
+    EXPORT,
+    FIT,
+    RECONSTRUCT,
+    TRIANGULATE,
+    VIDEO_INPUTS,
+    IngestParams,
+    Progress,
+    Stage,
+    StageFailed,
+    TrackParams,
+    params_from_dict,
+)
+from pipeline.stereo import camera_track_document
+from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
+from services.video import VideoError, probe_video, read_frames
+
+
+def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
+    probes = {}
+    for done, (camera, size) in enumerate((("side", params.side_size), ("iso", params.iso_size))):
+        try:
+            info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=size)
+        except VideoError as e:
+            raise StageFailed(f"{camera} video: {e}") from None
+        probes[camera] = {
+            "frame_count": info.frame_count,
+            "width": info.width,
+            "height": info.height,
+            "fps": info.fps,
+            "duration_s": info.duration_s,
+            "timestamps_source": info.timestamps_source,
+        }
+        progress((done + 1) / 2)
+    return {"ingest.json": canonical_json(probes)}
+
+
+INGEST = Stage("ingest", 1, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_ingest)
+
+
+def track_camera(
+    path: Path, camera: str, params: TrackParams, progress: Progress
+) -> dict[str, Any]:
+    """One camera's pixel track document, reading its video frame by frame."""
+    size = params.side_size if camera == "side" else params.iso_size
+    try:
+        info = probe_video(path, expected_size=size)
+    except VideoError as e:
+        raise StageFailed(f"{camera} video: {e}") from None
+    times: list[float] = []
+
+    def images():
+        for frame in read_frames(path, expected_size=size):
+            times.append(frame.t_s)
+            yield frame.image
+
+    def report(done: int, total: int | None) -> None:
+        progress(done / total if total else 0.0)
+
+    try:
+        if params.method == "marker":
+            track = track_marker(
+                images(), params.hsv_low, params.hsv_high, progress=report, total=info.frame_count
+            )
+        else:
+            initial = params.initial_tip_px_side if camera == "side" else params.initial_tip_px_iso
+            track = track_markerless(images(), initial, progress=report, total=info.frame_count)
+    except VideoError as e:
+        raise StageFailed(f"{camera} video: {e}") from None
+    if params.interpolate_max_gap:
+        track = interpolate_gaps(track, params.interpolate_max_gap, times)
+    return camera_track_document(camera, times, track, info.timestamps_source)
+
+
+def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
+    outputs = {}
+    for half, camera in enumerate(("side", "iso")):
+        document = track_camera(
+            Path(inputs[f"{camera}.video"]),
+            camera,
+            params,
+            lambda fraction, half=half: progress((half + fraction) / 2),
+        )
+        outputs[f"{camera}_track.json"] = canonical_json(document)
+    return outputs
+
+
+TRACK = Stage(
+    "track", 1, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
+)
+
+#: the job's stages, in order
+PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXPORT)
+STAGES = {stage.name: stage for stage in PIPELINE}
+
+
+def stage_params(
+    defaults: Mapping[str, Mapping[str, Any]], overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Every stage's params: ``defaults`` (from the metadata) with ``overrides`` on top.
+
+    ``overrides`` maps stage names to partial params (``{"fit": {"degree": 4}}``); an unknown
+    stage or field, or a wrong value, raises ValueError naming it (``params.fit.degree …``).
+    """
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(STAGES))
+    if unknown:
+        raise ValueError(f"params: unknown stage(s) {', '.join(unknown)}")
+    params = {}
+    for stage in PIPELINE:
+        given = overrides.get(stage.name, {})
+        if not isinstance(given, Mapping):
+            raise ValueError(f"params.{stage.name} must be an object")
+        merged = {**defaults.get(stage.name, {}), **given}
+        params[stage.name] = params_from_dict(stage.params, merged, f"params.{stage.name}")
+    return params
