@@ -19,7 +19,7 @@ from pipeline.kinematics import MODELS
 from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
-from services import synth
+from services import service_cli, synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
 from services.metadata import parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
@@ -156,12 +156,16 @@ def build_parser() -> argparse.ArgumentParser:
     track.set_defaults(run=run_track)
 
     synth.add_parser(commands)
+    service_cli.add_parsers(commands, _Parser, _positive_int, _finite_float)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, or a usage error already printed on one line
+        return int(e.code or 0)
     try:
         args.run(args)
     except (InputError, ValueError) as e:

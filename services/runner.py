@@ -243,8 +243,9 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
         if previous is not None and previous.status == "succeeded" and previous.cache_key == key:
             digests.update(previous.outputs)  # resumed after a lost worker: already done
             continue
-        digests.update(_run_stage(ctx, job_id, position, stage, stage_params_, digests, key,
-                                  force, heartbeat))
+        digests.update(
+            _run_stage(ctx, job_id, position, stage, stage_params_, digests, key, force, heartbeat)
+        )
 
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
@@ -310,8 +311,12 @@ def _run_stage(
             session.execute(
                 update(StageRun)
                 .where(StageRun.id == run_id)
-                .values(status="failed", error=reason, finished_at=utcnow(),
-                        duration_s=time.perf_counter() - started)
+                .values(
+                    status="failed",
+                    error=reason,
+                    finished_at=utcnow(),
+                    duration_s=time.perf_counter() - started,
+                )
             )
         if failed:
             raise StageFailed(f"stage {stage.name} failed: {reason}") from e
@@ -324,8 +329,13 @@ def _run_stage(
         session.execute(
             update(StageRun)
             .where(StageRun.id == run_id)
-            .values(status="succeeded", progress=1.0, outputs=written, finished_at=utcnow(),
-                    duration_s=seconds)
+            .values(
+                status="succeeded",
+                progress=1.0,
+                outputs=written,
+                finished_at=utcnow(),
+                duration_s=seconds,
+            )
         )
     return written
 
@@ -366,13 +376,8 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
 
 def _reproduction(session: Session, job: Job) -> dict[str, Any]:
     """Per artifact of this forced rerun, whether its digest matches the run it reproduces."""
-    reference = session.scalar(
-        select(Job)
-        .where(Job.experiment_id == job.experiment_id, Job.status == "succeeded",
-               Job.id != job.id, Job.kind == "run")
-        .order_by(Job.finished_at.desc())
-        .limit(1)
-    )
+    reference_id = (job.reproduction or {}).get("reference_job_id")
+    reference = session.get(Job, reference_id) if reference_id else None
     mine = {r.name: r for r in session.scalars(select(StageRun).where(StageRun.job_id == job.id))}
     theirs = {}
     if reference is not None:
@@ -386,8 +391,13 @@ def _reproduction(session: Session, job: Job) -> dict[str, Any]:
             digest = before.outputs.get(name) if before is not None else None
             again = run.outputs.get(name)
             artifacts.append(
-                {"stage": stage.name, "name": name, "digest": digest,
-                 "reproduced_digest": again, "match": digest is not None and digest == again}
+                {
+                    "stage": stage.name,
+                    "name": name,
+                    "digest": digest,
+                    "reproduced_digest": again,
+                    "match": digest is not None and digest == again,
+                }
             )
     return {
         "reference_job_id": reference.id if reference is not None else None,

@@ -45,6 +45,8 @@ class Settings(BaseSettings):
     # a queued job no worker took within this long is queued again (the queue lost it)
     requeue_s: float = Field(default=60.0, gt=0)
     worker_threads: int = Field(default=1, ge=1)
+    # helixlab serve: the API process runs a worker too (the embedded default)
+    embedded_worker: bool = False
 
     @field_validator("database_url", "redis_url", mode="before")
     @classmethod

@@ -24,7 +24,6 @@ import dataclasses
 import math
 import os
 import shutil
-import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -48,7 +47,6 @@ from pipeline.tolerances import TOL
 from services.files import InputError
 from services.video import write_video
 
-EXIT_BAD_INPUT = 2
 OUTPUTS = ("side.mp4", "iso.mp4", "metadata.json", "truth.json")
 METHODS = ("marker", "markerless")
 #: the rest before the voltage step (issue 3: 1 s), the response's onset
@@ -336,18 +334,8 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(message)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``helixlab synth`` on its own: 0 on success, 2 with one line on stderr on bad input."""
-    parser = _Parser(prog="helixlab synth", description=__doc__.splitlines()[0])
+def parse(argv: Sequence[str]) -> argparse.Namespace:
+    """The synth options from ``argv`` (for ``helixlab demo``); InputError when they are bad."""
+    parser = _Parser(prog="helixlab synth")
     _add_options(parser)
-    try:
-        run(parser.parse_args(argv))
-    except (InputError, ValueError) as e:
-        message = " ".join(str(e).split())
-        print(f"helixlab synth: error: {message}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return parser.parse_args(argv)

@@ -14,7 +14,7 @@ import pytest
 from pipeline.actuator import Actuator
 from pipeline.camera import Camera
 from pipeline.synthetic import PAPER_ACTUATORS
-from services import synth
+from services import cli, synth
 from tests.pipeline.test_render import marker_centroid
 
 FPS = 30
@@ -23,7 +23,7 @@ SPEC_KEYS = {"label", "actuator", "voltage_v", "onset_s", "cameras", "tracking",
 
 def run_synth(out: Path, *extra: str, diameter: str = "17", duration: str = "2.5") -> int:
     argv = ["--outer-diameter-mm", diameter, "--voltage-v", "1.5", "--out", str(out)]
-    return synth.main([*argv, "--duration-s", duration, *extra])
+    return cli.main(["synth", *argv, "--duration-s", duration, *extra])
 
 
 def read_video(path: Path) -> tuple[list[np.ndarray], float, int]:
@@ -179,7 +179,7 @@ def test_iso_offset_and_hidden_markers(tmp_path):
 def test_bad_input_is_one_line_exit_2_and_no_folder(tmp_path, capsys, extra, message):
     out = tmp_path / "never"
     argv = ["--outer-diameter-mm", "17", "--voltage-v", "1.5", "--out", str(out)]
-    assert synth.main([*argv, "--duration-s", "2.5", *extra]) == synth.EXIT_BAD_INPUT
+    assert cli.main(["synth", *argv, "--duration-s", "2.5", *extra]) == cli.EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("helixlab synth: error: ")
     assert re.search(message, err), err
@@ -189,7 +189,7 @@ def test_bad_input_is_one_line_exit_2_and_no_folder(tmp_path, capsys, extra, mes
 def test_output_that_is_a_file_is_refused(tmp_path, capsys):
     out = tmp_path / "taken"
     out.write_text("mine")
-    assert run_synth(out) == synth.EXIT_BAD_INPUT
+    assert run_synth(out) == cli.EXIT_BAD_INPUT
     assert "exists and is not a folder" in capsys.readouterr().err
     assert out.read_text() == "mine" and list(tmp_path.iterdir()) == [out]
 
@@ -205,7 +205,7 @@ def test_a_failure_while_rendering_leaves_nothing(tmp_path, monkeypatch, capsys)
 
     real_write = synth.write_video
     monkeypatch.setattr(synth, "write_video", failing_write)
-    assert run_synth(tmp_path / "run", duration="1.1") == synth.EXIT_BAD_INPUT
+    assert run_synth(tmp_path / "run", duration="1.1") == cli.EXIT_BAD_INPUT
     assert "No space left on device" in capsys.readouterr().err
     assert calls == ["side.mp4", "iso.mp4"] and list(tmp_path.iterdir()) == []
 

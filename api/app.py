@@ -1,0 +1,324 @@
+"""The REST API of SPEC §6: thin routes over ``services``; every error is JSON ``detail``."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, FastAPI, Header, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
+from api.schemas import (
+    ExperimentCreated,
+    ExperimentOut,
+    JobOut,
+    RunRequest,
+    experiment_out,
+    job_out,
+)
+from pipeline.compare import to_csv_rows
+from services import experiments as ex
+from services.blobs import BlobStoreError
+from services.context import Services
+from services.db import session_scope
+from services.uploads import UploadError, read_multipart
+
+V1 = "/api/v1"
+
+
+def _json(artifact) -> Response:
+    return Response(artifact.data, media_type="application/json")
+
+
+router = APIRouter(prefix=V1)
+
+
+@router.get("/health", tags=["service"])
+def health(services: ServicesDep) -> JSONResponse:
+    """Liveness and readiness: the database, the queue and the blob store."""
+    checks: dict[str, str] = {}
+    for name, check in (
+        ("database", lambda: services.engine.connect().close()),
+        ("queue", services.queue.ping),
+        ("blob_store", services.blobs.check),
+    ):
+        try:
+            check()
+            checks[name] = "ok"
+        except Exception as e:  # readiness reports the reason instead of failing
+            checks[name] = f"unavailable: {type(e).__name__}: {e}"
+    ready = all(v == "ok" for v in checks.values())
+    return JSONResponse(
+        {"status": "ok" if ready else "degraded", **checks}, status_code=200 if ready else 503
+    )
+
+
+@router.post(
+    "/experiments", status_code=202, response_model=ExperimentCreated, tags=["experiments"]
+)
+async def post_experiment(
+    request: Request,
+    services: ServicesDep,
+    _token: WriteToken,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JSONResponse:
+    """Upload the side and iso videos with their metadata (multipart); queue the job."""
+    upload = await read_multipart(
+        request,
+        services.blobs,
+        file_fields={"side", "iso"},
+        json_fields={"metadata"},
+        max_file_bytes=services.settings.max_upload_bytes,
+        max_json_bytes=services.settings.max_metadata_bytes,
+    )
+
+    def create() -> tuple[str, str, bool]:
+        with session_scope(services.sessions) as session:
+            experiment, job, created = ex.create_experiment(
+                session,
+                services.blobs,
+                upload.fields["metadata"],
+                upload.files["side"],
+                upload.files["iso"],
+                idempotency_key,
+            )
+            return experiment.id, job.id, created
+
+    experiment_id, job_id, created = await run_in_threadpool(create)
+    if created:  # after the rows are committed: a worker must find them
+        services.queue.enqueue(job_id)
+    return JSONResponse(
+        {"experiment_id": experiment_id, "job_id": job_id},
+        status_code=202,
+        headers={"Location": f"{V1}/jobs/{job_id}"},
+    )
+
+
+@router.get("/experiments", response_model=list[ExperimentOut], tags=["experiments"])
+def get_experiments(
+    session: SessionDep,
+    _token: ReadToken,
+    outer_diameter_mm: float | None = None,
+    voltage_v: float | None = None,
+    label: str | None = None,
+) -> list[dict[str, Any]]:
+    """Experiments, filtered by diameter, voltage or label."""
+    return [
+        experiment_out(session, e)
+        for e in ex.list_experiments(session, outer_diameter_mm, voltage_v, label)
+    ]
+
+
+@router.get("/experiments/{experiment_id}", response_model=ExperimentOut, tags=["experiments"])
+def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -> dict:
+    """An experiment's metadata, status and links to its results."""
+    return experiment_out(session, ex.get_experiment(session, experiment_id))
+
+
+@router.get("/experiments/{experiment_id}/track", tags=["results"])
+def get_track(
+    experiment_id: str,
+    session: SessionDep,
+    _token: ReadToken,
+    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+) -> Response:
+    """The 3D tip track (SPEC §6 shape); ``?format=csv`` for the CSV of ``helixlab track``."""
+    if format == "csv":
+        return Response(ex.result(session, experiment_id, "track.csv").data, media_type="text/csv")
+    return _json(ex.result(session, experiment_id, "track.json"))
+
+
+@router.get("/experiments/{experiment_id}/fit", tags=["results"])
+def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+    """The quintic parameter set (SPEC §4)."""
+    return _json(ex.result(session, experiment_id, "fit.json"))
+
+
+@router.get("/experiments/{experiment_id}/reconstruction", tags=["results"])
+def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+    """Per-frame helix parameters (SPEC §3)."""
+    return _json(ex.result(session, experiment_id, "reconstruction.json"))
+
+
+@router.get("/experiments/{experiment_id}/meshes/{name}", tags=["results"])
+def get_mesh(
+    experiment_id: str,
+    name: str,
+    session: SessionDep,
+    _token: ReadToken,
+    time_s: Annotated[float | None, Query(allow_inf_nan=False)] = None,
+    links: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    thickness_scale: Annotated[float | None, Query(gt=0, le=100, allow_inf_nan=False)] = None,
+    min_thickness_mm: Annotated[float | None, Query(ge=0, le=100, allow_inf_nan=False)] = None,
+) -> Response:
+    """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
+    experiment = ex.get_experiment(session, experiment_id)
+    artifact = ex.mesh(
+        session,
+        experiment,
+        name,
+        {
+            "time_s": time_s,
+            "links": links,
+            "thickness_scale": thickness_scale,
+            "min_thickness_mm": min_thickness_mm,
+        },
+    )
+    return Response(
+        artifact.data,
+        media_type=artifact.media_type,
+        headers={"Content-Disposition": f'attachment; filename="{name}"'},
+    )
+
+
+@router.get("/experiments/{experiment_id}/provenance", tags=["results"])
+def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -> list[dict]:
+    """Every stage run behind the results: version, params, digests, libraries, timings."""
+    return ex.provenance(session, experiment_id)
+
+
+@router.post(
+    "/experiments/{experiment_id}/runs",
+    status_code=202,
+    response_model=JobOut,
+    tags=["experiments"],
+)
+def post_run(
+    experiment_id: str,
+    services: ServicesDep,
+    _token: WriteToken,
+    body: Annotated[RunRequest | None, Body()] = None,
+) -> JSONResponse:
+    """Run again with changed stage params; stages whose inputs did not change are cache hits."""
+    with session_scope(services.sessions) as session:
+        experiment = ex.get_experiment(session, experiment_id)
+        job = ex.new_job(session, experiment, "run", body.params if body else {})
+        job_id = job.id
+    services.queue.enqueue(job_id)
+    with session_scope(services.sessions) as session:
+        out = job_out(session, ex.get_job(session, job_id))
+    return JSONResponse(out, status_code=202, headers={"Location": f"{V1}/jobs/{job_id}"})
+
+
+@router.post("/experiments/{experiment_id}/reproduce", tags=["experiments"])
+def post_reproduce(
+    experiment_id: str,
+    services: ServicesDep,
+    _token: WriteToken,
+    wait_s: Annotated[float, Query(ge=0, le=3600)] = 600.0,
+) -> JSONResponse:
+    """Run every stage again ignoring the cache, and report per artifact whether the digest
+    matched. Waits up to ``wait_s`` for the job; past that, 202 with the job to poll."""
+    with session_scope(services.sessions) as session:
+        job_id = ex.reproduce(session, experiment_id).id
+    services.queue.enqueue(job_id)
+    deadline = time.monotonic() + wait_s
+    while True:
+        with session_scope(services.sessions) as session:
+            job = ex.get_job(session, job_id)
+            if job.status in ("succeeded", "failed"):
+                if job.status == "failed":
+                    return JSONResponse({"job_id": job_id, "detail": job.error}, status_code=200)
+                return JSONResponse({"job_id": job_id, **job.reproduction})
+        if time.monotonic() >= deadline:
+            return JSONResponse(
+                {"job_id": job_id, "status": job.status},
+                status_code=202,
+                headers={"Location": f"{V1}/jobs/{job_id}"},
+            )
+        time.sleep(0.25)
+
+
+@router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"])
+def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
+    """A job's status and, per stage: version, status, progress, cache hit, times, error."""
+    return job_out(session, ex.get_job(session, job_id))
+
+
+@router.get("/models", tags=["models"])
+def get_models(
+    session: SessionDep,
+    _token: ReadToken,
+    outer_diameter_mm: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
+    voltage_v: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
+) -> dict:
+    """Fitted parameter sets of a diameter; without ``outer_diameter_mm``, the diameters."""
+    return ex.models(session, outer_diameter_mm, voltage_v)
+
+
+@router.get("/models/predict", tags=["models"])
+def get_prediction(
+    session: SessionDep,
+    _token: ReadToken,
+    outer_diameter_mm: Annotated[float, Query(gt=0, allow_inf_nan=False)],
+    voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False)],
+) -> dict:
+    """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
+    return ex.predict(session, outer_diameter_mm, voltage_v)
+
+
+@router.get("/comparisons", tags=["models"])
+def get_comparisons(
+    session: SessionDep,
+    _token: ReadToken,
+    outer_diameter_mm: Annotated[list[float], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+) -> Response:
+    """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
+    (mean ± sd); ordered by diameter."""
+    found = ex.comparisons(session, outer_diameter_mm)
+    if format == "csv":
+        out = io.StringIO()
+        csv.writer(out).writerows(to_csv_rows(found))
+        return Response(out.getvalue(), media_type="text/csv")
+    return JSONResponse({"comparisons": [c.to_dict() for c in found]})
+
+
+def create_app(services: Services) -> FastAPI:
+    """The application, on the given services."""
+    app = FastAPI(
+        title="helixlab",
+        version="1",
+        summary="Dual-camera videos of helix-forming EAP actuators in, kinematic models out.",
+        openapi_url="/openapi.json",
+        docs_url="/docs",
+    )
+    app.state.services = services
+    app.include_router(router)
+
+    @app.exception_handler(ex.ServiceError)
+    def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
+        return JSONResponse({"detail": error.detail}, status_code=error.status)
+
+    @app.exception_handler(UploadError)
+    def _upload_error(_request: Request, error: UploadError) -> JSONResponse:
+        return JSONResponse({"detail": error.detail}, status_code=error.status)
+
+    @app.exception_handler(BlobStoreError)
+    def _blob_error(_request: Request, error: BlobStoreError) -> JSONResponse:
+        return JSONResponse({"detail": str(error)}, status_code=error.status)
+
+    @app.exception_handler(RequestValidationError)
+    def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:
+        parts = []
+        for item in error.errors():
+            where = ".".join(str(p) for p in item["loc"] if p not in ("body",))
+            parts.append(f"{where}: {item['msg']}")
+        return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    def _http(_request: Request, error: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse({"detail": error.detail}, status_code=error.status_code)
+
+    @app.exception_handler(Exception)
+    def _unexpected(_request: Request, error: Exception) -> JSONResponse:
+        # never a stack trace to a client; the server's log has it
+        return JSONResponse({"detail": "internal error"}, status_code=500)
+
+    return app

@@ -1,0 +1,37 @@
+"""The ASGI application as ``helixlab serve`` runs it: settings from the environment."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from api.app import create_app
+from services.context import build
+from services.db import migrate
+from services.queue import Worker
+from services.settings import Settings
+
+
+def create_from_env() -> FastAPI:
+    """Migrate, connect, and (``HELIXLAB_EMBEDDED_WORKER``) run a worker in this process."""
+    settings = Settings()
+    migrate(settings.resolved_database_url)
+    services = build(settings)
+    app = create_app(services)
+    if settings.embedded_worker:
+        worker = Worker(
+            services.queue, settings.requeue_s, settings.sweep_s, settings.worker_threads
+        )
+
+        @asynccontextmanager
+        async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+            worker.start()
+            try:
+                yield
+            finally:
+                worker.stop()
+
+        app.router.lifespan_context = lifespan
+    return app

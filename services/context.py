@@ -1,0 +1,44 @@
+"""One process's services: database sessions, blob store, queue, and the runner's context."""
+
+from __future__ import annotations
+
+import os
+import socket
+import uuid
+from dataclasses import dataclass
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.blobs import BlobStore
+from services.db import make_engine, session_factory
+from services.queue import Queue, make_huey
+from services.runner import RunnerContext
+from services.settings import Settings
+
+
+@dataclass
+class Services:
+    settings: Settings
+    engine: Engine
+    sessions: sessionmaker[Session]
+    blobs: BlobStore
+    queue: Queue
+    runner: RunnerContext
+
+
+def build(settings: Settings) -> Services:
+    """Connect to what the settings name (the schema must be migrated already)."""
+    engine = make_engine(settings.resolved_database_url)
+    sessions = session_factory(engine)
+    blobs = BlobStore(settings.resolved_blob_dir)
+    runner = RunnerContext(
+        sessions=sessions,
+        blobs=blobs,
+        lease_s=settings.lease_s,
+        heartbeat_s=settings.heartbeat_s,
+        max_attempts=settings.max_attempts,
+        worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
+    )
+    queue = Queue(make_huey(settings), runner)
+    return Services(settings, engine, sessions, blobs, queue, runner)

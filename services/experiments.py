@@ -1,0 +1,420 @@
+"""What the API does with experiments, jobs and results; services flush, the caller commits."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import uuid
+from collections import Counter, defaultdict
+from collections.abc import Mapping
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from pipeline import compare
+from pipeline.actuator import Actuator as ActuatorGeometry
+from pipeline.serialize import canonical_json
+from pipeline.stages import ExportParams, params_from_dict, run_export
+from services.blobs import BlobStore
+from services.metadata import ExperimentMetadata, parse_metadata, stage_defaults
+from services.models import (
+    Actuator,
+    Artifact,
+    Calibration,
+    Experiment,
+    Job,
+    Mesh,
+    ParameterSet,
+    StageRun,
+    Upload,
+)
+from services.runner import store_artifact, utcnow
+from services.stages import PIPELINE, stage_params
+from services.uploads import UploadedFile
+from services.video import VideoError, probe_video
+
+MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+
+
+class ServiceError(Exception):
+    """A refusal with the HTTP status it is answered with and a message for the client."""
+
+    status = 400
+
+    def __init__(self, detail: str, status: int | None = None) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        if status is not None:
+            self.status = status
+
+
+class NotFound(ServiceError):
+    status = 404
+
+
+class Conflict(ServiceError):
+    status = 409
+
+
+class Invalid(ServiceError):
+    status = 422
+
+
+def _insert(session: Session):
+    return pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+
+
+def _get_or_create(session: Session, model: type, keys: Mapping[str, Any], values: Mapping):
+    """The row with ``keys``, inserted with ``values`` unless it exists (race-free)."""
+    session.execute(_insert(session)(model).values(**keys, **values).on_conflict_do_nothing())
+    return session.scalar(select(model).filter_by(**keys))
+
+
+# -- experiments ----------------------------------------------------------------------------
+
+
+def _cameras(session: Session, metadata: ExperimentMetadata) -> dict[str, Any]:
+    if metadata.cameras is not None:
+        return metadata.cameras.model_dump()
+    calibration = session.get(Calibration, metadata.calibration_id)
+    if calibration is None:
+        raise Invalid(f"calibration_id: no calibration {metadata.calibration_id}")
+    return calibration.cameras
+
+
+def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int]) -> None:
+    try:
+        probe_video(blobs.path(upload.blob.digest), expected_size=size)
+    except VideoError as e:
+        reason = str(e).split(": ", 1)[-1]  # the path is the store's, not the client's
+        status = 415 if reason.startswith("not a video") else 422
+        raise ServiceError(f"{camera}: {reason}", status) from None
+
+
+def create_experiment(
+    session: Session,
+    blobs: BlobStore,
+    metadata_text: str,
+    side: UploadedFile,
+    iso: UploadedFile,
+    idempotency_key: str | None,
+) -> tuple[Experiment, Job, bool]:
+    """The experiment and its first job (queued), and whether they are new.
+
+    An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
+    is a conflict (409) if it is not.
+    """
+    try:
+        metadata = parse_metadata(metadata_text)
+    except ValueError as e:
+        raise Invalid(f"metadata: {e}") from None
+    document = json.loads(metadata.model_dump_json())
+    request_digest = hashlib.sha256(
+        canonical_json({"metadata": document, "side": side.blob.digest, "iso": iso.blob.digest})
+    ).hexdigest()
+    if idempotency_key is not None:
+        existing = session.scalar(
+            select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+        )
+        if existing is not None:
+            if existing.request_digest != request_digest:
+                raise Conflict("Idempotency-Key was used for a different request")
+            first = session.scalar(
+                select(Job).where(Job.experiment_id == existing.id).order_by(Job.queued_at)
+            )
+            return existing, first, False
+
+    cameras = _cameras(session, metadata)
+    _probe(blobs, side, "side", cameras["side"]["image_size"])
+    _probe(blobs, iso, "iso", cameras["iso"]["image_size"])
+    try:
+        defaults = stage_defaults(metadata, cameras)
+        stage_params(defaults)
+    except ValueError as e:
+        raise Invalid(f"metadata: {e}") from None
+
+    uploads = [
+        _get_or_create(
+            session,
+            Upload,
+            {"digest": f.blob.digest},
+            {
+                "size": f.blob.size,
+                "media_type": f.content_type or "video/mp4",
+                "created_at": utcnow(),
+            },
+        )
+        for f in (side, iso)
+    ]
+    actuator = _get_or_create(session, Actuator, metadata.actuator.model_dump(), {})
+    experiment = Experiment(
+        id=str(uuid.uuid4()),
+        label=metadata.label,
+        actuator_id=actuator.id,
+        voltage_v=metadata.voltage_v,
+        metadata_doc=document,
+        stage_defaults=defaults,
+        side_upload_id=uploads[0].id,
+        iso_upload_id=uploads[1].id,
+        calibration_id=metadata.calibration_id,
+        idempotency_key=idempotency_key,
+        request_digest=request_digest,
+        created_at=utcnow(),
+    )
+    session.add(experiment)
+    session.flush()
+    job = new_job(session, experiment, "run", {})
+    return experiment, job, True
+
+
+def new_job(session: Session, experiment: Experiment, kind: str, params: Mapping) -> Job:
+    """A queued job; the caller commits, then hands its id to the queue."""
+    try:
+        stage_params(experiment.stage_defaults, params)
+    except ValueError as e:
+        raise Invalid(str(e)) from None
+    job = Job(
+        id=str(uuid.uuid4()),
+        experiment_id=experiment.id,
+        kind=kind,
+        status="queued",
+        params=dict(params),
+        attempts=0,
+        queued_at=utcnow(),
+    )
+    session.add(job)
+    session.flush()
+    return job
+
+
+def reproduce(session: Session, experiment_id: str) -> Job:
+    """A job that runs the newest finished run's stages again, with its params, uncached."""
+    experiment = get_experiment(session, experiment_id)
+    reference = latest_job(session, experiment_id, succeeded=True)
+    if reference is None:
+        raise Conflict("nothing to reproduce: the experiment has no finished run")
+    job = new_job(session, experiment, "reproduce", reference.params)
+    job.reproduction = {"reference_job_id": reference.id}
+    return job
+
+
+def get_experiment(session: Session, experiment_id: str) -> Experiment:
+    experiment = session.get(Experiment, experiment_id)
+    if experiment is None:
+        raise NotFound(f"no experiment {experiment_id}")
+    return experiment
+
+
+def get_job(session: Session, job_id: str) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"no job {job_id}")
+    return job
+
+
+def latest_job(session: Session, experiment_id: str, succeeded: bool = False) -> Job | None:
+    query = select(Job).where(Job.experiment_id == experiment_id)
+    if succeeded:
+        query = query.where(Job.status == "succeeded", Job.kind == "run")
+    return session.scalar(query.order_by(Job.queued_at.desc(), Job.id).limit(1))
+
+
+def stage_runs(session: Session, job_id: str) -> list[StageRun]:
+    runs = session.scalars(select(StageRun).where(StageRun.job_id == job_id)).all()
+    order = {stage.name: i for i, stage in enumerate(PIPELINE)}
+    return sorted(runs, key=lambda r: order.get(r.name, len(order)))
+
+
+def list_experiments(
+    session: Session,
+    outer_diameter_mm: float | None,
+    voltage_v: float | None,
+    label: str | None,
+) -> list[Experiment]:
+    query = select(Experiment).join(Actuator, Experiment.actuator_id == Actuator.id)
+    if outer_diameter_mm is not None:
+        query = query.where(Actuator.outer_diameter_mm == outer_diameter_mm)
+    if voltage_v is not None:
+        query = query.where(Experiment.voltage_v == voltage_v)
+    if label is not None:
+        query = query.where(Experiment.label == label)
+    return list(session.scalars(query.order_by(Experiment.created_at, Experiment.id)))
+
+
+# -- results --------------------------------------------------------------------------------
+
+
+def result(session: Session, experiment_id: str, name: str) -> Artifact:
+    """The artifact ``name`` of the experiment's newest succeeded run."""
+    get_experiment(session, experiment_id)
+    job = latest_job(session, experiment_id, succeeded=True)
+    if job is None:
+        raise NotFound(f"experiment {experiment_id} has no finished run yet")
+    for run in stage_runs(session, job.id):
+        if name in run.outputs:
+            return session.get(Artifact, run.outputs[name])
+    raise NotFound(f"experiment {experiment_id} has no {name}")
+
+
+def mesh(
+    session: Session, experiment: Experiment, name: str, options: Mapping[str, Any]
+) -> Artifact:
+    """A mesh file of the newest run, for export options other than the stage's if asked."""
+    if name not in MESH_NAMES:
+        raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
+    given = {k: v for k, v in options.items() if v is not None}
+    if not given:
+        return result(session, experiment.id, name)
+    reconstruction = result(session, experiment.id, "reconstruction.json")
+    try:
+        params = params_from_dict(
+            ExportParams, {**experiment.stage_defaults["export"], **given}, "query"
+        )
+    except ValueError as e:
+        raise Invalid(str(e)) from None
+    key = hashlib.sha256(canonical_json(given)).hexdigest()
+    cached = session.scalar(
+        select(Mesh).where(
+            Mesh.experiment_id == experiment.id,
+            Mesh.reconstruction_digest == reconstruction.digest,
+            Mesh.name == name,
+            Mesh.options_key == key,
+        )
+    )
+    if cached is not None:
+        return session.get(Artifact, cached.artifact_digest)
+    files = run_export({"reconstruction.json": reconstruction.data}, params, lambda f: None)
+    for file_name, data in files.items():
+        digest = store_artifact(session, file_name, data)
+        session.execute(
+            _insert(session)(Mesh)
+            .values(
+                experiment_id=experiment.id,
+                reconstruction_digest=reconstruction.digest,
+                name=file_name,
+                options_key=key,
+                artifact_digest=digest,
+            )
+            .on_conflict_do_nothing()
+        )
+    session.flush()
+    return session.get(Artifact, hashlib.sha256(files[name]).hexdigest())
+
+
+def provenance(session: Session, experiment_id: str) -> list[dict[str, Any]]:
+    get_experiment(session, experiment_id)
+    jobs = session.scalars(
+        select(Job).where(Job.experiment_id == experiment_id).order_by(Job.queued_at)
+    ).all()
+    out = []
+    for job in jobs:
+        for run in stage_runs(session, job.id):
+            out.append(
+                {
+                    "job_id": job.id,
+                    "stage": run.name,
+                    "version": run.version,
+                    "status": run.status,
+                    "cache_hit": run.cache_hit,
+                    "cache_key": run.cache_key,
+                    "params": run.params,
+                    "inputs": run.inputs,
+                    "outputs": run.outputs,
+                    "library_versions": run.library_versions,
+                    "started_at": run.started_at,
+                    "finished_at": run.finished_at,
+                    "duration_s": run.duration_s,
+                }
+            )
+    return out
+
+
+# -- models and comparisons -----------------------------------------------------------------
+
+
+def _latest_parameter_sets(
+    session: Session, outer_diameter_mm: float | None = None, voltage_v: float | None = None
+) -> list[ParameterSet]:
+    """One parameter set per experiment: its newest run's."""
+    query = select(ParameterSet)
+    if outer_diameter_mm is not None:
+        query = query.where(ParameterSet.outer_diameter_mm == outer_diameter_mm)
+    if voltage_v is not None:
+        query = query.where(ParameterSet.voltage_v == voltage_v)
+    newest: dict[str, ParameterSet] = {}
+    for row in session.scalars(query.order_by(ParameterSet.created_at, ParameterSet.id)):
+        newest[row.experiment_id] = row
+    return sorted(newest.values(), key=lambda r: (r.outer_diameter_mm, r.voltage_v, r.id))
+
+
+def _document(session: Session, digest: str) -> dict[str, Any]:
+    return json.loads(session.get(Artifact, digest).data)
+
+
+def models(
+    session: Session, outer_diameter_mm: float | None, voltage_v: float | None
+) -> dict[str, Any]:
+    """Fitted parameter sets of a diameter; without one, the diameters there are."""
+    rows = _latest_parameter_sets(session, outer_diameter_mm, voltage_v)
+    if outer_diameter_mm is None:
+        counts = Counter(r.outer_diameter_mm for r in rows)
+        return {
+            "diameters": [{"outer_diameter_mm": d, "runs": n} for d, n in sorted(counts.items())]
+        }
+    return {
+        "outer_diameter_mm": outer_diameter_mm,
+        "models": [
+            {
+                "experiment_id": r.experiment_id,
+                "job_id": r.job_id,
+                "voltage_v": r.voltage_v,
+                "fit": _document(session, r.fit_digest),
+            }
+            for r in rows
+        ],
+    }
+
+
+def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry:
+    """The geometry most of these runs share."""
+    ids = Counter(session.get(Experiment, r.experiment_id).actuator_id for r in rows)
+    row = session.get(Actuator, ids.most_common(1)[0][0])
+    return ActuatorGeometry(
+        outer_diameter_mm=row.outer_diameter_mm,
+        width_mm=row.width_mm,
+        inner_radius_mm=row.inner_radius_mm,
+        coils=row.coils,
+        thickness_mm=row.thickness_mm,
+        handedness=row.handedness,
+    )
+
+
+def predict(session: Session, outer_diameter_mm: float, voltage_v: float) -> dict[str, Any]:
+    rows = _latest_parameter_sets(session, outer_diameter_mm)
+    if not rows:
+        raise NotFound(f"no fitted runs of a {outer_diameter_mm:g} mm actuator")
+    fits = [(_document(session, r.fit_digest), r.voltage_v) for r in rows]
+    try:
+        prediction = compare.predict(fits, _actuator_of(session, rows), voltage_v)
+    except ValueError as e:
+        raise Invalid(str(e)) from None
+    return {"outer_diameter_mm": outer_diameter_mm, "runs": len(rows), **prediction}
+
+
+def comparisons(session: Session, diameters: list[float]) -> list[compare.DiameterComparison]:
+    by_diameter: dict[float, list[compare.RunSummary]] = defaultdict(list)
+    for r in _latest_parameter_sets(session):
+        if diameters and r.outer_diameter_mm not in diameters:
+            continue
+        by_diameter[r.outer_diameter_mm].append(
+            compare.run_summary(
+                _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
+            )
+        )
+    missing = [d for d in diameters if d not in by_diameter]
+    if missing:
+        raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")
+    return compare.compare(by_diameter)

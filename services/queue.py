@@ -1,0 +1,127 @@
+"""The job queue: Huey on SQLite (the embedded default) or Redis (many hosts).
+
+The queue only carries job ids; the job rows are the truth. A worker runs Huey's consumer for
+the ``run_job`` task and, beside it, a sweeper that hands the queue again every job whose
+lease lapsed (its worker died) or that waited too long queued (the queue lost it, say when
+Redis restarted); duplicates are harmless, since a worker claims a job by an atomic update.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from datetime import timedelta
+
+from huey import Huey, RedisHuey, SqliteHuey
+from sqlalchemy import select, update
+
+from services.db import session_scope
+from services.models import Job
+from services.runner import RunnerContext, execute, utcnow
+from services.settings import Settings
+
+log = logging.getLogger("helixlab.queue")
+TASK = "helixlab.run_job"
+
+
+def make_huey(settings: Settings) -> Huey:
+    """The queue the settings name; results are not stored (the database has them)."""
+    if settings.redis_url:
+        return RedisHuey(settings.queue_name, url=settings.redis_url, results=False)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    return SqliteHuey(settings.queue_name, filename=str(settings.queue_file), results=False)
+
+
+class Queue:
+    """Enqueueing job ids, and (in a worker) running them."""
+
+    def __init__(self, huey: Huey, context: RunnerContext | None = None) -> None:
+        self.huey = huey
+        self.context = context
+
+        def run_job(job_id: str) -> None:
+            if self.context is None:
+                raise RuntimeError("this process enqueues jobs; it does not run them")
+            execute(self.context, job_id)
+
+        self._task = huey.task(name=TASK)(run_job)
+
+    def enqueue(self, job_id: str) -> None:
+        self._task(job_id)
+
+    def ping(self) -> int:
+        """Jobs waiting in the queue; raises when the queue cannot be reached."""
+        return len(self.huey)
+
+
+def requeue_stale(context: RunnerContext, queue: Queue, requeue_s: float) -> int:
+    """Hand the queue again the jobs it may have lost; fail those out of attempts."""
+    now = utcnow()
+    handed = 0
+    with session_scope(context.sessions) as session:
+        lapsed = session.scalars(
+            select(Job).where(Job.status == "running", Job.lease_expires_at < now)
+        ).all()
+        for job in lapsed:
+            if job.attempts >= context.max_attempts:
+                job.status, job.finished_at = "failed", now
+                job.error = (
+                    f"failed after {job.attempts} attempts: the worker running it stopped "
+                    "answering (its lease lapsed)"
+                )
+                job.lease_expires_at = None
+        waiting = session.scalars(
+            select(Job).where(
+                Job.status == "queued", Job.queued_at < now - timedelta(seconds=requeue_s)
+            )
+        ).all()
+        stale = [job.id for job in lapsed if job.status == "running"] + [j.id for j in waiting]
+        if waiting:
+            session.execute(
+                update(Job).where(Job.id.in_([j.id for j in waiting])).values(queued_at=now)
+            )
+    for job_id in stale:
+        queue.enqueue(job_id)
+        handed += 1
+    return handed
+
+
+class Worker:
+    """Huey's consumer for ``run_job`` plus the sweeper, in threads of this process."""
+
+    def __init__(self, queue: Queue, requeue_s: float, sweep_s: float, threads: int) -> None:
+        self.queue = queue
+        self.requeue_s, self.sweep_s = requeue_s, sweep_s
+        self.consumer = queue.huey.create_consumer(
+            workers=threads, worker_type="thread", periodic=False, check_worker_health=True
+        )
+        self._stop = threading.Event()
+        self._sweeper = threading.Thread(target=self._sweep, name="sweeper", daemon=True)
+
+    def _sweep(self) -> None:
+        while not self._stop.wait(self.sweep_s):
+            try:
+                requeue_stale(self.queue.context, self.queue, self.requeue_s)
+            except Exception:  # the database or the queue is away: the next sweep retries
+                log.exception("sweep failed")
+
+    def start(self) -> None:
+        """Start in the background of a process that handles its own signals (the API's)."""
+        self._sweeper.start()
+        # Huey's consumer takes SIGTERM and SIGINT for itself, which would leave the server
+        # around it deaf to them; it runs here as a guest, so the host's handlers come back
+        signals = [signal.SIGTERM, signal.SIGINT, signal.SIGHUP]
+        saved = {number: signal.getsignal(number) for number in signals}
+        self.consumer.start()
+        for number, handler in saved.items():
+            signal.signal(number, handler)
+
+    def run(self) -> None:
+        """Run until interrupted (``helixlab worker``)."""
+        self._sweeper.start()
+        self.consumer.run()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.consumer.stop(graceful=False)
