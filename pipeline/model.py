@@ -112,8 +112,11 @@ def export_meshes(
     width, thickness = actuator.width_mm, options.thickness(actuator.thickness_mm)
     rest = rest_helix(actuator)
 
-    final_vertices, final_faces = strip_mesh(reconstruction.helix[index], width, thickness, options)
-    rest_vertices, rest_faces = strip_mesh(rest, width, thickness, options)
+    # strip_mesh applies the options' thickness itself
+    final_vertices, final_faces = strip_mesh(
+        reconstruction.helix[index], width, actuator.thickness_mm, options
+    )
+    rest_vertices, rest_faces = strip_mesh(rest, width, actuator.thickness_mm, options)
 
     # one topology for the whole animation: stations fine enough for its most curled frame
     # (uniform stations, so the finer of two grids satisfies both)
