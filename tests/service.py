@@ -134,10 +134,11 @@ def serve(data_dir: Path, *, worker: bool = True, **settings: str) -> Iterator[S
 
 
 def start_worker(env: dict, data_dir: Path) -> subprocess.Popen:
-    log = open(data_dir.parent / f"worker-{uuid.uuid4().hex[:6]}.log", "w")
-    return subprocess.Popen(
-        [str(HELIXLAB), "worker"], stdout=log, stderr=subprocess.STDOUT, env=env
-    )
+    # the child keeps its own descriptor of the log; this process needs none
+    with open(data_dir.parent / f"worker-{uuid.uuid4().hex[:6]}.log", "w") as log:
+        return subprocess.Popen(
+            [str(HELIXLAB), "worker"], stdout=log, stderr=subprocess.STDOUT, env=env
+        )
 
 
 def synth(folder: Path, diameter: float, voltage: float = 1.5, *extra: str) -> Path:
