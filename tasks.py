@@ -1,6 +1,6 @@
 """The project's two commands, with nothing but Python 3.11+ needed to start them.
 
-    python3 tasks.py run    set up, then model the bundled example runs into out/examples/
+    python3 tasks.py run    set up, start the service (./data) and post the demo runs to it
     python3 tasks.py test   set up with the test tools, then run the whole test suite
 
 Setting up makes a virtualenv in .venv and installs the project into it (again only when
@@ -20,8 +20,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
-EXAMPLES = ROOT / "examples"
-OUT = ROOT / "out" / "examples"
 
 
 def sh(*args: str | Path, **kwargs) -> None:
@@ -47,22 +45,61 @@ def setup(extras: str) -> None:
 
 
 def run() -> int:
+    """``helixlab serve`` on the embedded default with the demo runs posted to it."""
     setup("")
-    for case in sorted(p for p in EXAMPLES.iterdir() if (p / "tip.csv").exists()):
-        sh(
-            BIN / "helixlab",
-            "model",
-            "--actuator",
-            case / "actuator.json",
-            "--tip",
-            case / "tip.csv",
-            "--voltage-v",
-            "1.5",
-            "--out",
-            OUT / case.name,
-        )
-    print(f"\nmodels of {len(list(OUT.iterdir()))} example runs are in {OUT.relative_to(ROOT)}/")
+    port = sys.argv[2] if len(sys.argv) > 2 else "8000"
+    url = f"http://127.0.0.1:{port}"
+    data = ROOT / "data"
+    first_start = _first_start(data)
+    server = subprocess.Popen(
+        [str(BIN / "helixlab"), "serve", "--port", port, "--data-dir", str(data)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        print(server.stdout.readline(), end="", flush=True)
+        first = server.stdout.readline() if first_start else ""
+        token = first.split(":", 1)[1].strip() if first.startswith("write token:") else ""
+        if not token:
+            token = subprocess.run(
+                [
+                    str(BIN / "helixlab"),
+                    "token",
+                    "create",
+                    "--scope",
+                    "write",
+                    "--data-dir",
+                    str(data),
+                ],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
+        sh(BIN / "helixlab", "demo", "--url", url, "--token", token, "--wait", "1800")
+        print(f"\nhelixlab is serving {url} with the demo runs done. For the README's curl")
+        print(f"walk-through:\n  export HELIXLAB_URL={url} TOKEN={token}\nCtrl-C stops it.")
+        server.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.terminate()
+        server.wait(30)
     return 0
+
+
+def _first_start(data: Path) -> bool:
+    """Whether serve will make (and print) a first token: no database yet, or no token in it."""
+    database = data / "helixlab.db"
+    if not database.exists():
+        return True
+    import sqlite3
+
+    with sqlite3.connect(database) as connection:
+        try:
+            return connection.execute("SELECT count(*) FROM tokens").fetchone()[0] == 0
+        except sqlite3.Error:
+            return True
 
 
 def test() -> int:

@@ -1,0 +1,47 @@
+# syntax=docker/dockerfile:1
+# The helixlab service image: the API by default, a worker with `helixlab worker`, the schema
+# with `helixlab migrate` (docker-compose.yml runs all three from it).
+# Docker cannot run on the machines helixlab is developed on: this file has not been built
+# there. tests/test_compose.py keeps it in step with docker-compose.yml and the settings.
+FROM python:3.11-slim
+
+# HELIXLAB_DATA_DIR: nothing should land in the data folder once DATABASE_URL, REDIS_URL and
+# HELIXLAB_BLOB_DIR are set, but it must be writable if something does (/app is root's)
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    HELIXLAB_DATA_DIR=/data
+
+WORKDIR /app
+
+# the dependencies first, from pyproject.toml alone, so a change of the sources reuses them
+COPY pyproject.toml README.md ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+
+# services/db.py finds migrations/ next to the package sources (Path(__file__).parents[1]), so
+# the source tree stays in /app and is installed editable: a plain `pip install .` would put
+# the packages in site-packages and leave migrations/ behind
+COPY api ./api
+COPY pipeline ./pipeline
+COPY services ./services
+COPY migrations ./migrations
+RUN pip install --no-deps -e . \
+    && python -c "from services.db import MIGRATIONS; assert (MIGRATIONS / 'versions').is_dir(), MIGRATIONS" \
+    && helixlab --help > /dev/null
+
+# a fixed uid, so the named volumes' files have one owner across rebuilds; the volume mount
+# points exist here so that a new named volume takes their owner
+RUN useradd --system --uid 10001 --no-create-home --home-dir /nonexistent helixlab \
+    && mkdir -p /data /blobs \
+    && chown helixlab:helixlab /data /blobs
+USER helixlab
+
+EXPOSE 8000
+# slim has no curl; a 503 (degraded) raises in urlopen, and so does a refused connection
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health', timeout=4)"]
+
+CMD ["helixlab", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-worker"]

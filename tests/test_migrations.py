@@ -1,0 +1,153 @@
+"""The models and the migrations agree: ``upgrade head`` on a fresh SQLite file and on a fresh
+PostgreSQL database builds exactly the schema ``services.models`` declares, under the names
+its naming convention gives."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pprint import pformat
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import CheckConstraint, Connection, ForeignKeyConstraint, UniqueConstraint, inspect
+from sqlalchemy import text as sql
+
+from services.db import alembic_config, make_engine, migrate
+from services.models import Base
+from tests.service import postgres_database
+
+# PostgreSQL's NAMEDATALEN - 1; a longer name is cut short without an error, and a later
+# migration that names the constraint then misses it
+POSTGRES_MAX_NAME = 63
+
+needs_postgres = pytest.mark.skipif(
+    not os.environ.get("DATABASE_URL"), reason="DATABASE_URL is unset: no PostgreSQL to migrate"
+)
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=needs_postgres)])
+def fresh_url(request: pytest.FixtureRequest, tmp_path) -> Iterator[str]:
+    """An empty database: a new SQLite file, or a new database on ``DATABASE_URL``'s server."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'helixlab.db'}"
+    else:
+        with postgres_database(os.environ["DATABASE_URL"]) as url:
+            yield url
+
+
+@contextmanager
+def connected(url: str) -> Iterator[Connection]:
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            yield connection
+    finally:
+        engine.dispose()
+
+
+def differences(connection: Connection) -> list:
+    """What autogenerate would write into a new migration (empty when models and database
+    agree)."""
+    context = MigrationContext.configure(connection, opts={"compare_type": True})
+    return compare_metadata(context, Base.metadata)
+
+
+def model_names() -> set[tuple[str, str, str]]:
+    """(table, kind, name) of every constraint and index the models declare."""
+    names = set()
+    for table in Base.metadata.sorted_tables:
+        names.add((table.name, "pk", str(table.primary_key.name)))
+        for constraint in table.constraints:
+            for kind, cls in (
+                ("fk", ForeignKeyConstraint),
+                ("uq", UniqueConstraint),
+                ("ck", CheckConstraint),
+            ):
+                if isinstance(constraint, cls):
+                    names.add((table.name, kind, str(constraint.name)))
+        names.update((table.name, "ix", str(index.name)) for index in table.indexes)
+    return names
+
+
+def database_names(connection: Connection) -> set[tuple[str, str, str]]:
+    """(table, kind, name) of every constraint and index the database has (alembic's own
+    table aside)."""
+    inspector = inspect(connection)
+    names = set()
+    for table in inspector.get_table_names():
+        if table == "alembic_version":
+            continue
+        names.add((table, "pk", inspector.get_pk_constraint(table)["name"]))
+        names.update((table, "fk", fk["name"]) for fk in inspector.get_foreign_keys(table))
+        names.update((table, "uq", uq["name"]) for uq in inspector.get_unique_constraints(table))
+        names.update((table, "ck", ck["name"]) for ck in inspector.get_check_constraints(table))
+        names.update(
+            (table, "ix", ix["name"])
+            for ix in inspector.get_indexes(table)
+            # PostgreSQL lists the index behind each unique constraint as well
+            if "duplicates_constraint" not in ix
+        )
+    return names
+
+
+def schema(connection: Connection) -> dict:
+    """The revision and every table's columns and constraint names, to compare two states."""
+    inspector = inspect(connection)
+    return {
+        "revision": MigrationContext.configure(connection).get_current_heads(),
+        "versions": connection.execute(sql("SELECT version_num FROM alembic_version")).all(),
+        "names": database_names(connection),
+        "columns": {
+            table: [
+                (c["name"], str(c["type"]), c["nullable"]) for c in inspector.get_columns(table)
+            ]
+            for table in inspector.get_table_names()
+        },
+    }
+
+
+def test_upgrade_head_builds_the_models_schema(fresh_url: str) -> None:
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        found = differences(connection)
+    assert found == [], "models and migrations disagree:\n" + "\n".join(map(pformat, found))
+
+
+def test_the_comparison_sees_a_missing_index(fresh_url: str) -> None:
+    # the test above would pass vacuously if the comparison saw nothing
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        connection.execute(sql("DROP INDEX ix_jobs_status"))
+        found = differences(connection)
+        connection.rollback()
+    assert [(d[0], d[1].name) for d in found] == [("add_index", "ix_jobs_status")], found
+
+
+def test_the_database_has_the_names_of_the_naming_convention(fresh_url: str) -> None:
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        assert database_names(connection) == model_names()
+
+
+def test_upgrade_head_twice_is_a_no_op(fresh_url: str) -> None:
+    head = ScriptDirectory.from_config(alembic_config(fresh_url)).get_heads()
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        first = schema(connection)
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        second = schema(connection)
+    assert first["revision"] == tuple(head)
+    assert len(first["versions"]) == 1
+    assert second == first
+
+
+def test_every_constraint_name_fits_postgresql() -> None:
+    names = model_names()
+    assert all(name not in ("", "None") for _, _, name in names), sorted(names)
+    too_long = sorted(n for n in names if len(n[2]) > POSTGRES_MAX_NAME)
+    assert too_long == [], f"longer than {POSTGRES_MAX_NAME} characters: {too_long}"
