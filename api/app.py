@@ -13,12 +13,17 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from api.calibrations import router as calibrations_router
 from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
 from api.schemas import (
     ExperimentCreated,
     ExperimentOut,
+    FitOut,
+    HealthOut,
     JobOut,
+    ReconstructionOut,
     RunRequest,
+    TrackOut,
     experiment_out,
     job_out,
 )
@@ -39,7 +44,9 @@ def _json(artifact) -> Response:
 router = APIRouter(prefix=V1)
 
 
-@router.get("/health", tags=["service"])
+@router.get(
+    "/health", tags=["service"], responses={200: {"model": HealthOut}, 503: {"model": HealthOut}}
+)
 def health(services: ServicesDep) -> JSONResponse:
     """Liveness and readiness: the database, the queue and the blob store."""
     checks: dict[str, str] = {}
@@ -121,7 +128,11 @@ def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -
     return experiment_out(session, ex.get_experiment(session, experiment_id))
 
 
-@router.get("/experiments/{experiment_id}/track", tags=["results"])
+@router.get(
+    "/experiments/{experiment_id}/track",
+    tags=["results"],
+    responses={200: {"model": TrackOut, "content": {"text/csv": {}}}},
+)
 def get_track(
     experiment_id: str,
     session: SessionDep,
@@ -134,13 +145,19 @@ def get_track(
     return _json(ex.result(session, experiment_id, "track.json"))
 
 
-@router.get("/experiments/{experiment_id}/fit", tags=["results"])
+@router.get(
+    "/experiments/{experiment_id}/fit", tags=["results"], responses={200: {"model": FitOut}}
+)
 def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
     """The quintic parameter set (SPEC §4)."""
     return _json(ex.result(session, experiment_id, "fit.json"))
 
 
-@router.get("/experiments/{experiment_id}/reconstruction", tags=["results"])
+@router.get(
+    "/experiments/{experiment_id}/reconstruction",
+    tags=["results"],
+    responses={200: {"model": ReconstructionOut}},
+)
 def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
     """Per-frame helix parameters (SPEC §3)."""
     return _json(ex.result(session, experiment_id, "reconstruction.json"))
@@ -291,6 +308,7 @@ def create_app(services: Services) -> FastAPI:
     )
     app.state.services = services
     app.include_router(router)
+    app.include_router(calibrations_router)
 
     @app.exception_handler(ex.ServiceError)
     def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:

@@ -116,3 +116,108 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
         latest_job_id=latest.id if latest else None,
         links=links,
     ).model_dump(mode="json")
+
+
+# -- documents the results routes return as stored (canonical bytes, documented here) --------
+
+
+class XYZ(BaseModel):
+    x: float
+    y: float
+    z: float
+
+
+class CoefficientsXYZ(BaseModel):
+    x: list[float] = Field(description="constant term first: c0 + c1·τ + … + c5·τ⁵")
+    y: list[float]
+    z: list[float]
+
+
+class IntervalsXYZ(BaseModel):
+    x: list[tuple[float, float]]
+    y: list[tuple[float, float]]
+    z: list[tuple[float, float]]
+
+
+class FitOut(BaseModel):
+    """SPEC §6 ``GET .../fit``: the quintic parameter set of SPEC §4."""
+
+    degree: int
+    onset_s: float
+    onset_detected: bool
+    window_s: tuple[float, float] = Field(description="[0, T] after the onset, s")
+    voltage_v: float | None
+    anchored: bool
+    robust: bool
+    rest_mm: tuple[float, float, float]
+    n_samples: int
+    coefficients_s: CoefficientsXYZ = Field(description="in τ = t − onset, seconds")
+    coefficients_u: CoefficientsXYZ = Field(description="in u = τ/T, dimensionless (Eq. 19)")
+    ci95_s: IntervalsXYZ
+    ci95_u: IntervalsXYZ
+    rmse_mm: XYZ
+    r2: XYZ
+    residuals_mm: CoefficientsXYZ = Field(description="per axis, per fitted sample, mm")
+
+
+class TrackFrame(BaseModel):
+    t_s: float
+    tip_mm: tuple[float, float | None, float] | None = Field(
+        description="base frame; null when lost; y null for a side-only frame"
+    )
+    side_px: tuple[float, float] | None
+    iso_px: tuple[float, float] | None = Field(description="on the side camera's clock")
+    reprojection_error_px: float | None
+    confidence: float
+    lost: bool
+    interpolated: bool
+    side_only: bool
+
+
+class Quality(BaseModel):
+    reprojection_rms_px: float | None
+    lost_fraction: float
+    passed: bool
+    reasons: list[str]
+
+
+class TrackOut(BaseModel):
+    """SPEC §6 ``GET .../track``."""
+
+    frames: list[TrackFrame]
+    iso_offset_s: float
+    iso_offset_estimated: bool
+    quality: Quality
+    timestamps_source: dict[str, str | None]
+
+
+class ReconstructionFrame(BaseModel):
+    t_s: float
+    height_mm: float = Field(description="v")
+    rotation_rad: float = Field(description="ψ")
+    outer_radius_mm: float = Field(description="r2′")
+    coils: float = Field(description="l′")
+    torsion_factor: float
+    arc_length_mm: float
+    tip_residual_mm: float
+
+
+class ReconstructionOut(BaseModel):
+    """SPEC §6 ``GET .../reconstruction``: per-frame helix parameters (SPEC §3)."""
+
+    model: str
+    links: int
+    torsion_factor: float
+    actuator: dict[str, Any]
+    rest_length_mm: float
+    infeasible_frames: int
+    frames: list[ReconstructionFrame]
+    rest_backbone_mm: list[tuple[float, float, float]]
+    final_backbone_mm: list[tuple[float, float, float]]
+
+
+class HealthOut(BaseModel):
+    status: str = Field(description="ok, or degraded (503) with the failing check's reason")
+    database: str
+    queue: str
+    blob_store: str

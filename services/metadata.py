@@ -111,6 +111,12 @@ class ExperimentMetadata(Strict):
     onset_s: Finite | None = Field(None, ge=0, description="time of the voltage step, s")
     cameras: CamerasModel | None = None
     calibration_id: str | None = Field(None, max_length=36)
+    iso_offset_s: Finite | None = Field(
+        None,
+        description="with calibration_id: when the iso video's first frame happened on the "
+        "side video's clock; estimated from the motion when null (with cameras, their "
+        "iso.offset_s says it)",
+    )
     tracking: TrackingModel = TrackingModel()
     reconstruct: ReconstructModel = ReconstructModel()
 
@@ -152,7 +158,10 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
     actuator = metadata.actuator.model_dump()
     tracking = metadata.tracking
     initial = tracking.initial_tip_px
-    iso_offset = cameras["iso"].get("offset_s")
+    # a calibration knows the cameras, not when this run's iso video started
+    iso_offset = (
+        cameras["iso"].get("offset_s") if metadata.cameras is not None else metadata.iso_offset_s
+    )
     return {
         "ingest": {
             "side_size": list(cameras["side"]["image_size"]),

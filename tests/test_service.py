@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from api.schemas import FitOut, ReconstructionOut, TrackOut
 from pipeline.synthetic import PAPER_ACTUATORS
 from tests.service import helixlab, serve, synth, truth
 
@@ -56,6 +57,7 @@ def test_track_matches_the_synthetic_truth(service):
     server, folders, posted, _ = service
     for run, folder in folders.items():
         track = server.client.get(f"/experiments/{posted[run]['experiment_id']}/track").json()
+        TrackOut.model_validate(track)
         frames = truth(folder)["frames"]
         got = np.array([f["tip_mm"] for f in track["frames"]])
         want = np.array([f["tip_mm"] for f in frames])
@@ -73,9 +75,11 @@ def test_fit_and_reconstruction_match_the_truth(service):
     for run, folder in folders.items():
         experiment = posted[run]["experiment_id"]
         fit = server.client.get(f"/experiments/{experiment}/fit").json()
+        FitOut.model_validate(fit)  # the documented shape is the stored one
         assert fit["degree"] == 5 and fit["voltage_v"] == run[1]
         assert fit["onset_s"] == pytest.approx(1.0, abs=1 / 30)
         rec = server.client.get(f"/experiments/{experiment}/reconstruction").json()
+        ReconstructionOut.model_validate(rec)
         last = truth(folder)["frames"][-1]
         final = rec["frames"][-1]
         assert final["height_mm"] == pytest.approx(last["height_mm"], abs=0.01 * run[0])
@@ -222,6 +226,16 @@ def test_refusals_are_json_with_the_right_status_and_lose_nothing(service, tmp_p
         assert (
             server.client.get(f"/experiments/{posted[run]['experiment_id']}/fit").status_code == 200
         )
+
+
+def test_openapi_documents_the_routes_and_their_shapes(service):
+    server, _, _, _ = service
+    spec = server.client.get(server.url + "/openapi.json").json()
+    for path in ("/api/v1/experiments", "/api/v1/jobs/{job_id}", "/api/v1/models",
+                 "/api/v1/comparisons", "/api/v1/experiments/{experiment_id}/fit"):
+        assert path in spec["paths"], path
+    assert {"FitOut", "TrackOut", "ReconstructionOut", "JobOut"} <= set(
+        spec["components"]["schemas"])
 
 
 def test_tokens_are_stored_hashed(service):

@@ -72,7 +72,17 @@ def create_app(store: BlobStore) -> FastAPI:
 
     @app.get("/peak-rss-kib")
     def peak_rss_kib() -> int:
+        # VmHWM, the peak since the last reset (ru_maxrss cannot be reset: a peak left from
+        # start-up would hide any later growth below it)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+    @app.post("/reset-peak-rss")
+    def reset_peak_rss() -> None:
+        # "5" resets the peak resident set size to the current one (proc(5), clear_refs)
+        Path("/proc/self/clear_refs").write_text("5")
 
     return app
 
@@ -214,6 +224,7 @@ def test_a_50mb_upload_streams_in_flat_memory_and_is_stored_once(server, video_5
         data={"metadata": "{}"},
     )
     assert warm.status_code == 200, warm.text
+    server.client.post("/reset-peak-rss")
     before_kib = server.client.get("/peak-rss-kib").json()
 
     response = upload_file(server, path)
@@ -234,6 +245,8 @@ def test_a_50mb_upload_streams_in_flat_memory_and_is_stored_once(server, video_5
     assert server.temporary() == []
 
     # the control: the same measure sees a route that holds the body whole
+    server.client.post("/reset-peak-rss")
+    before_kib = server.client.get("/peak-rss-kib").json()
     with path.open("rb") as f:
         assert server.client.post("/buffered", content=f).json() == 50 * MIB
     buffered_mib = (server.client.get("/peak-rss-kib").json() - before_kib) / 1024

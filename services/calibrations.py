@@ -1,0 +1,392 @@
+"""Stereo calibrations made by the service (SPEC §5 ``calibration_id``, §6 ``/calibrations``).
+
+Two ways in, one table: checkerboard images of both cameras, uploaded as a ZIP with the board's
+description and calibrated by :func:`pipeline.calibration.calibrate_stereo`; or an anipose
+``calibration.toml`` imported as it is. Either stores SPEC §5's ``cameras`` object, which an
+experiment's metadata then names by ``calibration_id``.
+
+**The ZIP.** Its top level holds two folders, ``side/`` and ``iso/``, of PNG or JPEG images;
+the two folders' images pair by sorted name (``side/03.png`` with the third of ``iso/``, so
+name them alike). Directory entries and macOS's metadata (``__MACOSX/``, ``._*``,
+``.DS_Store``) are ignored; anything else is refused. The archive is read straight from the
+blob store, member by member, and never extracted to disk, yet member names that climb out of
+their folder are refused all the same: such an archive is not a calibration set. So are
+archives of more than ``MAX_MEMBERS`` entries, members over ``MAX_MEMBER_BYTES``, members or
+archives that inflate more than ``MAX_RATIO`` times (zip bombs; images are compressed
+already, so real ones inflate about once), and images of more pixels than the limits below,
+found from their headers before anything is decoded.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+import uuid
+import zipfile
+import zlib
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from sqlalchemy.orm import Session
+
+from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
+from pipeline.camera import CalibrationError, Camera
+from services.blobs import BlobStore
+from services.experiments import Invalid, NotFound, ServiceError
+from services.models import Calibration
+from services.runner import utcnow
+from services.uploads import UploadedFile
+
+CAMERAS = ("side", "iso")
+MAX_MEMBERS = 200
+MAX_MEMBER_BYTES = 50 * 1024**2
+#: uncompressed / compressed size, per member and for the whole archive
+MAX_RATIO = 100
+#: pixels of one image, and of all images together (decoded as 8-bit grey, one byte each)
+MAX_IMAGE_PIXELS = 100_000_000
+MAX_TOTAL_PIXELS = 1 << 30
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+_PNG = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers, which carry the image size: C0–CF but DHT, JPG and DAC
+_JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_IMAGE_LIST = re.compile(r"\b(side|iso)_images\[([0-9, ]+)\]")
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=2, le=1000)]
+
+
+class Board(BaseModel):
+    """The ``board`` part of a calibration upload: the checkerboard and where it stood."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    inner_corners: tuple[Count, Count] = Field(
+        description="(cols, rows): inner corners per row and per column, of different parity "
+        "(9 × 6, not 8 × 6)"
+    )
+    square_mm: Finite = Field(gt=0, le=10_000, description="side of a square, mm")
+    base_pair: int = Field(
+        0,
+        ge=0,
+        description="the image pair (by sorted name, from 0) shot with the board at the clamp; "
+        "it places the base frame",
+    )
+    board_plane: Literal["xz", "xy"] = Field(
+        "xz",
+        description="xz: upright in the bending plane, face towards the side camera; "
+        "xy: flat in the spiral's plane, face up",
+    )
+    board_origin_mm: tuple[Finite, Finite, Finite] = Field(
+        (0.0, 0.0, 0.0), description="the board's origin (top-left inner corner) in the base frame"
+    )
+
+    @field_validator("inner_corners")
+    @classmethod
+    def _parity(cls, value: tuple[int, int]) -> tuple[int, int]:
+        cols, rows = value
+        if (cols - rows) % 2 == 0:
+            raise ValueError(
+                f"a board of {cols} × {rows} inner corners looks the same turned half round; "
+                f"use counts of different parity (e.g. {cols} × {rows + 1})"
+            )
+        return value
+
+
+def parse_board(text: str) -> Board:
+    """The ``board`` JSON, validated; :class:`Invalid` naming each bad field (``board.…``)."""
+    try:
+        return Board.model_validate_json(text)
+    except ValidationError as e:
+        parts = []
+        for item in e.errors():
+            where = ".".join(["board", *(str(p) for p in item["loc"])])
+            parts.append(f"{where}: {item['msg'].removeprefix('Value error, ')}")
+        raise Invalid("; ".join(parts)) from None
+
+
+# -- the ZIP --------------------------------------------------------------------------------
+
+
+def _image_header(data: bytes) -> tuple[str, int, int] | None:
+    """``(format, width, height)`` from a PNG's or JPEG's header, or None if it is neither."""
+    if data.startswith(_PNG) and data[12:16] == b"IHDR" and len(data) >= 24:
+        width, height = struct.unpack(">II", data[16:24])
+        return "PNG", width, height
+    if not data.startswith(b"\xff\xd8"):
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker in _JPEG_FRAMES:
+            if i + 9 > len(data):
+                return None
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return "JPEG", width, height
+        if marker in (0xD9, 0xDA):  # the image or its scan began before any frame header
+            return None
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
+def _shown(name: str) -> str:
+    return repr(name if len(name) <= 120 else name[:120] + "…")
+
+
+def _member_camera(name: str) -> str | None:
+    """Which camera's folder a member is in; None for entries to ignore. Invalid if neither."""
+    shown = _shown(name)
+    parts = name.split("/")
+    if (
+        "\x00" in name
+        or "\\" in name
+        or name.startswith("/")
+        or re.match(r"[A-Za-z]:", name)
+        or ".." in parts
+    ):
+        raise Invalid(f"images: member {shown} has an unsafe path (absolute or with '..')")
+    if name.endswith("/") or parts[0] == "__MACOSX" or parts[-1].startswith("."):
+        return None
+    if parts[0] not in CAMERAS or len(parts) < 2:
+        raise Invalid(
+            f"images: member {shown} is not in side/ or iso/ (the ZIP's top level holds the "
+            "folders side/ and iso/ of image files)"
+        )
+    if not parts[-1].lower().endswith(IMAGE_SUFFIXES):
+        raise Invalid(f"images: member {shown} is not a PNG or JPEG image (.png, .jpg, .jpeg)")
+    return parts[0]
+
+
+def _members(archive: zipfile.ZipFile, archive_bytes: int) -> dict[str, list[zipfile.ZipInfo]]:
+    """Each camera's image members, sorted by name; every limit of the module docstring."""
+    infos = archive.infolist()
+    if len(infos) > MAX_MEMBERS:
+        raise Invalid(f"images: the ZIP has {len(infos)} members, more than {MAX_MEMBERS}")
+    members: dict[str, list[zipfile.ZipInfo]] = {name: [] for name in CAMERAS}
+    for info in infos:
+        camera = _member_camera(info.filename)
+        if camera is None:
+            continue
+        name = _shown(info.filename)
+        if info.flag_bits & 0x1:
+            raise Invalid(f"images: member {name} is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise Invalid(
+                f"images: member {name} uses compression method {info.compress_type}; "
+                "use stored or deflate"
+            )
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise Invalid(
+                f"images: member {name} is {info.file_size} bytes uncompressed, more than "
+                f"{MAX_MEMBER_BYTES}"
+            )
+        if info.file_size > MAX_RATIO * max(info.compress_size, 1):
+            raise Invalid(
+                f"images: member {name} inflates from {info.compress_size} to {info.file_size} "
+                f"bytes, more than {MAX_RATIO} times (a zip bomb?)"
+            )
+        members[camera].append(info)
+    # members that overlap in the archive each look harmless; their sum does not
+    total = sum(info.file_size for info in infos)
+    if total > MAX_RATIO * max(archive_bytes, 1):
+        raise Invalid(
+            f"images: the ZIP's members add up to {total} bytes from {archive_bytes}, more than "
+            f"{MAX_RATIO} times its size (a zip bomb?)"
+        )
+    for found in members.values():
+        found.sort(key=lambda info: info.filename)
+    counts = {camera: len(found) for camera, found in members.items()}
+    if counts["side"] == 0 or counts["iso"] == 0:
+        raise Invalid(
+            f"images: the ZIP has {counts['side']} image(s) in side/ and {counts['iso']} in "
+            "iso/; both folders need the images of every pair"
+        )
+    if counts["side"] != counts["iso"]:
+        raise Invalid(
+            f"images: {counts['side']} images in side/ and {counts['iso']} in iso/; they pair "
+            "by sorted name, so both need the same number"
+        )
+    return members
+
+
+def _decode(archive: zipfile.ZipFile, info: zipfile.ZipInfo, pixels: int) -> np.ndarray:
+    """One member as an 8-bit grey image; ``pixels`` is the count decoded before it."""
+    name = _shown(info.filename)
+    try:
+        with archive.open(info) as member:
+            data = member.read(MAX_MEMBER_BYTES + 1)
+    except (zipfile.BadZipFile, zlib.error, EOFError) as e:
+        raise Invalid(f"images: member {name} cannot be read: {e}") from None
+    header = _image_header(data)
+    if header is None:
+        raise Invalid(f"images: member {name} is not a PNG or JPEG image")
+    kind, width, height = header
+    if width * height > MAX_IMAGE_PIXELS:
+        raise Invalid(
+            f"images: member {name} is {width}×{height} px, more than {MAX_IMAGE_PIXELS} pixels"
+        )
+    if pixels + width * height > MAX_TOTAL_PIXELS:
+        raise Invalid(f"images: the images have more than {MAX_TOTAL_PIXELS} pixels in all")
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise Invalid(f"images: member {name} cannot be decoded as a {kind} image")
+    return image
+
+
+def read_images(blobs: BlobStore, images_zip: UploadedFile) -> dict[str, tuple[list, list[str]]]:
+    """The upload's images per camera, in pair order, with their member names.
+
+    Returns
+    -------
+    dict
+        ``{"side": (images, names), "iso": (images, names)}``, images ``(H, W) uint8``.
+
+    Raises
+    ------
+    ServiceError
+        415 when the upload is not a ZIP; :class:`Invalid` (422) for every refusal of the
+        module docstring, naming the member.
+    """
+    out: dict[str, tuple[list, list[str]]] = {}
+    with blobs.open(images_zip.blob.digest) as file:
+        try:
+            archive = zipfile.ZipFile(file)
+        except (zipfile.BadZipFile, EOFError):
+            raise ServiceError("images: not a ZIP archive", 415) from None
+        with archive:
+            members = _members(archive, images_zip.blob.size)
+            pixels = 0
+            for camera in CAMERAS:
+                images = []
+                for info in members[camera]:
+                    images.append(_decode(archive, info, pixels))
+                    pixels += images[-1].size
+                out[camera] = (images, [info.filename for info in members[camera]])
+    return out
+
+
+# -- the calibrations -----------------------------------------------------------------------
+
+
+def _named(message: str, names: Mapping[str, list[str]]) -> str:
+    """A pipeline message with ``side_images[1, 3]`` written as the members' names."""
+
+    def members(match: re.Match) -> str:
+        camera, indices = match.group(1), match.group(2)
+        listed = names[camera]
+        return ", ".join(
+            listed[int(i)] if int(i) < len(listed) else f"{camera}_images[{i}]"
+            for i in indices.split(",")
+        )
+
+    return _IMAGE_LIST.sub(members, message)
+
+
+def _store(session: Session, cameras: Mapping[str, Camera], report: dict[str, Any]) -> Calibration:
+    calibration = Calibration(
+        id=str(uuid.uuid4()),
+        cameras={name: cameras[name].to_dict() for name in CAMERAS},
+        report=report,
+        created_at=utcnow(),
+    )
+    session.add(calibration)
+    session.flush()
+    return calibration
+
+
+def create_calibration(
+    session: Session, blobs: BlobStore, board_text: str, images_zip: UploadedFile
+) -> Calibration:
+    """A stereo calibration from a ZIP of checkerboard image pairs (module docstring).
+
+    Parameters
+    ----------
+    session : Session
+        Flushed, not committed: the caller owns the transaction.
+    blobs : BlobStore
+        Holds the upload.
+    board_text : str
+        The ``board`` JSON (:class:`Board`).
+    images_zip : UploadedFile
+        The ``images`` ZIP in the store.
+
+    Returns
+    -------
+    Calibration
+        ``cameras`` SPEC §5's object; ``report`` how it was made: ``source: "checkerboard"``,
+        the RMS figures (``rms_px``, ``per_image_rms_px``), ``pairs_used``, ``not_found``,
+        ``base_pair``, ``board``, the member ``images`` per camera in pair order and the ZIP's
+        ``images_digest``.
+
+    Raises
+    ------
+    Invalid
+        A bad board field (named), a refused ZIP or image (named), a base pair that is not a
+        pair, or a calibration that cannot be made (too few boards found, RMS over 1 px, …:
+        the pipeline's reason, with image names).
+    ServiceError
+        415 when ``images`` is not a ZIP.
+    """
+    board = parse_board(board_text)
+    images = read_images(blobs, images_zip)
+    names = {camera: images[camera][1] for camera in CAMERAS}
+    pairs = len(names["side"])
+    if board.base_pair >= pairs:
+        raise Invalid(f"board.base_pair: {board.base_pair} is not an image pair (0–{pairs - 1})")
+    try:
+        result = calibrate_stereo(
+            images["side"][0],
+            images["iso"][0],
+            board.inner_corners,
+            board.square_mm,
+            board.base_pair,
+            board_plane=board.board_plane,
+            board_origin_mm=board.board_origin_mm,
+        )
+    except CalibrationError as e:
+        raise Invalid(f"calibration: {_named(str(e), names)}") from None
+    report = {key: value for key, value in result.to_dict().items() if key != "cameras"}
+    report = {
+        "source": "checkerboard",
+        **report,
+        "images": names,
+        "images_digest": images_zip.blob.digest,
+    }
+    return _store(session, result.cameras, report)
+
+
+def import_anipose(session: Session, toml_text: str, side: str, iso: str) -> Calibration:
+    """A calibration from an anipose ``calibration.toml``, its cameras as they are.
+
+    The file's translations are read as mm and its world frame as the base frame
+    (:func:`pipeline.calibration.cameras_from_anipose_toml`); ``report`` says it was
+    imported (``source: "anipose"``) and which tables were the side and iso cameras.
+
+    Raises
+    ------
+    Invalid
+        ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field).
+    """
+    try:
+        cameras = cameras_from_anipose_toml(toml_text, side=side, iso=iso)
+    except CalibrationError as e:
+        raise Invalid(f"anipose_toml: {e}") from None
+    return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso})
+
+
+def get_calibration(session: Session, calibration_id: str) -> Calibration:
+    calibration = session.get(Calibration, calibration_id)
+    if calibration is None:
+        raise NotFound(f"no calibration {calibration_id}")
+    return calibration
