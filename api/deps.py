@@ -10,6 +10,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from services.context import Services
+from services.db import session_scope
 from services.experiments import ServiceError
 from services.models import Token
 from services.tokens import find_token
@@ -26,15 +27,8 @@ ServicesDep = Annotated[Services, Depends(get_services)]
 
 def get_session(services: ServicesDep) -> Iterator[Session]:
     """The request's session: committed when the route returns, rolled back if it raises."""
-    session = services.sessions()
-    try:
+    with session_scope(services.sessions) as session:
         yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
