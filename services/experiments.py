@@ -34,7 +34,7 @@ from services.models import (
 from services.runner import store_artifact, utcnow
 from services.stages import PIPELINE, stage_params
 from services.uploads import UploadedFile
-from services.video import VideoError, probe_video
+from services.video import VideoError, check_start
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 
@@ -87,7 +87,7 @@ def _cameras(session: Session, metadata: ExperimentMetadata) -> dict[str, Any]:
 
 def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int]) -> None:
     try:
-        probe_video(blobs.path(upload.blob.digest), expected_size=size)
+        check_start(blobs.path(upload.blob.digest), expected_size=size)
     except VideoError as e:
         reason = str(e).split(": ", 1)[-1]  # the path is the store's, not the client's
         status = 415 if reason.startswith("not a video") else 422

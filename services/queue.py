@@ -93,8 +93,16 @@ class Worker:
     def __init__(self, queue: Queue, requeue_s: float, sweep_s: float, threads: int) -> None:
         self.queue = queue
         self.requeue_s, self.sweep_s = requeue_s, sweep_s
+        # a SQLite queue is polled: Huey's default backoff lets an idle worker sleep up to
+        # 10 s before it looks again; a job should start within a second of its upload
         self.consumer = queue.huey.create_consumer(
-            workers=threads, worker_type="thread", periodic=False, check_worker_health=True
+            workers=threads,
+            worker_type="thread",
+            periodic=False,
+            check_worker_health=True,
+            initial_delay=0.1,
+            backoff=1.15,
+            max_delay=1.0,
         )
         self._stop = threading.Event()
         self._sweeper = threading.Thread(target=self._sweep, name="sweeper", daemon=True)

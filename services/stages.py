@@ -27,7 +27,7 @@ from pipeline.stages import (
 )
 from pipeline.stereo import camera_track_document
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
-from services.video import VideoError, probe_video, read_frames
+from services.video import VideoError, frame_count_hint, probe_video, read_frames
 
 
 def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
@@ -57,14 +57,14 @@ def track_camera(
 ) -> dict[str, Any]:
     """One camera's pixel track document, reading its video frame by frame."""
     size = params.side_size if camera == "side" else params.iso_size
-    try:
-        info = probe_video(path, expected_size=size)
-    except VideoError as e:
-        raise StageFailed(f"{camera} video: {e}") from None
+    # read_frames checks the size and the end itself; ingest has decoded the video whole
+    total = frame_count_hint(path)
     times: list[float] = []
 
+    described: list = []
+
     def images():
-        for frame in read_frames(path, expected_size=size):
+        for frame in read_frames(path, expected_size=size, described=described):
             times.append(frame.t_s)
             yield frame.image
 
@@ -74,16 +74,16 @@ def track_camera(
     try:
         if params.method == "marker":
             track = track_marker(
-                images(), params.hsv_low, params.hsv_high, progress=report, total=info.frame_count
+                images(), params.hsv_low, params.hsv_high, progress=report, total=total
             )
         else:
             initial = params.initial_tip_px_side if camera == "side" else params.initial_tip_px_iso
-            track = track_markerless(images(), initial, progress=report, total=info.frame_count)
+            track = track_markerless(images(), initial, progress=report, total=total)
     except VideoError as e:
         raise StageFailed(f"{camera} video: {e}") from None
     if params.interpolate_max_gap:
         track = interpolate_gaps(track, params.interpolate_max_gap, times)
-    return camera_track_document(camera, times, track, info.timestamps_source)
+    return camera_track_document(camera, times, track, described[0].timestamps_source)
 
 
 def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:

@@ -140,6 +140,11 @@ def probe_video(path: Path, expected_size: Sequence[int] | None = None) -> Video
     decoder = _Decoder(Path(path), expected_size, images=False)
     for _ in decoder:
         pass
+    return _info(decoder)
+
+
+def _info(decoder: _Decoder) -> VideoInfo:
+    """What a finished pass of ``decoder`` found."""
     return VideoInfo(
         path=decoder.path,
         frame_count=decoder.count,
@@ -152,8 +157,44 @@ def probe_video(path: Path, expected_size: Sequence[int] | None = None) -> Video
     )
 
 
-def read_frames(path: Path, expected_size: Sequence[int] | None = None) -> Iterator[VideoFrame]:
+def check_start(path: Path, expected_size: Sequence[int] | None = None) -> None:
+    """Check the start of a video only: it opens, two frames decode, the size is the camera's.
+
+    What an upload's probe needs before its job is queued, at the cost of two frames whatever
+    the video's length; the ``ingest`` stage decodes it whole (truncation shows only at the end).
+
+    Raises
+    ------
+    VideoError
+        Not a video, fewer than 2 decodable frames, or the wrong frame size.
+    """
+    frames = iter(_Decoder(Path(path), expected_size, images=False))
+    try:
+        for _ in range(2):
+            next(frames)
+    except StopIteration:  # the decoder raises its own reason at the end of a short video
+        pass
+    finally:
+        frames.close()
+
+
+def frame_count_hint(path: Path) -> int | None:
+    """The frame count the container declares (for progress), without decoding; None if none."""
+    capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    try:
+        count = capture.get(cv2.CAP_PROP_FRAME_COUNT) if capture.isOpened() else 0
+    finally:
+        capture.release()
+    return int(count) if math.isfinite(count) and count > 0 else None
+
+
+def read_frames(
+    path: Path, expected_size: Sequence[int] | None = None, *, described: list | None = None
+) -> Iterator[VideoFrame]:
     """Yield a video's frames with their times, one at a time.
+
+    ``described``, a list, receives the :class:`VideoInfo` of the video once its last frame is
+    read (a tracker reading the frames needs no separate probe for it).
 
     The checks of :func:`probe_video` are made as the frames come: a file that is not a video
     or has the wrong size raises before the first frame; one that is truncated or has fewer
@@ -175,8 +216,11 @@ def read_frames(path: Path, expected_size: Sequence[int] | None = None) -> Itera
     VideoError
         As :func:`probe_video`.
     """
-    for index, t_s, image in _Decoder(Path(path), expected_size, images=True):
+    decoder = _Decoder(Path(path), expected_size, images=True)
+    for index, t_s, image in decoder:
         yield VideoFrame(index, t_s, image)
+    if described is not None:
+        described.append(_info(decoder))
 
 
 class _Decoder:

@@ -1,0 +1,157 @@
+"""Tracking + triangulation against decoding alone, and peak memory against video length.
+
+    .venv/bin/python bench/bench_tracking.py
+
+1. Throughput. For each method (marker, markerless) at 640×480 and 1280×720, a 10 s, 30 fps
+   synthetic run of the 17 mm actuator at 1.5 V (``helixlab synth … --noise 2``). Timed: what
+   ``helixlab track`` does between reading the metadata and writing its files —
+   ``services.stages.track_camera`` for the side and then the iso video, then
+   ``pipeline.stereo.track_document`` — against the baseline of ``services.video.read_frames``
+   over the same two files, consumed and nothing else, in the same run; best of 3 each, the
+   two interleaved. The figure is baseline time / tracking time, so 1 would mean tracking
+   costs nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone over the
+   two files is printed beside it: ``track_camera`` calls it before reading the frames.
+2. Memory. Peak RSS of ``helixlab track`` on a 60 s run against a 6 s one (640×480, marker),
+   each a fresh subprocess whose own peak comes from ``os.wait4``'s rusage for that child
+   (``RUSAGE_CHILDREN`` would report the largest of every child so far, the renderers
+   included). Target: ratio ≤ 1.2. Absolute figures printed too.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline.calibration import cameras_from_metadata
+from pipeline.stereo import track_document
+from services.metadata import parse_metadata, stage_defaults
+from services.stages import stage_params, track_camera
+from services.video import probe_video, read_frames
+
+HELIXLAB = Path(sys.executable).with_name("helixlab")
+REPEATS = 3
+DURATION_S = 10.0
+SIZES = ("640x480", "1280x720")
+METHODS = ("marker", "markerless")
+RSS_DURATIONS_S = (6.0, 60.0)
+
+
+def synth(folder: Path, size: str, method: str, duration_s: float) -> Path:
+    args = [str(HELIXLAB), "synth", "--outer-diameter-mm", "17", "--voltage-v", "1.5"]
+    args += ["--out", str(folder), "--duration-s", f"{duration_s:g}", "--size", size]
+    args += ["--method", method, "--noise", "2"]
+    subprocess.run(args, check=True, capture_output=True, timeout=600)
+    return folder
+
+
+def decode(folder: Path) -> int:
+    """The baseline: every frame of both videos decoded and dropped."""
+    frames = 0
+    for name in ("side.mp4", "iso.mp4"):
+        for _ in read_frames(folder / name):
+            frames += 1
+    return frames
+
+
+def probe(folder: Path) -> None:
+    for name in ("side.mp4", "iso.mp4"):
+        probe_video(folder / name)
+
+
+def track(folder: Path) -> dict:
+    """What ``helixlab track`` does with the files (``services.cli.run_track``)."""
+    metadata = parse_metadata((folder / "metadata.json").read_bytes())
+    cameras = metadata.cameras.model_dump()
+    params = stage_params(stage_defaults(metadata, cameras))
+    documents = {
+        camera: track_camera(folder / f"{camera}.mp4", camera, params["track"], lambda f: None)
+        for camera in ("side", "iso")
+    }
+    triangulate = params["triangulate"]
+    return track_document(
+        documents["side"],
+        documents["iso"],
+        cameras_from_metadata(cameras),
+        iso_offset_s=triangulate.iso_offset_s,
+        max_rms_px=triangulate.max_rms_px,
+        max_lost_fraction=triangulate.max_lost_fraction,
+    )
+
+
+def timed(function, *args) -> tuple[float, object]:
+    start = time.perf_counter()
+    result = function(*args)
+    return time.perf_counter() - start, result
+
+
+def throughput(scratch: Path) -> None:
+    print(
+        f"tracking + triangulation of a {DURATION_S:g} s, 30 fps dual-camera run (17 mm, 1.5 V, "
+        f"noise 2) against decoding its two videos alone, best of {REPEATS}"
+    )
+    for size in SIZES:
+        for method in METHODS:
+            folder = synth(scratch / f"{method}-{size}", size, method, DURATION_S)
+            bare = tracked = probed = float("inf")
+            frames, document = 0, None
+            for _ in range(REPEATS):
+                seconds, frames = timed(decode, folder)
+                bare = min(bare, seconds)
+                seconds, document = timed(track, folder)
+                tracked = min(tracked, seconds)
+                probed = min(probed, timed(probe, folder)[0])
+            quality = document["quality"]
+            verdict = "passed" if quality["passed"] else "failed: " + "; ".join(quality["reasons"])
+            print(f"  {method:10s} {size:>9s}: {frames} frames (both videos), quality {verdict}")
+            print(
+                f"    decode alone {bare:6.2f} s ({frames / bare:5.0f} frames/s, baseline); "
+                f"track + triangulate {tracked:6.2f} s ({frames / tracked:5.0f} frames/s)"
+            )
+            print(
+                f"    ratio decode / track {bare / tracked:5.2f}  (target >= 0.8); "
+                f"probe_video of both files alone {probed:5.2f} s"
+            )
+
+
+def peak_rss_kib(folder: Path, out: Path) -> int:
+    """Peak RSS of one ``helixlab track`` subprocess, KiB (Linux's ``ru_maxrss`` unit)."""
+    args = [str(HELIXLAB), "track", "--side", str(folder / "side.mp4")]
+    args += ["--iso", str(folder / "iso.mp4"), "--metadata", str(folder / "metadata.json")]
+    args += ["--out", str(out)]
+    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # wait4 reaps it and gives that child's own rusage; Popen must not wait for it again
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    error = process.stderr.read().decode(errors="replace")
+    process.stderr.close()
+    if process.returncode != 0:
+        raise RuntimeError(f"helixlab track exited with {process.returncode}: {error}")
+    return usage.ru_maxrss
+
+
+def memory(scratch: Path) -> None:
+    peaks = {}
+    for duration_s in RSS_DURATIONS_S:
+        folder = synth(scratch / f"rss-{duration_s:g}s", "640x480", "marker", duration_s)
+        peaks[duration_s] = peak_rss_kib(folder, folder / "track")
+    short, long = (peaks[d] / 1024 for d in RSS_DURATIONS_S)
+    print(
+        "peak RSS of `helixlab track` (a fresh process each, 640x480, marker): "
+        f"{RSS_DURATIONS_S[1]:g} s video {long:6.1f} MiB, {RSS_DURATIONS_S[0]:g} s video "
+        f"{short:6.1f} MiB (baseline, same run)"
+    )
+    print(f"  ratio {long / short:.2f}  (target <= 1.2)")
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory(prefix="helixlab-bench-") as scratch:
+        throughput(Path(scratch))
+        memory(Path(scratch))
+
+
+if __name__ == "__main__":
+    main()
