@@ -167,26 +167,6 @@ def test_sweep_removes_only_stale_temporary_files(store):
     assert BlobStore(store.root / "never-written").sweep_temporary(older_than_s=0) == 0
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 1 MiB tmpfs; skipped where this process may not mount."""
-    mountpoint = tmp_path / "tiny"
-    mountpoint.mkdir()
-    try:
-        mounted = subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mountpoint)],
-            capture_output=True,
-        )
-    except FileNotFoundError:
-        pytest.skip("no mount command")
-    if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
-    try:
-        yield mountpoint
-    finally:
-        subprocess.run(["umount", str(mountpoint)], check=True)
-
-
 def test_a_full_disk_is_reported_and_loses_nothing(tiny_disk):
     store = BlobStore(tiny_disk / "blobs")
     earlier = store.put_bytes(b"an earlier video")

@@ -29,11 +29,8 @@ def helixlab(*args: str | Path) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.fixture(scope="module", params=sorted(p.name for p in EXAMPLES.glob("*mm")))
-def example(request, tmp_path_factory):
-    """The README's run command on one bundled example."""
-    case = EXAMPLES / request.param
-    out = tmp_path_factory.mktemp("model") / request.param
+def model(case: Path, out: Path) -> None:
+    """``helixlab model`` on one bundled example, as the README gives it."""
     result = helixlab(
         "model",
         "--actuator",
@@ -46,6 +43,13 @@ def example(request, tmp_path_factory):
         out,
     )
     assert result.returncode == 0, result.stderr
+
+
+@pytest.fixture(scope="module", params=sorted(p.name for p in EXAMPLES.glob("*mm")))
+def example(request, tmp_path_factory):
+    case = EXAMPLES / request.param
+    out = tmp_path_factory.mktemp("model") / request.param
+    model(case, out)
     return case, out
 
 
@@ -89,18 +93,7 @@ def test_meshes_are_printable(example):
 def test_model_is_byte_identical_when_run_again(example, tmp_path):
     case, out = example
     again = tmp_path / "again"
-    result = helixlab(
-        "model",
-        "--actuator",
-        case / "actuator.json",
-        "--tip",
-        case / "tip.csv",
-        "--voltage-v",
-        "1.5",
-        "--out",
-        again,
-    )
-    assert result.returncode == 0, result.stderr
+    model(case, again)
     for name in OUTPUTS:
         assert (again / name).read_bytes() == (out / name).read_bytes(), name
 

@@ -422,25 +422,13 @@ def test_display_filename_is_always_printable_short_and_flat(raw):
 
 
 @pytest.fixture
-def tiny_server(tmp_path):
+def tiny_server(tmp_path, tiny_disk):
     """A server whose store is a 1 MiB tmpfs; skipped where this process may not mount."""
-    mountpoint = tmp_path / "tiny"
-    mountpoint.mkdir()
-    try:
-        mounted = subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mountpoint)],
-            capture_output=True,
-        )
-    except FileNotFoundError:
-        pytest.skip("no mount command")
-    if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
-    server = Server(mountpoint / "blobs", tmp_path / "server.log")
+    server = Server(tiny_disk / "blobs", tmp_path / "server.log")
     try:
         yield server
     finally:
         server.close()
-        subprocess.run(["umount", str(mountpoint)], check=True)
 
 
 def test_a_full_or_read_only_store_is_reported_and_loses_nothing(tiny_server):
