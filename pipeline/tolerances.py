@@ -118,6 +118,30 @@ class Tolerances:
     # how far the tip may be from its predicted position, px, beyond LK's own reach: sets
     # the size of the crops LK works on
     lk_margin_px: int = 12
+    # markerless surface alignment (sizes in px for 640×480, scaled with the frame): half-size
+    # of the template around the tip, and σ of the Gaussian that weighs it down away from
+    # the tip: a strip end 25–35 px wide fits in it
+    surface_half_px: int = 20
+    surface_sigma_px: float = 10.0
+    # the tip's surface is the pixels within this many grey levels of the tip's own level,
+    # after a blur of this σ, and this many px around them (its outline): 4 levels is twice
+    # the noise of the synthetic videos and a third of the step to the strip's other faces.
+    # Over 17 synthetic runs (3 diameters, 3 voltages, 3 seeds, 10 s runs at 640×480 and
+    # 1280×720) the settings here gave a 3D RMS of 0.73 % of the diameter on average, 1.14 %
+    # at worst; 3 levels 0.89 % and 3.6 %, 5 levels 0.78 % and 1.27 %, a rim of 2 px 1.18 %
+    # and 3.8 %
+    surface_grey_levels: float = 4.0
+    surface_blur_px: float = 1.0
+    surface_rim_px: int = 3
+    # Gauss–Newton steps of the alignment at most, and the step below which it stops, px
+    surface_iterations: int = 20
+    surface_epsilon_px: float = 1e-3
+    # the surface is taken afresh from the frame once the aligned one correlates less than
+    # this with it (weighted; 0.95 and 0.98 did a little worse on the runs above); a frame
+    # whose alignment correlates less than the floor is not the tip (a covered tip measured
+    # 0.3–0.6, the synthetic runs at least 0.9)
+    surface_renew_ncc: float = 0.97
+    surface_min_ncc: float = 0.8
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
     # and the half-size of the search window around the prediction once locked on, px
     template_half_px: int = 10

@@ -7,8 +7,10 @@ sequence that returns a :class:`Track`:
   as the best blob of pixels in an HSV range inside a search window around its predicted
   position; its sub-pixel centre is the chroma-weighted centroid of the blob and its rim.
 - ``markerless`` (:class:`MarkerlessTracker`, :func:`track_markerless`): from the tip's pixel
-  in the first frame, pyramidal Lucas–Kanade against a key frame, checked forward–backward,
-  and re-detection by template matching when the check fails.
+  in the first frame, a guess by pyramidal Lucas–Kanade checked forward–backward, then the
+  tip's own surface (the pixels of its grey level about it, not the background) of a key
+  frame aligned to the frame over a turn and a shift, and re-detection by template matching
+  when the alignment is not the tip's.
 
 Frames are BGR ``uint8`` images ``(height, width, 3)``, as OpenCV decodes them. Positions are
 OpenCV pixel coordinates ``(u, v)`` = (column, row), with integer values at pixel centres.
@@ -39,6 +41,8 @@ PROGRESS_EVERY = 16
 
 _HUE_MAX = 179  # OpenCV's 8-bit hue is degrees / 2
 _MID_GREY = 128.0
+#: the frame size, width and height, px, that the markerless surface's sizes in TOL are for
+_SURFACE_FRAME = (640, 480)
 
 
 @dataclass(frozen=True, eq=False)
@@ -272,20 +276,40 @@ class MarkerTracker:
 
 
 class MarkerlessTracker:
-    """The tip's own texture, frame after frame, from its pixel in the first frame.
+    """The tip's own surface, frame after frame, from its pixel in the first frame.
 
-    Each frame the tip is followed by pyramidal Lucas–Kanade from a key frame (the first, at
-    first) and checked by tracking back: a step whose forward–backward error is over
-    ``TOL.lk_fb_max_px`` is refused. Following the key frame rather than the previous frame
-    keeps frame-to-frame errors from adding up into drift. When the key frame's step is
-    refused (the tip has turned or changed its look), the step from the previous frame is
-    tried, and when it passes the current frame becomes the key. When both are refused, the
-    tip is re-detected by template matching (normalised cross-correlation with a patch of the
-    last good frame, inside a search window around the prediction that widens with each lost
-    frame), refined to sub-pixel by a parabola through the peak and then by Lucas–Kanade; a
-    peak under ``TOL.template_min_score`` leaves the frame lost.
+    A strip's end on a still background is where plain Lucas–Kanade fails: a window centred
+    on the tip is half background, whose texture stays put, and half strip, whose end edge
+    gives no hold along itself, so the track slides along the end and lags the motion (8–19
+    px within a second on the synthetic videos). This tracker aligns instead only the tip's
+    surface: the pixels whose grey level, smoothed, is within ``TOL.surface_grey_levels`` of
+    the tip's own, with ``TOL.surface_rim_px`` around them for their outline, weighed by a
+    Gaussian of σ ``TOL.surface_sigma_px`` about the tip. On a strip's end that is the end
+    face (or the strip itself where the end is black throughout), not the background behind
+    it nor the strip's other faces, whose motions differ. Those sizes are for 640×480 and
+    scale with the frame (the same scene filmed at 1280×720 is 1.5 times larger in pixels).
 
-    LK works on crops of a fixed size around the prediction, grey only there.
+    Each frame:
+
+    1. a guess: pyramidal Lucas–Kanade from the last frame where the tip was found, checked
+       by tracking back (a step whose forward–backward error is over ``TOL.lk_fb_max_px`` is
+       refused), else the last position plus the last frame's motion;
+    2. the surface of the key frame (the first, at first) is aligned to the frame from the
+       guess by inverse-compositional Gauss–Newton (Baker & Matthews) over a rotation, a
+       translation and a gain and offset of the grey levels (so that brightness drifts and
+       the end's turning are followed); the tip is where the alignment puts the key's tip;
+    3. an alignment whose weighted correlation with the surface is under
+       ``TOL.surface_min_ncc`` is not the tip: the tip is re-detected by template matching
+       (normalised cross-correlation with a patch of the last good frame, inside a window
+       around the prediction that widens with each lost frame, refined to sub-pixel by a
+       parabola through the peak, then aligned as above); a peak under
+       ``TOL.template_min_score``, or an alignment under the floor, leaves the frame lost;
+    4. once the aligned surface correlates less than ``TOL.surface_renew_ncc`` with the key,
+       the current frame becomes the key, its surface's grey level carried over by the
+       alignment's gain and offset rather than read again at a tip that may be a pixel off.
+
+    Aligning to a key frame rather than to the previous frame keeps errors from adding up
+    into drift while the surface looks the same.
 
     Parameters
     ----------
@@ -310,8 +334,11 @@ class MarkerlessTracker:
             "flags": cv2.OPTFLOW_USE_INITIAL_FLOW,
         }
         self._side = 2 * TOL.template_half_px + 1
-        self._key: _Crop | None = None  # the frame LK starts from
+        self._scale = 1.0  # of the surface's sizes, set by the first frame's size
+        self._surface_half = 0
         self._good: _Crop | None = None  # the last frame where the tip was found
+        self._key: _Surface | None = None  # the surface aligned to each frame
+        self._angle = 0.0  # the key's turn into the last frame, rad
         self._last = self._initial
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
@@ -329,14 +356,21 @@ class MarkerlessTracker:
         px : (2,) float, px
             Tip position, NaN when lost.
         confidence : float in [0, 1]
-            ``1 − ½ · fb / TOL.lk_fb_max_px`` for a Lucas–Kanade step with forward–backward
-            error ``fb``; the correlation peak for a re-detection; 1 for the first frame
+            Weighted correlation of the aligned surface with the key's; 1 for the first frame
             (the given position); 0 when lost.
         """
         if self._key is None:
             crop = self._crop(image, self._initial)
             crop.tip = self._initial
-            self._key = self._good = crop
+            self._good = crop
+            height, width = image.shape[:2]
+            self._scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+            # the crop holds the template turned by any angle, and the guess's margin
+            self._surface_half = math.ceil(
+                self._scale * (math.sqrt(2) * TOL.surface_half_px + TOL.lk_margin_px)
+            )
+            grey, origin = self._grey(image, self._initial)
+            self._key = _Surface(grey, origin, self._initial, self._scale)
             return np.array(self._initial), 1.0
         prediction = (
             self._last[0] + self._velocity[0] * self._since,
@@ -344,11 +378,8 @@ class MarkerlessTracker:
         )
         if self._since == 1:
             crop = self._crop(image, prediction)
-            found = self._step(self._key, crop, prediction)
-            if found is None:
-                found = self._step(self._good, crop, prediction)
-                if found is not None:
-                    self._key = crop
+            step = self._step(self._good, crop, prediction)
+            found = self._align(image, prediction if step is None else step)
             if found is not None:
                 return self._found(crop, *found)
         return self._redetect(image, prediction)
@@ -360,15 +391,24 @@ class MarkerlessTracker:
         u0 = min(max(round(centre[0]) - self._half, 0), width - side_u)
         v0 = min(max(round(centre[1]) - self._half, 0), height - side_v)
         grey = cv2.cvtColor(image[v0 : v0 + side_v, u0 : u0 + side_u], cv2.COLOR_BGR2GRAY)
-        # LK matches grey levels, and a brightness change between the key frame and this one
-        # pulls it off the tip (0.4 px RMS at +80 grey levels); crops brought to one mean
-        # level hold it off (0.14 px), and are what the key frame and every step compare
+        # LK matches grey levels, and a brightness change between the last good frame and
+        # this one pulls it off the tip; crops brought to one mean level hold it off
         mean = cv2.mean(grey)[0]
         grey = cv2.addWeighted(grey, 1.0, grey, 0.0, _MID_GREY - mean)
         return _Crop(grey, u0, v0)
 
+    def _grey(self, image: np.ndarray, centre: tuple[float, float]):
+        """The float grey crop the surface is aligned in, and its top-left pixel in the frame."""
+        height, width = image.shape[:2]
+        half = self._surface_half
+        side_u, side_v = min(2 * half + 1, width), min(2 * half + 1, height)
+        u0 = min(max(round(centre[0]) - half, 0), width - side_u)
+        v0 = min(max(round(centre[1]) - half, 0), height - side_v)
+        grey = cv2.cvtColor(image[v0 : v0 + side_v, u0 : u0 + side_u], cv2.COLOR_BGR2GRAY)
+        return grey.astype(np.float32), (u0, v0)
+
     def _step(self, source: _Crop, target: _Crop, guess: tuple[float, float]):
-        """LK from ``source``'s tip to ``target``, checked back: ``(u, v), confidence`` or None."""
+        """LK from ``source``'s tip to ``target``, checked back: the tip (u, v) or None."""
         start = np.array(
             [[[source.tip[0] - source.u0, source.tip[1] - source.v0]]], dtype=np.float32
         )
@@ -384,15 +424,39 @@ class MarkerlessTracker:
         if not status[0, 0]:
             return None
         u, v = ahead[0, 0].tolist()
-        back_u, back_v = (back - start)[0, 0].tolist()
-        fb = math.hypot(back_u, back_v)
         height, width = target.grey.shape
-        if fb > TOL.lk_fb_max_px or not (0 <= u <= width - 1 and 0 <= v <= height - 1):
+        if math.hypot(*(back - start)[0, 0].tolist()) > TOL.lk_fb_max_px or not (
+            0 <= u <= width - 1 and 0 <= v <= height - 1
+        ):
             return None
-        return (u + target.u0, v + target.v0), 1.0 - 0.5 * fb / TOL.lk_fb_max_px
+        return u + target.u0, v + target.v0
+
+    def _align(self, image: np.ndarray, guess: tuple[float, float]):
+        """The key's surface aligned to the frame from ``guess``: (tip, correlation) or None.
+
+        None when the aligned surface correlates less than ``TOL.surface_min_ncc`` with the
+        key's, or puts the tip outside the frame. Renews the key when it correlates less than
+        ``TOL.surface_renew_ncc``.
+        """
+        grey, origin = self._grey(image, guess)
+        key = self._key
+        start = (guess[0] - origin[0], guess[1] - origin[1])
+        angle, (u, v), gain, offset, ncc = key.align(grey, self._angle, start)
+        tip = (u + origin[0], v + origin[1])
+        height, width = image.shape[:2]
+        # written so that NaN (an alignment gone astray) is refused too
+        if not (
+            ncc >= TOL.surface_min_ncc and 0 <= tip[0] <= width - 1 and 0 <= tip[1] <= height - 1
+        ):
+            return None
+        self._angle = angle
+        if ncc < TOL.surface_renew_ncc:
+            self._key = _Surface(grey, origin, tip, self._scale, gain * key.level + offset)
+            self._angle = 0.0
+        return tip, ncc
 
     def _redetect(self, image: np.ndarray, prediction: tuple[float, float]):
-        """Template matching around the prediction, refined; the frame is lost without a peak."""
+        """Template matching around the prediction, aligned; the frame is lost without a peak."""
         height, width = image.shape[:2]
         half = TOL.template_window_px * TOL.window_growth ** (self._since - 1)
         half += TOL.template_half_px
@@ -416,12 +480,10 @@ class MarkerlessTracker:
             u0 + iu + du + TOL.template_half_px,
             v0 + iv + dv + TOL.template_half_px,
         )
-        crop = self._crop(image, centre)
-        refined = self._step(self._good, crop, centre)
-        if refined is not None:
-            centre = refined[0]
-        self._key = crop
-        return self._found(crop, centre, peak)
+        found = self._align(image, centre)
+        if found is None:
+            return self._lose()
+        return self._found(self._crop(image, found[0]), *found)
 
     def _found(self, crop: _Crop, centre: tuple[float, float], confidence: float):
         crop.tip = centre
@@ -436,6 +498,133 @@ class MarkerlessTracker:
     def _lose(self) -> tuple[np.ndarray, float]:
         self._since += 1
         return np.full(2, np.nan), 0.0
+
+
+class _Surface:
+    """The tip's surface in a key frame, ready to be aligned to other frames.
+
+    Holds the template (the key frame's grey levels about the tip, ``2·half + 1`` square with
+    ``half`` = ``scale · TOL.surface_half_px``), the weight of each of its pixels, and what
+    inverse-compositional Gauss–Newton precomputes from them: the steepest-descent images of
+    the rotation about the tip, the translation and the gain and offset of the grey levels,
+    and the solve that turns a residual into a step of all five.
+
+    Parameters
+    ----------
+    grey : (H, W) float32
+        Grey crop of the key frame.
+    origin : (2,) int
+        The crop's top-left pixel in the frame.
+    tip : (2,) float, px
+        The tip in the frame.
+    scale : float
+        Of the surface's sizes in ``TOL`` (for 640×480): the frame's size over that.
+    level : float, grey levels, optional
+        The grey level of the tip's surface in the key frame; by default the median of the
+        smoothed 3×3 pixels at the tip.
+    """
+
+    __slots__ = ("_half", "_solve", "level", "template", "weights")
+
+    def __init__(
+        self, grey: np.ndarray, origin, tip, scale: float, level: float | None = None
+    ) -> None:
+        half = round(scale * TOL.surface_half_px)
+        side = 2 * half + 1
+        centre = (tip[0] - origin[0], tip[1] - origin[1])
+        template = cv2.getRectSubPix(grey, (side, side), centre)
+        smooth = cv2.GaussianBlur(template, (0, 0), scale * TOL.surface_blur_px)
+        if level is None:
+            level = float(np.median(smooth[half - 1 : half + 2, half - 1 : half + 2]))
+        surface = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
+        rim = 2 * round(scale * TOL.surface_rim_px) + 1
+        surface = cv2.dilate(surface, np.ones((rim, rim), np.uint8))
+        offsets = np.arange(-half, half + 1, dtype=np.float32)
+        x, y = np.meshgrid(offsets, offsets)
+        weights = surface * np.exp(-0.5 * (x * x + y * y) / (scale * TOL.surface_sigma_px) ** 2)
+        # Sobel's 3×3 kernel is 8 times the derivative
+        gx = cv2.Sobel(template, cv2.CV_32F, 1, 0, ksize=3) / 8
+        gy = cv2.Sobel(template, cv2.CV_32F, 0, 1, ksize=3) / 8
+        descent = np.stack(
+            [gx, gy, x * gy - y * gx, template, np.ones_like(template)], axis=-1, dtype=np.float64
+        ).reshape(-1, 5)
+        weighted = descent * weights.reshape(-1, 1)
+        # pinv: a surface without contrast along some direction leaves that step at 0
+        self._solve = (np.linalg.pinv(weighted.T @ descent) @ weighted.T).astype(np.float32)
+        self.level = float(level)
+        self.template = template
+        self.weights = weights
+        self._half = half
+
+    def align(self, grey: np.ndarray, angle: float, tip):
+        """Align the surface to a crop of another frame, from a turn and a tip position.
+
+        Parameters
+        ----------
+        grey : (H, W) float32
+            Grey crop of the frame.
+        angle : float, rad
+            The surface's turn to start from.
+        tip : (2,) float, px
+            Where to start the tip from, in the crop.
+
+        Returns
+        -------
+        angle : float, rad
+        tip : (2,) float, px
+            In the crop.
+        gain, offset : float
+            Grey levels of the frame ≈ gain · key's + offset, on the surface.
+        ncc : float
+            Weighted correlation of the aligned frame with the key's surface.
+        """
+        u, v = float(tip[0]), float(tip[1])
+        gain, offset = 1.0, 0.0
+        for _ in range(TOL.surface_iterations):
+            sampled = self._sample(grey, angle, u, v)
+            residual = sampled - (gain * self.template + offset)
+            du, dv, dangle, dgain, doffset = (self._solve @ residual.reshape(-1)).tolist()
+            gain += dgain
+            offset += doffset
+            # inverse composition: the frame's warp is followed by the inverse of the step,
+            # a turn by −dangle about the tip after moving it by (−du, −dv) in its own axes
+            c, s = math.cos(angle), math.sin(angle)
+            cd, sd = math.cos(dangle), math.sin(dangle)
+            back_u, back_v = -(cd * du + sd * dv), sd * du - cd * dv
+            u += c * back_u - s * back_v
+            v += s * back_u + c * back_v
+            angle -= dangle
+            if math.hypot(du, dv) < TOL.surface_epsilon_px:
+                break
+        sampled = self._sample(grey, angle, u, v)
+        return angle, (u, v), gain, offset, _weighted_ncc(sampled, self.template, self.weights)
+
+    def _sample(self, grey: np.ndarray, angle: float, u: float, v: float) -> np.ndarray:
+        """The crop seen through the warp: template pixel (x, y) from R(angle)·(x, y) + tip."""
+        half = self._half
+        c, s = math.cos(angle), math.sin(angle)
+        warp = np.array([[c, -s, u - half * (c - s)], [s, c, v - half * (s + c)]], dtype=np.float64)
+        side = 2 * half + 1
+        return cv2.warpAffine(
+            grey,
+            warp,
+            (side, side),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+
+
+def _weighted_ncc(a: np.ndarray, b: np.ndarray, weights: np.ndarray) -> float:
+    """Normalised cross-correlation of two images, each pixel weighed."""
+    total = float(weights.sum())
+    if total <= 0:
+        return 0.0
+    da = a - float((weights * a).sum()) / total
+    db = b - float((weights * b).sum()) / total
+    denominator = math.sqrt(float((weights * da * da).sum()) * float((weights * db * db).sum()))
+    if denominator <= 0:
+        return 0.0
+    return float((weights * da * db).sum()) / denominator
 
 
 class _Crop:

@@ -113,11 +113,6 @@ def test_marker_with_noise_within_0_6_px_and_half_a_percent(noisy):
     assert rms(e["tip_mm"]) <= 0.005 * diameter
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 3 is open on this: markerless tracking slides along the strip's end once it "
-    "moves (3D RMS 2.2-2.9 % of the diameter on these clips, target 2 %)",
-)
 @pytest.mark.parametrize("diameter", DIAMETERS, ids=lambda d: f"{d:g}mm")
 def test_markerless_within_two_percent(diameter, tmp_path):
     folder = synth(tmp_path, diameter, "--method", "markerless", "--noise", "2")

@@ -3,8 +3,10 @@
 The clips are made here, not by the synthetic renderer: a light, mildly textured background, a
 dark strip curving from a clamp to the tip, and at the tip either a red dot (marker) or a
 textured disc that turns as it goes (markerless), moving along a smooth path at sub-pixel
-positions. Dot and disc are anti-aliased by supersampling their coverage of each pixel, so the
-truth is exact; they are then written through OpenCV's MPEG-4 encoder and decoded again.
+positions; and, for markerless tracking, the plain end of a dark strip that rests, then moves
+and turns, its tip the middle of its end edge. Dot, disc and strip end are anti-aliased by
+supersampling their coverage of each pixel, so the truth is exact; they are then written
+through OpenCV's MPEG-4 encoder and decoded again.
 """
 
 from __future__ import annotations
@@ -136,6 +138,43 @@ def markerless_frames(
         yield finish(image, i, frames, drift, sigma, rng)
 
 
+STRIP_WIDTH, STRIP_LENGTH, STRIP_GREY = 26.0, 70.0, 50.0
+
+
+def strip_end_path(frames: int = FRAMES) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, 2) px and (frames,) rad: the strip end's tip and the direction it points in.
+
+    Still for half a second, then an eased move of about 100 px that turns it by 50°.
+    """
+    t = np.arange(frames) / FPS
+    s = np.clip((t - 0.5) / 2.5, 0.0, 1.0)
+    ease = s * s * (3 - 2 * s)
+    u = WIDTH * (0.55 + 0.12 * ease + 0.02 * np.sin(2 * np.pi * ease))
+    v = HEIGHT * (0.45 + 0.15 * ease)
+    return np.stack([u, v], axis=1), np.radians(-10.0 + 50.0 * ease)
+
+
+def strip_end_frames(frames=FRAMES, *, sigma=0.0, seed=0):
+    """BGR frames of a dark strip's end (:func:`strip_end_path`) over a textured background."""
+    rng = np.random.default_rng(seed)
+    still = background(WIDTH, HEIGHT, rng)
+    tips, angles = strip_end_path(frames)
+    half = int(STRIP_LENGTH) + 2
+    for i, (tip, angle) in enumerate(zip(tips, angles, strict=True)):
+        image = still.copy()
+
+        def strip(du, dv, angle=angle):
+            along = math.cos(angle) * du + math.sin(angle) * dv
+            across = -math.sin(angle) * du + math.cos(angle) * dv
+            inside = (along <= 0) & (along >= -STRIP_LENGTH) & (np.abs(across) <= STRIP_WIDTH / 2)
+            return [inside.astype(np.float32)]
+
+        u0, v0, (cover,) = supersampled(strip, tip, half)
+        block = image[v0 : v0 + 2 * half, u0 : u0 + 2 * half]
+        block[:] = (1 - cover[:, :, None]) * block + cover[:, :, None] * STRIP_GREY
+        yield finish(image, i, frames, 0.0, sigma, rng)
+
+
 def encoded(tmp_path_factory, name: str, frames) -> list[np.ndarray]:
     """The frames written to an MP4 and decoded again."""
     path = tmp_path_factory.mktemp("clips") / f"{name}.mp4"
@@ -261,6 +300,17 @@ def test_markerless_loses_a_covered_tip_and_finds_it_again(tmp_path_factory):
     assert track.lost[list(HIDDEN)].all()
     assert not track.lost[SEEN].any()
     assert rms_px(track, TRUTH, SEEN) <= 1.0
+
+
+def test_markerless_follows_a_turning_strip_end_to_1_px_rms(tmp_path_factory):
+    # a window on the tip is half still background, half strip without hold along its end
+    # edge: Lucas–Kanade alone slid along the end here (5.3 px RMS, 7.7 px at the end)
+    frames = encoded(tmp_path_factory, "strip_end", strip_end_frames(sigma=2.0))
+    truth, _ = strip_end_path()
+    track = track_markerless(frames, truth[0])
+    assert not track.lost.any()
+    assert rms_px(track, truth) <= 1.0
+    assert track.confidence.min() >= 0.5
 
 
 def test_a_bad_initial_position_is_refused():
