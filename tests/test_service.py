@@ -231,11 +231,17 @@ def test_refusals_are_json_with_the_right_status_and_lose_nothing(service, tmp_p
 def test_openapi_documents_the_routes_and_their_shapes(service):
     server, _, _, _ = service
     spec = server.client.get(server.url + "/openapi.json").json()
-    for path in ("/api/v1/experiments", "/api/v1/jobs/{job_id}", "/api/v1/models",
-                 "/api/v1/comparisons", "/api/v1/experiments/{experiment_id}/fit"):
+    for path in (
+        "/api/v1/experiments",
+        "/api/v1/jobs/{job_id}",
+        "/api/v1/models",
+        "/api/v1/comparisons",
+        "/api/v1/experiments/{experiment_id}/fit",
+    ):
         assert path in spec["paths"], path
     assert {"FitOut", "TrackOut", "ReconstructionOut", "JobOut"} <= set(
-        spec["components"]["schemas"])
+        spec["components"]["schemas"]
+    )
 
 
 def test_tokens_are_stored_hashed(service):
