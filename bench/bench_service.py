@@ -190,17 +190,6 @@ def decode_seconds(run: Path) -> float:
     return best
 
 
-def wait_job(server: Server, job_id: str, poll_s: float, timeout_s: float = 600) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        job = server.client.get(f"/jobs/{job_id}").json()
-        if job["status"] in ("succeeded", "failed"):
-            return job
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"job {job_id} still {job['status']} after {timeout_s:g} s")
-        time.sleep(poll_s)
-
-
 def one_job(server: Server, runs: list[Path]) -> None:
     print(
         "2. end-to-end job of a 10 s, 30 fps, 640x480 dual-camera run (17 mm, 1.5 V, marker): "
@@ -214,7 +203,7 @@ def one_job(server: Server, runs: list[Path]) -> None:
             server, run / "side.mp4", run / "iso.mp4", (run / "metadata.json").read_text()
         )
         posted = time.perf_counter() - start
-        job = wait_job(server, response.json()["job_id"], 0.2)
+        job = server.wait(response.json()["job_id"], timeout=600, poll_s=0.2)
         seconds = time.perf_counter() - start
         provenance = server.client.get(
             f"/experiments/{response.json()['experiment_id']}/provenance"
@@ -240,7 +229,7 @@ def fill(server: Server, run: Path, have: int) -> int:
         metadata["label"] = f"bench copy {len(jobs)}"
         response = post(server, run / "side.mp4", run / "iso.mp4", json.dumps(metadata))
         jobs.append(response.json()["job_id"])
-    statuses = [wait_job(server, job_id, 0.2)["status"] for job_id in jobs]
+    statuses = [server.wait(job_id, timeout=600, poll_s=0.2)["status"] for job_id in jobs]
     seconds = time.monotonic() - start
     failed = len(statuses) - statuses.count("succeeded")
     print(

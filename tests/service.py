@@ -62,7 +62,7 @@ class Server:
                 headers=headers,
             )
 
-    def wait(self, job_id: str, timeout: float = 300) -> dict:
+    def wait(self, job_id: str, timeout: float = 300, poll_s: float = 0.3) -> dict:
         deadline = time.monotonic() + timeout
         while True:
             job = self.client.get(f"/jobs/{job_id}").json()
@@ -70,7 +70,7 @@ class Server:
                 return job
             if time.monotonic() > deadline:
                 raise TimeoutError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
-            time.sleep(0.3)
+            time.sleep(poll_s)
 
     def stop(self) -> None:
         self.client.close()
