@@ -3,6 +3,12 @@
 # with `helixlab migrate` (docker-compose.yml runs all three from it).
 # Docker cannot run on the machines helixlab is developed on: this file has not been built
 # there. tests/test_compose.py keeps it in step with docker-compose.yml and the settings.
+# the web page's three.js comes from the npm registry, pinned by tools/web/package-lock.json
+FROM node:20-slim AS web
+WORKDIR /web
+COPY tools/web/package.json tools/web/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+
 FROM python:3.11-slim
 
 # HELIXLAB_DATA_DIR: nothing should land in the data folder once DATABASE_URL, REDIS_URL and
@@ -28,7 +34,10 @@ COPY api ./api
 COPY pipeline ./pipeline
 COPY services ./services
 COPY migrations ./migrations
-RUN pip install --no-deps -e . \
+COPY tools/web ./tools/web
+COPY --from=web /web/node_modules ./tools/web/node_modules
+RUN python tools/web/build.py && rm -r tools/web/node_modules \
+    && pip install --no-deps -e . \
     && python -c "from services.db import MIGRATIONS; assert (MIGRATIONS / 'versions').is_dir(), MIGRATIONS" \
     && helixlab --help > /dev/null
 

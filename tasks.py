@@ -44,9 +44,19 @@ def setup(extras: str) -> None:
         stamp.touch()
 
 
+def build_web_page() -> None:
+    """Copy the web page's three.js (pinned in tools/web) into api/static/vendor/."""
+    if not shutil.which("npm"):
+        print("npm not found: the page at / will say how to build it (its tests fail under CI)")
+        return
+    sh("npm", "ci", "--prefix", "tools/web", "--no-audit", "--no-fund", "--loglevel=error")
+    sh(BIN / "python", "tools/web/build.py")
+
+
 def run() -> int:
     """``helixlab serve`` on the embedded default with the demo runs posted to it."""
     setup("")
+    build_web_page()
     port = sys.argv[2] if len(sys.argv) > 2 else "8000"
     url = f"http://127.0.0.1:{port}"
     data = ROOT / "data"
@@ -77,8 +87,10 @@ def run() -> int:
                 check=True,
             ).stdout.strip()
         sh(BIN / "helixlab", "demo", "--url", url, "--token", token, "--wait", "1800")
-        print(f"\nhelixlab is serving {url} with the demo runs done. For the README's curl")
-        print(f"walk-through:\n  export HELIXLAB_URL={url} TOKEN={token}\nCtrl-C stops it.")
+        print(f"\nhelixlab is serving {url} with the demo runs done.")
+        print(f"Open {url}/ in a browser and paste the token {token}")
+        print("For the README's curl walk-through:")
+        print(f"  export HELIXLAB_URL={url} TOKEN={token}\nCtrl-C stops it.")
         server.wait()
     except KeyboardInterrupt:
         pass
@@ -104,6 +116,7 @@ def _first_start(data: Path) -> bool:
 
 def test() -> int:
     setup("dev")
+    build_web_page()
     if shutil.which("npm"):
         sh("npm", "ci", "--prefix", "tools/gltf", "--no-audit", "--no-fund", "--loglevel=error")
     else:

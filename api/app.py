@@ -4,37 +4,54 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, FastAPI, Header, Query, Request
+import anyio
+from fastapi import APIRouter, Body, FastAPI, Header, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from pydantic import Field
+from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
-from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
+from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.limits import Limits
 from api.schemas import (
+    EXPERIMENT_UPLOAD,
     ExperimentCreated,
     ExperimentOut,
     FitOut,
     HealthOut,
     JobOut,
+    JobStatusOut,
+    ProvenanceRun,
     ReconstructionOut,
+    ReproductionOut,
     RunRequest,
     TrackOut,
+    errors,
     experiment_out,
     job_out,
 )
+from api.web import router as web_router
 from pipeline.compare import to_csv_rows
+from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import experiments as ex
 from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
+from services.figures import comparison_figure_bytes
 from services.uploads import UploadError, read_multipart
 
 V1 = "/api/v1"
+#: what a read of one thing can answer besides 200
+READ_ONE = errors(401, 404, 422, 429)
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
 
 
 def _json(artifact) -> Response:
@@ -67,22 +84,31 @@ def health(services: ServicesDep) -> JSONResponse:
 
 
 @router.post(
-    "/experiments", status_code=202, response_model=ExperimentCreated, tags=["experiments"]
+    "/experiments",
+    status_code=202,
+    response_model=ExperimentCreated,
+    tags=["experiments"],
+    responses=errors(400, 401, 403, 409, 413, 415, 422, 429, 503, 507),
+    openapi_extra=EXPERIMENT_UPLOAD,
 )
 async def post_experiment(
     request: Request,
     services: ServicesDep,
     _token: WriteToken,
+    slot: JobSlotDep,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> JSONResponse:
-    """Upload the side and iso videos with their metadata (multipart); queue the job."""
+    """Upload the side and iso videos, or one MCAP recording of both, with their metadata
+    (multipart); queue the job."""
     upload = await read_multipart(
         request,
         services.blobs,
-        file_fields={"side", "iso"},
+        file_fields={"side", "iso", "recording"},
         json_fields={"metadata"},
         max_file_bytes=services.settings.max_upload_bytes,
         max_json_bytes=services.settings.max_metadata_bytes,
+        # two videos or one recording: create_experiment says which is missing
+        optional_fields={"side", "iso", "recording"},
     )
 
     def create() -> tuple[str, str, bool]:
@@ -91,14 +117,16 @@ async def post_experiment(
                 session,
                 services.blobs,
                 upload.fields["metadata"],
-                upload.files["side"],
-                upload.files["iso"],
+                upload.files.get("side"),
+                upload.files.get("iso"),
                 idempotency_key,
+                recording=upload.files.get("recording"),
             )
             return experiment.id, job.id, created
 
     experiment_id, job_id, created = await run_in_threadpool(create)
     if created:  # after the rows are committed: a worker must find them
+        slot.hold(job_id)
         services.queue.enqueue(job_id)
     return JSONResponse(
         {"experiment_id": experiment_id, "job_id": job_id},
@@ -107,13 +135,18 @@ async def post_experiment(
     )
 
 
-@router.get("/experiments", response_model=list[ExperimentOut], tags=["experiments"])
+@router.get(
+    "/experiments",
+    response_model=list[ExperimentOut],
+    tags=["experiments"],
+    responses=errors(401, 422, 429),
+)
 def get_experiments(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: float | None = None,
-    voltage_v: float | None = None,
-    label: str | None = None,
+    outer_diameter_mm: Annotated[float | None, Query(allow_inf_nan=False)] = None,
+    voltage_v: Annotated[float | None, Query(allow_inf_nan=False)] = None,
+    label: Annotated[str | None, Query(max_length=500)] = None,
 ) -> list[dict[str, Any]]:
     """Experiments, filtered by diameter, voltage or label."""
     return [
@@ -122,7 +155,12 @@ def get_experiments(
     ]
 
 
-@router.get("/experiments/{experiment_id}", response_model=ExperimentOut, tags=["experiments"])
+@router.get(
+    "/experiments/{experiment_id}",
+    response_model=ExperimentOut,
+    tags=["experiments"],
+    responses=READ_ONE,
+)
 def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
     return experiment_out(session, ex.get_experiment(session, experiment_id))
@@ -131,7 +169,7 @@ def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -
 @router.get(
     "/experiments/{experiment_id}/track",
     tags=["results"],
-    responses={200: {"model": TrackOut, "content": {"text/csv": {}}}},
+    responses={200: {"model": TrackOut, "content": {"text/csv": {}}}, **READ_ONE},
 )
 def get_track(
     experiment_id: str,
@@ -146,7 +184,9 @@ def get_track(
 
 
 @router.get(
-    "/experiments/{experiment_id}/fit", tags=["results"], responses={200: {"model": FitOut}}
+    "/experiments/{experiment_id}/fit",
+    tags=["results"],
+    responses={200: {"model": FitOut}, **READ_ONE},
 )
 def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
     """The quintic parameter set (SPEC §4)."""
@@ -156,17 +196,22 @@ def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Respo
 @router.get(
     "/experiments/{experiment_id}/reconstruction",
     tags=["results"],
-    responses={200: {"model": ReconstructionOut}},
+    responses={200: {"model": ReconstructionOut}, **READ_ONE},
 )
 def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
     """Per-frame helix parameters (SPEC §3)."""
     return _json(ex.result(session, experiment_id, "reconstruction.json"))
 
 
-@router.get("/experiments/{experiment_id}/meshes/{name}", tags=["results"])
+@router.get(
+    "/experiments/{experiment_id}/meshes/{name}",
+    tags=["results"],
+    response_class=Response,
+    responses={200: {"content": {"model/stl": {}, "model/gltf-binary": {}}}, **READ_ONE},
+)
 def get_mesh(
     experiment_id: str,
-    name: str,
+    name: Annotated[str, Path(examples=list(ex.MESH_NAMES))],
     session: SessionDep,
     _token: ReadToken,
     time_s: Annotated[float | None, Query(allow_inf_nan=False)] = None,
@@ -194,7 +239,42 @@ def get_mesh(
     )
 
 
-@router.get("/experiments/{experiment_id}/provenance", tags=["results"])
+@router.get(
+    "/experiments/{experiment_id}/record.mcap",
+    tags=["results"],
+    response_class=Response,
+    responses={200: {"content": {RECORD_MEDIA_TYPE: {}}}, **READ_ONE},
+)
+def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+    """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
+    artifact = ex.result(session, experiment_id, RECORD_NAME)
+    return Response(
+        artifact.data,
+        media_type=artifact.media_type,
+        headers={"Content-Disposition": f'attachment; filename="{experiment_id}.mcap"'},
+    )
+
+
+@router.get(
+    "/experiments/{experiment_id}/figures/{name}",
+    tags=["results"],
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}, **READ_ONE},
+)
+def get_figure(experiment_id: str, name: str, session: SessionDep, _token: ReadToken) -> Response:
+    """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``."""
+    if name not in FIGURE_FILES:
+        raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
+    artifact = ex.result(session, experiment_id, name)
+    return Response(artifact.data, media_type=artifact.media_type)
+
+
+@router.get(
+    "/experiments/{experiment_id}/provenance",
+    tags=["results"],
+    response_model=list[ProvenanceRun],
+    responses=READ_ONE,
+)
 def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -> list[dict]:
     """Every stage run behind the results: version, params, digests, libraries, timings."""
     return ex.provenance(session, experiment_id)
@@ -205,11 +285,13 @@ def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -
     status_code=202,
     response_model=JobOut,
     tags=["experiments"],
+    responses=errors(400, 401, 403, 404, 422, 429),
 )
 def post_run(
     experiment_id: str,
     services: ServicesDep,
     _token: WriteToken,
+    slot: JobSlotDep,
     body: Annotated[RunRequest | None, Body()] = None,
 ) -> JSONResponse:
     """Run again with changed stage params; stages whose inputs did not change are cache hits."""
@@ -217,48 +299,69 @@ def post_run(
         experiment = ex.get_experiment(session, experiment_id)
         job = ex.new_job(session, experiment, "run", body.params if body else {})
         job_id = job.id
+    slot.hold(job_id)
     services.queue.enqueue(job_id)
     with session_scope(services.sessions) as session:
         out = job_out(session, ex.get_job(session, job_id))
     return JSONResponse(out, status_code=202, headers={"Location": f"{V1}/jobs/{job_id}"})
 
 
-@router.post("/experiments/{experiment_id}/reproduce", tags=["experiments"])
-def post_reproduce(
+@router.post(
+    "/experiments/{experiment_id}/reproduce",
+    tags=["experiments"],
+    responses={
+        200: {"model": ReproductionOut},
+        202: {"model": JobStatusOut, "description": "Still running after wait_s: poll the job"},
+        **errors(401, 403, 404, 409, 422, 429),
+    },
+)
+async def post_reproduce(
     experiment_id: str,
     services: ServicesDep,
     _token: WriteToken,
-    wait_s: Annotated[float, Query(ge=0, le=3600)] = 600.0,
+    slot: JobSlotDep,
+    wait_s: Annotated[float, Query(ge=0, le=3600, allow_inf_nan=False)] = 600.0,
 ) -> JSONResponse:
     """Run every stage again ignoring the cache, and report per artifact whether the digest
     matched. Waits up to ``wait_s`` for the job; past that, 202 with the job to poll."""
-    with session_scope(services.sessions) as session:
-        job_id = ex.reproduce(session, experiment_id).id
-    services.queue.enqueue(job_id)
-    deadline = time.monotonic() + wait_s
-    while True:
+
+    def start() -> str:
+        with session_scope(services.sessions) as session:
+            return ex.reproduce(session, experiment_id).id
+
+    def state(job_id: str) -> tuple[str, str | None, dict | None]:
         with session_scope(services.sessions) as session:
             job = ex.get_job(session, job_id)
-            if job.status in ("succeeded", "failed"):
-                if job.status == "failed":
-                    return JSONResponse({"job_id": job_id, "detail": job.error}, status_code=200)
-                return JSONResponse({"job_id": job_id, **job.reproduction})
+            return job.status, job.error, job.reproduction
+
+    job_id = await run_in_threadpool(start)
+    slot.hold(job_id)
+    await run_in_threadpool(services.queue.enqueue, job_id)
+    deadline = time.monotonic() + wait_s
+    while True:
+        # the database in a worker thread, the wait on the event loop: a long wait holds none
+        # of the threads every synchronous route shares
+        status, error, reproduction = await run_in_threadpool(state, job_id)
+        if status == "failed":
+            return JSONResponse({"job_id": job_id, "detail": error}, status_code=200)
+        if status == "succeeded":
+            return JSONResponse({"job_id": job_id, **reproduction})
         if time.monotonic() >= deadline:
             return JSONResponse(
-                {"job_id": job_id, "status": job.status},
+                {"job_id": job_id, "status": status},
                 status_code=202,
                 headers={"Location": f"{V1}/jobs/{job_id}"},
             )
-        time.sleep(0.25)
+        await anyio.sleep(0.25)
 
 
-@router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"])
+@router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"], responses=READ_ONE)
 def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
     """A job's status and, per stage: version, status, progress, cache hit, times, error."""
     return job_out(session, ex.get_job(session, job_id))
 
 
-@router.get("/models", tags=["models"])
+@router.get("/models", tags=["models"], responses=errors(401, 422, 429))
 def get_models(
     session: SessionDep,
     _token: ReadToken,
@@ -269,22 +372,28 @@ def get_models(
     return ex.models(session, outer_diameter_mm, voltage_v)
 
 
-@router.get("/models/predict", tags=["models"])
+@router.get("/models/predict", tags=["models"], responses=READ_ONE)
 def get_prediction(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[float, Query(gt=0, allow_inf_nan=False)],
-    voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False)],
+    outer_diameter_mm: Annotated[
+        float, Query(gt=0, allow_inf_nan=False, examples=[8.5, 10.5, 17.0])
+    ],
+    voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False, examples=[1.5])],
 ) -> dict:
     """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
     return ex.predict(session, outer_diameter_mm, voltage_v)
 
 
-@router.get("/comparisons", tags=["models"])
+@router.get(
+    "/comparisons",
+    tags=["models"],
+    responses={200: {"content": {"application/json": {}, "text/csv": {}}}, **READ_ONE},
+)
 def get_comparisons(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[list[float], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
     format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
 ) -> Response:
     """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
@@ -297,6 +406,45 @@ def get_comparisons(
     return JSONResponse({"comparisons": [c.to_dict() for c in found]})
 
 
+@router.get(
+    "/comparisons/figure.{fmt}",
+    tags=["models"],
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}, **READ_ONE},
+)
+def get_comparison_figure(
+    session: SessionDep,
+    _token: ReadToken,
+    fmt: Annotated[str, Path(pattern="^(png|svg)$")],
+    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+) -> Response:
+    """The diameters side by side: tip displacement against time, and the final shapes."""
+    data = comparison_figure_bytes(session, outer_diameter_mm, fmt)
+    return Response(data, media_type=media_type(f"figure.{fmt}"))
+
+
+_PATH_PARAMETER = re.compile(r"\\\{[^/]+?\\\}")  # a {name} of a path template, re.escape'd
+
+
+def _documented_methods(app: FastAPI, path: str) -> str:
+    """The methods the API documents for ``path``, for a 405's ``Allow``: Starlette's names
+    only those of the first route on the path (POST of ``/experiments``, not its GET).
+
+    As OpenAPI matches paths, a template with fewer parameters wins (``/calibrations/anipose``
+    over ``/calibrations/{calibration_id}``).
+    """
+    matches: dict[int, set[str]] = {}
+    for template, operations in app.openapi()["paths"].items():
+        # /experiments/{experiment_id} matches /experiments/ followed by one path segment
+        pattern, parameters = _PATH_PARAMETER.subn("[^/]+", re.escape(template))
+        if re.fullmatch(pattern, path):
+            matches.setdefault(parameters, set()).update(m.upper() for m in operations)
+    methods = matches[min(matches)] if matches else set()
+    if "GET" in methods:
+        methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
+    return ", ".join(sorted(methods))
+
+
 def create_app(services: Services) -> FastAPI:
     """The application, on the given services."""
     app = FastAPI(
@@ -307,8 +455,13 @@ def create_app(services: Services) -> FastAPI:
         docs_url="/docs",
     )
     app.state.services = services
+    app.state.limits = Limits.from_settings(services.settings, services.sessions)
     app.include_router(router)
-    app.include_router(calibrations_router)
+    # the union of what its three routes can refuse with
+    app.include_router(
+        calibrations_router, responses=errors(400, 401, 403, 404, 413, 415, 422, 429, 503, 507)
+    )
+    app.include_router(web_router)
 
     @app.exception_handler(ex.ServiceError)
     def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
@@ -331,8 +484,25 @@ def create_app(services: Services) -> FastAPI:
         return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
-    def _http(_request: Request, error: StarletteHTTPException) -> JSONResponse:
-        return JSONResponse({"detail": error.detail}, status_code=error.status_code)
+    def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        # the headers carry Allow (405) and Retry-After (429)
+        headers = dict(error.headers or {})
+        allowed = _documented_methods(app, request.url.path) if error.status_code == 405 else ""
+        if allowed:
+            headers["Allow"] = allowed
+        return JSONResponse(
+            {"detail": error.detail}, status_code=error.status_code, headers=headers
+        )
+
+    @app.exception_handler(OperationalError)
+    def _database_away(_request: Request, error: OperationalError) -> JSONResponse:
+        # restarting, unreachable, locked or out of disk: the request may be tried again
+        reason = str(error.orig).strip().splitlines()[0][:200] if error.orig else "unknown"
+        return JSONResponse(
+            {"detail": f"the database is unavailable ({reason}); try again shortly"},
+            status_code=503,
+            headers={"Retry-After": "5"},
+        )
 
     @app.exception_handler(Exception)
     def _unexpected(_request: Request, error: Exception) -> JSONResponse:

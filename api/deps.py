@@ -9,6 +9,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from api.limits import JobSlot, Limits
 from services.context import Services
 from services.db import session_scope
 from services.experiments import ServiceError
@@ -34,27 +35,42 @@ def get_session(services: ServicesDep) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def _token(session: Session, credentials: HTTPAuthorizationCredentials | None) -> Token:
+def get_limits(request: Request) -> Limits:
+    return request.app.state.limits
+
+
+LimitsDep = Annotated[Limits, Depends(get_limits)]
+
+
+def _token(
+    services: Services, credentials: HTTPAuthorizationCredentials | None, limits: Limits
+) -> Token:
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise ServiceError("missing bearer token (Authorization: Bearer <token>)", 401)
-    token = find_token(session, credentials.credentials)
+    # a session of its own, closed at once: the request's would hold a pooled connection for
+    # as long as the request runs (an upload streaming for minutes, a reproduction waiting)
+    with session_scope(services.sessions) as session:
+        token = find_token(session, credentials.credentials)
     if token is None:
         raise ServiceError("unknown token", 401)
+    limits.check_rate(token.id)
     return token
 
 
 def read_token(
-    session: SessionDep,
+    services: ServicesDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+    limits: LimitsDep,
 ) -> Token:
-    return _token(session, credentials)
+    return _token(services, credentials, limits)
 
 
 def write_token(
-    session: SessionDep,
+    services: ServicesDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+    limits: LimitsDep,
 ) -> Token:
-    token = _token(session, credentials)
+    token = _token(services, credentials, limits)
     if token.scope != "write":
         raise ServiceError("this token may only read; writing needs a write token", 403)
     return token
@@ -62,3 +78,12 @@ def write_token(
 
 ReadToken = Annotated[Token, Depends(read_token)]
 WriteToken = Annotated[Token, Depends(write_token)]
+
+
+def job_slot(limits: LimitsDep, token: WriteToken) -> Iterator[JobSlot]:
+    """A place for one more job of the token (429 at its limit) while the request runs."""
+    with limits.jobs.slot(token.id) as slot:
+        yield slot
+
+
+JobSlotDep = Annotated[JobSlot, Depends(job_slot)]

@@ -2,16 +2,69 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any
+import math
+from datetime import UTC, datetime
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic_core import PydanticCustomError
 from sqlalchemy.orm import Session
 
+from pipeline.stages import FIGURE_FILES
 from services import experiments as ex
 from services.models import Experiment, Job
 
 V1 = "/api/v1"
+
+
+def _as_utc(value: datetime) -> datetime:
+    # SQLite hands back naive datetimes for what was stored as UTC
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
+
+
+#: a time stored as UTC, sent with its offset (RFC 3339), whichever database kept it
+UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
+
+
+class ErrorOut(BaseModel):
+    """Every refusal: 4xx (and 5xx) answers are this JSON."""
+
+    detail: str = Field(description="what is wrong, naming the field, the limit or the thing")
+
+
+ERROR_DESCRIPTIONS = {
+    400: "Malformed request: a body that does not parse, a bad multipart framing or field",
+    401: "No bearer token, or not one of this service's",
+    403: "A read token where writing needs a write token",
+    404: "No such experiment, job, calibration, result or file",
+    409: "In conflict with what exists: an Idempotency-Key used for another request, nothing "
+    "to reproduce",
+    413: "Larger than a limit (HELIXLAB_MAX_UPLOAD_BYTES, HELIXLAB_MAX_METADATA_BYTES)",
+    415: "Not multipart/form-data, or a file that is not a video (a ZIP for calibrations)",
+    422: "A field is invalid; the detail names it",
+    429: "Over the token's request rate (see Retry-After) or its jobs queued and running",
+    503: "The blob store cannot be reached or is read-only",
+    507: "The blob store is full",
+}
+
+
+def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for error statuses, each answered with :class:`ErrorOut`.
+
+    >>> sorted(errors(404, 401))
+    [401, 404]
+    """
+    out: dict[int | str, dict[str, Any]] = {}
+    for status in statuses:
+        out[status] = {"model": ErrorOut, "description": ERROR_DESCRIPTIONS[status]}
+        if status == 429:
+            out[status]["headers"] = {
+                "Retry-After": {
+                    "description": "seconds until the token may ask again (request rate only)",
+                    "schema": {"type": "integer"},
+                }
+            }
+    return out
 
 
 class ExperimentCreated(BaseModel):
@@ -19,9 +72,25 @@ class ExperimentCreated(BaseModel):
     job_id: str
 
 
+def _plain_numbers(params: dict[str, Any]) -> dict[str, Any]:
+    """Refuse numbers no stage param can be: not finite, or too large for 64 bits."""
+    stack: list[tuple[str, Any]] = [("params", params)]
+    while stack:  # iteratively: json.loads nests deeper than a recursion here could
+        where, value = stack.pop()
+        if isinstance(value, dict):
+            stack.extend((f"{where}.{key}", item) for key, item in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{where}[{i}]", item) for i, item in enumerate(value))
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise PydanticCustomError("finite", "{where} must be finite", {"where": where})
+        elif isinstance(value, int) and not -(2**63) <= value < 2**63:
+            raise PydanticCustomError("too_large", "{where} is too large", {"where": where})
+    return params
+
+
 class RunRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    params: dict[str, dict[str, Any]] = Field(
+    params: Annotated[dict[str, dict[str, Any]], AfterValidator(_plain_numbers)] = Field(
         default_factory=dict,
         description='per stage, the params to change, e.g. {"fit": {"degree": 4}}',
     )
@@ -33,8 +102,8 @@ class StageOut(BaseModel):
     status: str
     progress: float
     cache_hit: bool
-    started_at: datetime | None
-    finished_at: datetime | None
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None
     error: str | None
 
 
@@ -57,7 +126,7 @@ class ExperimentOut(BaseModel):
     outer_diameter_mm: float
     voltage_v: float
     metadata: dict[str, Any]
-    created_at: datetime
+    created_at: UtcDatetime
     latest_job_id: str | None
     links: dict[str, str]
 
@@ -102,6 +171,8 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
         "reconstruction": f"{base}/reconstruction",
         "provenance": f"{base}/provenance",
         **{f"mesh {name}": f"{base}/meshes/{name}" for name in ex.MESH_NAMES},
+        "record": f"{base}/record.mcap",
+        **{f"figure {name}": f"{base}/figures/{name}" for name in FIGURE_FILES},
     }
     if latest is not None:
         links["job"] = f"{V1}/jobs/{latest.id}"
@@ -221,3 +292,87 @@ class HealthOut(BaseModel):
     database: str
     queue: str
     blob_store: str
+
+
+class ProvenanceRun(BaseModel):
+    """One stage run behind an experiment's results (``GET .../provenance``)."""
+
+    job_id: str
+    stage: str
+    version: int
+    status: str
+    cache_hit: bool
+    cache_key: str = Field(description="sha256 of the stage's name, version, params and inputs")
+    params: dict[str, Any]
+    inputs: dict[str, Any] = Field(description="input name → sha256 digest")
+    outputs: dict[str, Any] = Field(description="output name → sha256 digest")
+    library_versions: dict[str, Any]
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None
+    duration_s: float | None
+
+
+#: the multipart body of ``POST /experiments``, which the route streams itself
+EXPERIMENT_UPLOAD = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "description": "side and iso, or recording, with metadata",
+                    "required": ["metadata"],
+                    "properties": {
+                        "side": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "the side camera's video",
+                        },
+                        "iso": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "the iso camera's video",
+                        },
+                        "recording": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "instead of side and iso: one MCAP file with both "
+                            "cameras' images (metadata.recording names their topics)",
+                        },
+                        "metadata": {
+                            "type": "string",
+                            "description": "JSON: the experiment's metadata (SPEC §5): "
+                            "label, actuator, voltage_v, onset_s, cameras or calibration_id, "
+                            "tracking, reconstruct, recording",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+class ReproducedArtifact(BaseModel):
+    stage: str
+    name: str
+    digest: str | None = Field(description="sha256 in the run reproduced")
+    reproduced_digest: str | None = Field(description="sha256 in this rerun")
+    match: bool
+
+
+class ReproductionOut(BaseModel):
+    """SPEC §6 ``POST .../reproduce``, once the rerun has finished."""
+
+    job_id: str
+    reference_job_id: str | None = Field(None, description="the run reproduced")
+    all_match: bool | None = Field(None, description="null when the rerun failed")
+    artifacts: list[ReproducedArtifact] | None = None
+    detail: str | None = Field(None, description="why the rerun failed, when it did")
+
+
+class JobStatusOut(BaseModel):
+    """A job still queued or running: poll ``GET /jobs/{job_id}``."""
+
+    job_id: str
+    status: str

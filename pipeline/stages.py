@@ -14,7 +14,7 @@ import hashlib
 import json
 import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,10 +22,12 @@ import numpy as np
 
 from pipeline.actuator import Actuator
 from pipeline.calibration import cameras_from_metadata
+from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
 from pipeline.kinematics import MODELS, Helix, Reconstruction
 from pipeline.mesh import MeshOptions
 from pipeline.model import MESH_NAMES, export_meshes, reconstruct, reconstruction_document
+from pipeline.record import record_bytes
 from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
 from pipeline.tolerances import TOL
@@ -37,6 +39,10 @@ MEDIA_TYPES = {
     ".csv": "text/csv",
     ".stl": "model/stl",
     ".glb": "model/gltf-binary",
+    ".png": "image/png",
+    ".svg": "image/svg+xml",
+    # MCAP has no registered media type; this is the one Foxglove's tools use
+    ".mcap": "application/x-mcap",
 }
 
 
@@ -118,13 +124,19 @@ def _check(value: Any, annotation: Any, where: str) -> Any:
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"{where} must be a whole number")
+        if not -(2**63) <= value < 2**63:
+            raise ValueError(f"{where} is out of range")
         return value
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"{where} must be a number")
-        if not np.isfinite(value):
+        try:
+            number = float(value)
+        except OverflowError:  # an int past float's range
+            raise ValueError(f"{where} must be finite") from None
+        if not np.isfinite(number):
             raise ValueError(f"{where} must be finite")
-        return float(value)
+        return number
     if annotation is str:
         if not isinstance(value, str):
             raise ValueError(f"{where} must be a string")
@@ -355,6 +367,23 @@ def reconstruction_from_document(document: Mapping[str, Any]) -> tuple[Reconstru
 # -- export ---------------------------------------------------------------------------------
 
 
+#: what ``export`` reads: the videos (for the record's images) and every earlier document
+EXPORT_INPUTS = (
+    *VIDEO_INPUTS,
+    "side_track.json",
+    "iso_track.json",
+    "track.json",
+    "fit.json",
+    "reconstruction.json",
+)
+FIGURE_FILES = tuple(f"{name}.{fmt}" for name in FIGURE_NAMES for fmt in ("png", "svg"))
+RECORD_NAME = "record.mcap"
+EXPORT_OUTPUTS = (*MESH_NAMES, *FIGURE_FILES, RECORD_NAME)
+
+#: per camera, (t_s on that camera's clock, BGR image) in order
+Images = Mapping[str, Iterable[tuple[float, np.ndarray]]]
+
+
 @dataclass(frozen=True)
 class ExportParams:
     actuator: dict[str, Any]
@@ -362,23 +391,66 @@ class ExportParams:
     thickness_scale: float = 1.0
     min_thickness_mm: float = 0.0
     time_s: float | None = None
+    #: SPEC §5 cameras, for the record's calibrations, transforms and reprojected model tip
+    cameras: dict[str, Any] | None = None
+    #: leave the camera images out of record.mcap to keep it small
+    record_images: bool = True
+    jpeg_quality: int = 80
 
     def __post_init__(self) -> None:
         Actuator.from_dict(self.actuator)
         self.mesh_options()
+        if self.cameras is not None:
+            cameras_from_metadata(self.cameras)
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(
+                f"params.export.jpeg_quality must be 1 to 100, got {self.jpeg_quality}"
+            )
 
     def mesh_options(self) -> MeshOptions:
         return MeshOptions(self.links, self.thickness_scale, self.min_thickness_mm)
 
 
-def run_export(
-    inputs: Mapping[str, Any], params: ExportParams, progress: Progress
-) -> dict[str, bytes]:
+def mesh_files(reconstruction_json: bytes, params: ExportParams) -> dict[str, bytes]:
+    """The four meshes (``MESH_NAMES``) of a reconstruction.json, with ``params``' options."""
     actuator = Actuator.from_dict(params.actuator)
-    rec, t_s = reconstruction_from_document(json.loads(inputs["reconstruction.json"]))
+    rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
     export = export_meshes(rec, t_s, actuator, params.mesh_options(), time_s=params.time_s)
-    progress(1.0)
     return dict(export.files)
 
 
-EXPORT = Stage("export", 1, ExportParams, ("reconstruction.json",), MESH_NAMES, run_export)
+def export_files(
+    inputs: Mapping[str, Any],
+    params: ExportParams,
+    progress: Progress,
+    images: Images | None = None,
+) -> dict[str, bytes]:
+    """Meshes, figures and record.mcap (``EXPORT_OUTPUTS``) from the run's documents.
+
+    ``images`` are the frames for the record's image channels (``services.stages`` decodes
+    them from the videos); without them the record has none.
+    """
+    documents = {
+        name: json.loads(inputs[name])
+        for name in ("side_track.json", "iso_track.json", "track.json", "fit.json")
+    }
+    reconstruction = json.loads(inputs["reconstruction.json"])
+    files = mesh_files(inputs["reconstruction.json"], params)
+    progress(0.3)
+    figures = experiment_figures(
+        track=documents["track.json"], fit=documents["fit.json"], reconstruction=reconstruction
+    )
+    files.update((name, figures[name]) for name in FIGURE_FILES)
+    progress(0.5)
+    files[RECORD_NAME] = record_bytes(
+        track=documents["track.json"],
+        side_track=documents["side_track.json"],
+        iso_track=documents["iso_track.json"],
+        fit=documents["fit.json"],
+        reconstruction=reconstruction,
+        cameras=params.cameras,
+        images=images,
+        jpeg_quality=params.jpeg_quality,
+    )
+    progress(1.0)
+    return files

@@ -36,9 +36,11 @@ from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
+from services.metadata import check_in_front
 from services.models import Calibration
 from services.runner import utcnow
 from services.uploads import UploadedFile
+from services.video import jpeg_size
 
 CAMERAS = ("side", "iso")
 MAX_MEMBERS = 200
@@ -51,8 +53,6 @@ MAX_TOTAL_PIXELS = 1 << 30
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 _PNG = b"\x89PNG\r\n\x1a\n"
-# JPEG start-of-frame markers, which carry the image size: C0–CF but DHT, JPG and DAC
-_JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _IMAGE_LIST = re.compile(r"\b(side|iso)_images\[([0-9, ]+)\]")
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -116,28 +116,8 @@ def _image_header(data: bytes) -> tuple[str, int, int] | None:
     if data.startswith(_PNG) and data[12:16] == b"IHDR" and len(data) >= 24:
         width, height = struct.unpack(">II", data[16:24])
         return "PNG", width, height
-    if not data.startswith(b"\xff\xd8"):
-        return None
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
-            i += 2
-            continue
-        if marker in _JPEG_FRAMES:
-            if i + 9 > len(data):
-                return None
-            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return "JPEG", width, height
-        if marker in (0xD9, 0xDA):  # the image or its scan began before any frame header
-            return None
-        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
-    return None
+    size = jpeg_size(data)
+    return None if size is None else ("JPEG", *size)
 
 
 def _shown(name: str) -> str:
@@ -334,7 +314,8 @@ def create_calibration(
     Invalid
         A bad board field (named), a refused ZIP or image (named), a base pair that is not a
         pair, or a calibration that cannot be made (too few boards found, RMS over 1 px, …:
-        the pipeline's reason, with image names).
+        the pipeline's reason, with image names), or one that puts the base frame's origin
+        behind a camera (named).
     ServiceError
         415 when ``images`` is not a ZIP.
     """
@@ -356,6 +337,10 @@ def create_calibration(
         )
     except CalibrationError as e:
         raise Invalid(f"calibration: {_named(str(e), names)}") from None
+    try:  # the board's origin may put the base frame anywhere
+        check_in_front(result.cameras)
+    except CalibrationError as e:
+        raise Invalid(f"calibration: {e}") from None
     report = {key: value for key, value in result.to_dict().items() if key != "cameras"}
     report = {
         "source": "checkerboard",
@@ -376,10 +361,12 @@ def import_anipose(session: Session, toml_text: str, side: str, iso: str) -> Cal
     Raises
     ------
     Invalid
-        ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field).
+        ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field, a
+        camera with the world origin behind it).
     """
     try:
         cameras = cameras_from_anipose_toml(toml_text, side=side, iso=iso)
+        check_in_front(cameras)
     except CalibrationError as e:
         raise Invalid(f"anipose_toml: {e}") from None
     return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso})

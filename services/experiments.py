@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.serialize import canonical_json
-from pipeline.stages import ExportParams, params_from_dict, run_export
+from pipeline.stages import ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
 from services.metadata import ExperimentMetadata, parse_metadata, stage_defaults
 from services.models import (
@@ -31,6 +31,7 @@ from services.models import (
     StageRun,
     Upload,
 )
+from services.recording import RecordingError, split_recording
 from services.runner import store_artifact, utcnow
 from services.stages import PIPELINE, stage_params
 from services.uploads import UploadedFile
@@ -94,27 +95,60 @@ def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int])
         raise ServiceError(f"{camera}: {reason}", status) from None
 
 
+def _split(
+    blobs: BlobStore, upload: UploadedFile, metadata: ExperimentMetadata
+) -> tuple[UploadedFile, UploadedFile]:
+    """The side and iso cameras of a recording, each as an MCAP file of its own."""
+    topics = {"side": metadata.recording.side_topic, "iso": metadata.recording.iso_topic}
+    try:
+        stored = split_recording(blobs.path(upload.blob.digest), topics, blobs)
+    except RecordingError as e:
+        status = 415 if str(e).startswith("not an MCAP") else 422
+        raise ServiceError(f"recording: {e}", status) from None
+    return tuple(UploadedFile(stored[c], f"{c}.mcap", "application/x-mcap") for c in topics)
+
+
 def create_experiment(
     session: Session,
     blobs: BlobStore,
     metadata_text: str,
-    side: UploadedFile,
-    iso: UploadedFile,
+    side: UploadedFile | None,
+    iso: UploadedFile | None,
     idempotency_key: str | None,
+    recording: UploadedFile | None = None,
 ) -> tuple[Experiment, Job, bool]:
     """The experiment and its first job (queued), and whether they are new.
+
+    The cameras come as two videos, ``side`` and ``iso``, or as one MCAP ``recording`` whose
+    image topics the metadata's ``recording`` names; its topics, split into an MCAP file each
+    (``services.recording``), stand in for the videos.
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
     is a conflict (409) if it is not.
     """
+    if recording is not None and (side is not None or iso is not None):
+        raise Invalid("give either side and iso videos or one recording, not both")
+    missing = [name for name, f in (("side", side), ("iso", iso)) if f is None]
+    if recording is None and missing:
+        raise Invalid(f"missing field(s): {', '.join(missing)} (or a recording instead of both)")
     try:
         metadata = parse_metadata(metadata_text)
     except ValueError as e:
         raise Invalid(f"metadata: {e}") from None
-    document = json.loads(metadata.model_dump_json())
-    request_digest = hashlib.sha256(
-        canonical_json({"metadata": document, "side": side.blob.digest, "iso": iso.blob.digest})
-    ).hexdigest()
+    if recording is not None and metadata.recording is None:
+        raise Invalid("metadata.recording: required with a recording, to name its two topics")
+    if recording is None and metadata.recording is not None:
+        raise Invalid("metadata.recording: only with a recording, not with side and iso videos")
+    # without a recording the document is what it was before recordings, and so is the digest
+    # an Idempotency-Key was stored with
+    unused = {"recording"} if metadata.recording is None else None
+    document = json.loads(metadata.model_dump_json(exclude=unused))
+    sources = (
+        {"recording": recording.blob.digest}
+        if recording is not None
+        else {"side": side.blob.digest, "iso": iso.blob.digest}
+    )
+    request_digest = hashlib.sha256(canonical_json({"metadata": document, **sources})).hexdigest()
     if idempotency_key is not None:
         existing = session.scalar(
             select(Experiment).where(Experiment.idempotency_key == idempotency_key)
@@ -128,6 +162,8 @@ def create_experiment(
             return existing, first, False
 
     cameras = _cameras(session, metadata)
+    if recording is not None:
+        side, iso = _split(blobs, recording, metadata)
     _probe(blobs, side, "side", cameras["side"]["image_size"])
     _probe(blobs, iso, "iso", cameras["iso"]["image_size"])
     try:
@@ -286,7 +322,7 @@ def mesh(
     )
     if cached is not None:
         return session.get(Artifact, cached.artifact_digest)
-    files = run_export({"reconstruction.json": reconstruction.data}, params, lambda f: None)
+    files = mesh_files(reconstruction.data, params)
     for file_name, data in files.items():
         digest = store_artifact(session, file_name, data)
         session.execute(

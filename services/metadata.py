@@ -6,16 +6,20 @@ The same models serve the command line and the REST API (where they document eve
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
-from pipeline.camera import CalibrationError
+from pipeline.camera import CalibrationError, Camera
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Hsv = tuple[int, int, int]
+Channel = Annotated[int, Field(ge=0, le=255)]
+Hsv = tuple[Channel, Channel, Channel]
+# a frame's width or height: 16 bits, as JPEG and the video containers store them
+Side = Annotated[int, Field(gt=0, le=65_535)]
 Pixel = tuple[Finite, Finite]
 
 
@@ -54,7 +58,7 @@ class CameraModel(Strict):
         tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
     ] = Field(description="rotation world → camera")
     t: tuple[Finite, Finite, Finite] = Field(description="translation world → camera, mm")
-    image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    image_size: tuple[Side, Side] = Field(description="[width, height], px")
     offset_s: Finite | None = Field(
         None, description="when this camera's first frame happened on the side camera's clock"
     )
@@ -67,10 +71,43 @@ class CamerasModel(Strict):
     @model_validator(mode="after")
     def _valid(self) -> CamerasModel:
         try:
-            cameras_from_metadata(self.model_dump())
+            check_in_front(cameras_from_metadata(self.model_dump()))
         except CalibrationError as e:
             raise ValueError(str(e)) from None
         return self
+
+
+def check_in_front(cameras: Mapping[str, Camera]) -> None:
+    """Refuse cameras that do not have the base frame's origin (the clamp) in front of them.
+
+    The origin's camera coordinates are R·0 + t = t, so its depth is ``t[2]``, mm; a camera
+    with it behind or in its own plane cannot see the actuator, and triangulating through it
+    gives points behind it.
+
+    Raises
+    ------
+    CalibrationError
+        Naming the camera and the depth.
+
+    Examples
+    --------
+    >>> from pipeline.camera import look_at
+    >>> check_in_front({"side": look_at([0, -150, 0], [0, 0, 0], [0, 0, 1], focal_px=900,
+    ...                                 image_size=(640, 480))})
+    >>> away = look_at([0, -150, 0], [0, -300, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> check_in_front({"iso": away})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    pipeline.camera.CalibrationError: cameras.iso: the base frame's origin is at depth -150 mm, ...
+    """
+    for name, camera in cameras.items():
+        depth = float(camera.t[2])
+        if not depth > 0:
+            where = "behind the camera" if depth < 0 else "in the camera's plane"
+            raise CalibrationError(
+                f"cameras.{name}: the base frame's origin is at depth {depth:g} mm, {where} "
+                "(t[2] must be > 0 mm)"
+            )
 
 
 class MarkerModel(Strict):
@@ -102,6 +139,23 @@ class ReconstructModel(Strict):
     torsion_factor: Finite = 0.0
 
 
+Topic = Annotated[str, Field(min_length=1, max_length=500, pattern=r"^[^\x00-\x1f\x7f]+$")]
+
+
+class RecordingModel(Strict):
+    side_topic: Topic = Field(
+        description="the side camera's topic of compressed images "
+        "(sensor_msgs/msg/CompressedImage or foxglove.CompressedImage)"
+    )
+    iso_topic: Topic = Field(description="the iso camera's topic of compressed images")
+
+    @model_validator(mode="after")
+    def _two_cameras(self) -> RecordingModel:
+        if self.side_topic == self.iso_topic:
+            raise ValueError(f"side_topic and iso_topic are both {self.side_topic}")
+        return self
+
+
 class ExperimentMetadata(Strict):
     """The ``metadata`` part of an upload (SPEC §5)."""
 
@@ -119,6 +173,11 @@ class ExperimentMetadata(Strict):
     )
     tracking: TrackingModel = TrackingModel()
     reconstruct: ReconstructModel = ReconstructModel()
+    recording: RecordingModel | None = Field(
+        None,
+        description="with a recording upload (one MCAP file instead of the side and iso "
+        "videos; required then, refused with videos): the cameras' image topics",
+    )
 
     @field_validator("label")
     @classmethod
@@ -162,6 +221,8 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
     iso_offset = (
         cameras["iso"].get("offset_s") if metadata.cameras is not None else metadata.iso_offset_s
     )
+    if iso_offset is None and metadata.recording is not None:
+        iso_offset = 0.0  # a recording's frame times are all on its one clock (services.recording)
     return {
         "ingest": {
             "side_size": list(cameras["side"]["image_size"]),
@@ -183,5 +244,5 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
         },
         "fit": {"voltage_v": metadata.voltage_v, "onset_s": metadata.onset_s},
         "reconstruct": {"actuator": actuator, **metadata.reconstruct.model_dump()},
-        "export": {"actuator": actuator},
+        "export": {"actuator": actuator, "cameras": cameras},
     }

@@ -4,6 +4,7 @@ The queue only carries job ids; the job rows are the truth. A worker runs Huey's
 the ``run_job`` task and, beside it, a sweeper that hands the queue again every job whose
 lease lapsed (its worker died) or that waited too long queued (the queue lost it, say when
 Redis restarted); duplicates are harmless, since a worker claims a job by an atomic update.
+The sweeper also removes the blob store's temporary files that a killed upload left behind.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from services.settings import Settings
 
 log = logging.getLogger("helixlab.queue")
 TASK = "helixlab.run_job"
+# a blob store's temporary file untouched this long was left by an upload whose process died
+# (a live upload writes to its file with every megabyte it receives)
+TEMPORARY_MAX_AGE_S = 3600.0
 
 
 def make_huey(settings: Settings) -> Huey:
@@ -47,8 +51,19 @@ class Queue:
 
         self._task = huey.task(name=TASK)(run_job)
 
-    def enqueue(self, job_id: str) -> None:
-        self._task(job_id)
+    def enqueue(self, job_id: str) -> bool:
+        """Hand the queue a job id; False when the queue cannot take it now.
+
+        The job's row is committed before and stays queued, so nothing is lost: the sweeper
+        hands it over once it has waited ``requeue_s``. A request that made the job is
+        answered as usual rather than failed for it.
+        """
+        try:
+            self._task(job_id)
+        except Exception:  # Redis restarting, the SQLite queue's disk full: the row has it
+            log.warning("job %s not queued now; the sweeper will", job_id, exc_info=True)
+            return False
+        return True
 
     def ping(self) -> int:
         """Jobs waiting in the queue; raises when the queue cannot be reached."""
@@ -82,8 +97,7 @@ def requeue_stale(context: RunnerContext, queue: Queue, requeue_s: float) -> int
                 update(Job).where(Job.id.in_([j.id for j in waiting])).values(queued_at=now)
             )
     for job_id in stale:
-        queue.enqueue(job_id)
-        handed += 1
+        handed += queue.enqueue(job_id)
     return handed
 
 
@@ -113,6 +127,10 @@ class Worker:
                 requeue_stale(self.queue.context, self.queue, self.requeue_s)
             except Exception:  # the database or the queue is away: the next sweep retries
                 log.exception("sweep failed")
+            try:
+                self.queue.context.blobs.sweep_temporary(TEMPORARY_MAX_AGE_S)
+            except OSError:
+                log.exception("sweeping the blob store's temporary files failed")
 
     def start(self) -> None:
         """Start in the background of a process that handles its own signals (the API's)."""

@@ -60,6 +60,9 @@ def run_serve(args: argparse.Namespace) -> None:
     print(f"helixlab serving {url} (API {url}/api/v1, docs {url}/docs)", flush=True)
     if secret:
         print(f"write token: {secret}", flush=True)
+    else:
+        # always a second line: whoever reads two lines for a token must not wait forever
+        print("tokens: made already; helixlab token create makes another", flush=True)
     os.environ["HELIXLAB_EMBEDDED_WORKER"] = "1" if not args.no_worker else "0"
     uvicorn.run(
         "api.main:create_from_env",

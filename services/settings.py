@@ -26,6 +26,22 @@ class Settings(BaseSettings):
     blob_dir : Path or None
         ``HELIXLAB_BLOB_DIR``: where blobs live (a folder every host mounts, for many hosts);
         ``data_dir/blobs`` when unset.
+    max_upload_bytes, max_metadata_bytes : int
+        ``HELIXLAB_MAX_UPLOAD_BYTES`` (2 GiB) per uploaded file and
+        ``HELIXLAB_MAX_METADATA_BYTES`` (1 MiB) per JSON part: 413 past them.
+    max_video_frames : int
+        ``HELIXLAB_MAX_VIDEO_FRAMES`` (100 000): frames one video may have; refused at the upload
+        when the container lists more, otherwise as they are decoded (the job fails, saying so).
+    max_frame_pixels : int
+        ``HELIXLAB_MAX_FRAME_PIXELS`` (4096 × 4096): width × height of a frame, checked from
+        the container's headers before anything is decoded.
+    max_active_jobs_per_token : int
+        ``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN`` (200): jobs a token may have queued or running;
+        one more is refused with 429.
+    rate_limit_per_s, rate_limit_burst : float, int
+        ``HELIXLAB_RATE_LIMIT_PER_S`` (50) and ``HELIXLAB_RATE_LIMIT_BURST`` (500): each token's
+        requests, as a token bucket of ``burst`` refilled at ``per_s``; past it, 429 with
+        ``Retry-After``.
     """
 
     model_config = SettingsConfigDict(env_prefix="HELIXLAB_", extra="ignore")
@@ -47,6 +63,12 @@ class Settings(BaseSettings):
     worker_threads: int = Field(default=1, ge=1)
     # helixlab serve: the API process runs a worker too (the embedded default)
     embedded_worker: bool = False
+    # what one client may ask of the service (a mistake or an attack costs this much at most)
+    max_video_frames: int = Field(default=100_000, ge=2)
+    max_frame_pixels: int = Field(default=4096 * 4096, ge=1)
+    max_active_jobs_per_token: int = Field(default=200, ge=1)
+    rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
+    rate_limit_burst: int = Field(default=500, ge=1)
 
     @field_validator("database_url", "redis_url", mode="before")
     @classmethod

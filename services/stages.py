@@ -13,21 +13,29 @@ from typing import Any
 
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
-    EXPORT,
+    EXPORT_INPUTS,
+    EXPORT_OUTPUTS,
     FIT,
     RECONSTRUCT,
     TRIANGULATE,
     VIDEO_INPUTS,
+    ExportParams,
     IngestParams,
     Progress,
     Stage,
     StageFailed,
     TrackParams,
+    export_files,
     params_from_dict,
 )
 from pipeline.stereo import camera_track_document
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
 from services.video import VideoError, frame_count_hint, probe_video, read_frames
+
+
+def _reason(error: VideoError, path: Path | str) -> str:
+    """The error without the blob store's path of the file: a job's error is shown to users."""
+    return str(error).replace(f"{path}: ", "").replace(str(path), "the video")
 
 
 def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
@@ -36,7 +44,7 @@ def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progre
         try:
             info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=size)
         except VideoError as e:
-            raise StageFailed(f"{camera} video: {e}") from None
+            raise StageFailed(f"{camera} video: {_reason(e, inputs[f'{camera}.video'])}") from None
         probes[camera] = {
             "frame_count": info.frame_count,
             "width": info.width,
@@ -80,7 +88,7 @@ def track_camera(
             initial = params.initial_tip_px_side if camera == "side" else params.initial_tip_px_iso
             track = track_markerless(images(), initial, progress=report, total=total)
     except VideoError as e:
-        raise StageFailed(f"{camera} video: {e}") from None
+        raise StageFailed(f"{camera} video: {_reason(e, path)}") from None
     if params.interpolate_max_gap:
         track = interpolate_gaps(track, params.interpolate_max_gap, times)
     return camera_track_document(camera, times, track, described[0].timestamps_source)
@@ -102,6 +110,29 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
 TRACK = Stage(
     "track", 1, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )
+
+
+def run_export(inputs: Mapping[str, Any], params: ExportParams, progress: Progress) -> dict:
+    images = None
+    if params.record_images:
+        images = {
+            camera: (
+                (frame.t_s, frame.image) for frame in read_frames(Path(inputs[f"{camera}.video"]))
+            )
+            for camera in ("side", "iso")
+        }
+    try:
+        return export_files(inputs, params, progress, images)
+    except VideoError as e:
+        reason = str(e)
+        for name in VIDEO_INPUTS:
+            reason = reason.replace(f"{inputs[name]}: ", f"{name.split('.')[0]} video: ")
+        raise StageFailed(f"record.mcap images: {reason}") from None
+    except ValueError as e:  # documents the record or a figure cannot be drawn from
+        raise StageFailed(f"export: {e}") from None
+
+
+EXPORT = Stage("export", 2, ExportParams, EXPORT_INPUTS, EXPORT_OUTPUTS, run_export)
 
 #: the job's stages, in order
 PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXPORT)

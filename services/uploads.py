@@ -91,9 +91,10 @@ def display_filename(raw: bytes) -> str | None:
     Returns
     -------
     str or None
-        UTF-8 text (undecodable bytes replaced), NFC-normalised, control and format characters
-        (NUL, bidi overrides) dropped, directories dropped, at most ``MAX_FILENAME_CHARS``
-        characters; None when nothing is left.
+        UTF-8 text (undecodable bytes replaced), NFC-normalised, every character but printable
+        ones and the space dropped (NUL and other controls, bidi overrides, line separators),
+        directories dropped, at most ``MAX_FILENAME_CHARS`` characters; None when nothing is
+        left.
 
     Examples
     --------
@@ -105,7 +106,7 @@ def display_filename(raw: bytes) -> str | None:
     True
     """
     text = unicodedata.normalize("NFC", raw.decode("utf-8", errors="replace"))
-    text = "".join(c for c in text if not unicodedata.category(c).startswith("C"))
+    text = "".join(c for c in text if c.isprintable())
     name = re.split(r"[/\\]", text)[-1].strip()
     if name in ("", ".", ".."):
         return None
@@ -288,13 +289,14 @@ async def read_multipart(
     json_fields: set[str],
     max_file_bytes: int,
     max_json_bytes: int,
+    optional_fields: Collection[str] = frozenset(),
 ) -> MultipartUpload:
     """Stream a multipart/form-data request body: file fields into ``store``, text buffered.
 
-    Every named field is required and may appear once; any other field is refused. A part is
-    routed by its field name, not by whether it carries a filename, so ``curl -F
-    metadata=@m.json`` is a text field. Disk writes, hashing and fsync run in worker threads,
-    so the event loop never waits on the disk.
+    Every named field but ``optional_fields`` is required, and each may appear once; any other
+    field is refused. A part is routed by its field name, not by whether it carries a filename,
+    so ``curl -F metadata=@m.json`` is a text field. Disk writes, hashing and fsync run in
+    worker threads, so the event loop never waits on the disk.
 
     Parameters
     ----------
@@ -307,6 +309,8 @@ async def read_multipart(
         Text fields (UTF-8, JSON for the API to validate), each at most ``max_json_bytes``.
     max_file_bytes, max_json_bytes : int
         Limits per field, in bytes.
+    optional_fields : collection of str
+        Fields of the two sets that may be left out; the caller checks which were given.
 
     Returns
     -------
@@ -375,7 +379,7 @@ async def read_multipart(
     finally:
         receiver.discard_unfinished()
 
-    missing = sorted((file_fields | json_fields) - receiver.seen)
+    missing = sorted((file_fields | json_fields) - set(optional_fields) - receiver.seen)
     if missing:
         raise UploadError(422, f"missing field(s): {', '.join(missing)}")
     files = {

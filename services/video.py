@@ -24,6 +24,16 @@ video, when it decodes fewer than 2 frames, when it is truncated (fewer frames d
 container's own frame count; MP4/MOV and AVI store one, other containers only an estimate from
 duration × rate that a variable frame rate makes wrong, so there nothing is claimed and
 nothing checked), and when its frames are not the camera's ``image_size``.
+
+A file that starts with MCAP's magic bytes is one camera's topic of a recording
+(``services.recording``): its frames are its JPEG (or PNG) images, their times the recording's
+log times, and the same checks hold (the size, at least 2 frames, times that increase).
+
+A video may cost only so much (:class:`VideoLimits`, from the settings): a frame of more pixels
+than ``HELIXLAB_MAX_FRAME_PIXELS`` is refused from what the headers declare (Y4M, MJPEG, AVI,
+MP4/MOV: :func:`declared_frame_size`) before FFmpeg opens the file, and from FFmpeg's figure
+before the first frame is decoded; a video of more frames than ``HELIXLAB_MAX_VIDEO_FRAMES``
+from its container's frame count where it lists one, otherwise once one frame too many decodes.
 """
 
 from __future__ import annotations
@@ -38,6 +48,9 @@ from typing import Literal
 
 import cv2
 import numpy as np
+
+from services import recording
+from services.settings import Settings
 
 # FFmpeg's and OpenCV's own log lines would reach the terminal beside helixlab's one-line
 # refusals, which give their reasons; set before the first capture opens the backend
@@ -180,6 +193,8 @@ def check_start(path: Path, expected_size: Sequence[int] | None = None) -> None:
 
 def frame_count_hint(path: Path) -> int | None:
     """The frame count the container declares (for progress), without decoding; None if none."""
+    if recording.is_mcap(path):
+        return recording.frame_count(path)
     capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     try:
         count = capture.get(cv2.CAP_PROP_FRAME_COUNT) if capture.isOpened() else 0
@@ -231,10 +246,18 @@ class _Decoder:
     ``size``, ``fps``, ``source`` and ``untimed_frames`` describe the video.
     """
 
-    def __init__(self, path: Path, expected_size: Sequence[int] | None, *, images: bool):
+    def __init__(
+        self,
+        path: Path,
+        expected_size: Sequence[int] | None,
+        *,
+        images: bool,
+        limits: VideoLimits | None = None,
+    ):
         self.path = path
         self.expected_size = None if expected_size is None else tuple(int(v) for v in expected_size)
         self.images = images
+        self.limits = limits if limits is not None else VideoLimits.from_settings()
         self.count = 0
         self.size = (0, 0)
         self.fps = math.nan
@@ -244,11 +267,25 @@ class _Decoder:
     def __iter__(self) -> Iterator[tuple[int, float, np.ndarray | None]]:
         path = self.path
         head = _head(path)
+        if head.startswith(recording.MCAP_MAGIC):
+            yield from self._recording()
+            return
+        declared = declared_frame_size(path)
+        if declared is not None:  # before FFmpeg, which may decode a frame to open the file
+            self.limits.check_pixels(path, *declared, "as the container's headers declare")
         capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         try:
             if not capture.isOpened():
                 raise VideoError(f"{path}: {_unopenable_reason(path, head)}")
+            self.limits.check_pixels(
+                path,
+                _whole(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                _whole(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+                "as FFmpeg opens the file",
+            )
             claimed = _claimed_count(head, capture.get(cv2.CAP_PROP_FRAME_COUNT))
+            if claimed is not None:
+                self.limits.check_frames(path, claimed, f"the container lists {claimed} frames")
             declared_fps = capture.get(cv2.CAP_PROP_FPS)
             if not (math.isfinite(declared_fps) and declared_fps > 0):
                 declared_fps = 25.0  # FFmpeg's own assumption for a stream that declares none
@@ -272,6 +309,7 @@ class _Decoder:
                             f"the first frame {_wh(first_shape)} px"
                         )
                 self.count += 1
+                self.limits.check_frames(path, self.count, f"frame {self.count} decodes")
                 yield from timeline.add(capture.get(cv2.CAP_PROP_POS_MSEC), image)
             yield from timeline.close()
         finally:
@@ -286,6 +324,48 @@ class _Decoder:
             raise VideoError(f"{path}: only 1 frame decodes, at least 2 are needed")
         self.source, self.untimed_frames = timeline.source, timeline.untimed
         self.fps = declared_fps if self.source == "frame-rate" else (self.count - 1) / timeline.t_s
+
+    def _recording(self) -> Iterator[tuple[int, float, np.ndarray]]:
+        """The frames of one camera's MCAP (``services.recording``), checked as a video's are;
+        their times are the recording's log times, which need no repair."""
+        path, limits = self.path, self.limits
+        listed = recording.frame_count(path)
+        if listed is not None:
+            limits.check_frames(path, listed, f"the recording lists {listed} frames")
+        first_shape: tuple[int, ...] | None = None
+        first_t = last_t = 0.0
+        try:
+            for frame in recording.read_images(path):
+                declared = _encoded_size(frame.data)
+                if declared is not None:  # before decoding it
+                    limits.check_pixels(path, *declared, f"as image {frame.index} declares")
+                data = np.frombuffer(frame.data, dtype=np.uint8)
+                image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+                if image is None:
+                    raise VideoError(
+                        f"{path}: frame {frame.index} does not decode as an image "
+                        f"(format {frame.format!r}, {data.size} bytes)"
+                    )
+                if first_shape is None:
+                    first_shape, first_t = image.shape, frame.t_s
+                    self.size = image.shape[1], image.shape[0]
+                    limits.check_pixels(path, *self.size, "as the first image decodes")
+                    self._check_size()
+                elif image.shape != first_shape:
+                    raise VideoError(
+                        f"{path}: frame {self.count} is {_wh(image.shape)} px, "
+                        f"the first frame {_wh(first_shape)} px"
+                    )
+                last_t = frame.t_s
+                self.count += 1
+                limits.check_frames(path, self.count, f"frame {self.count} decodes")
+                yield self.count - 1, frame.t_s, image
+        except recording.RecordingError as e:
+            raise VideoError(f"{path}: {e}") from None
+        if self.count < 2:
+            raise VideoError(f"{path}: {self.count} image(s) decode, at least 2 are needed")
+        self.source, self.untimed_frames = "container", 0
+        self.fps = (self.count - 1) / (last_t - first_t)
 
     def _check_size(self) -> None:
         if self.expected_size is not None and self.size != self.expected_size:
@@ -359,6 +439,18 @@ class _Timeline:
         return ready
 
 
+def _whole(value: float) -> int:
+    return int(value) if math.isfinite(value) and value > 0 else 0
+
+
+def _encoded_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` px a JPEG's or PNG's header declares; None for other images."""
+    if data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) >= 24:
+        width, height = struct.unpack(">II", data[16:24])  # IHDR, the first chunk
+        return width, height
+    return jpeg_size(data)
+
+
 def _wh(shape: tuple[int, ...]) -> str:
     return f"{shape[1]}×{shape[0]}"
 
@@ -415,12 +507,13 @@ def _unopenable_reason(path: Path, head: bytes) -> str:
 
 
 def _top_level_boxes(path: Path) -> list[bytes]:
-    """The types of an ISO-BMFF file's top-level boxes, up to the first that is cut off."""
+    """The types of an ISO-BMFF file's top-level boxes, up to the first that is cut off (or
+    the ``_MAX_BOXES``-th: real files have a handful)."""
     types = []
     size_total = path.stat().st_size
     with open(path, "rb") as f:
         offset = 0
-        while offset + 8 <= size_total:
+        while offset + 8 <= size_total and len(types) < _MAX_BOXES:
             f.seek(offset)
             size, kind = struct.unpack(">I4s", f.read(8))
             if size == 1:
@@ -432,6 +525,228 @@ def _top_level_boxes(path: Path) -> list[bytes]:
             types.append(kind)
             offset += size
     return types
+
+
+# -- what a video's headers declare, read before anything is decoded --------------------------
+
+# the most of a file read for its headers: a Y4M or AVI header, and the start of an MJPEG
+# frame, fit in the first; an MP4's index of frames (moov) of a long video in the second
+_HEADER_BYTES = 64 << 10
+_MOOV_BYTES = 16 << 20
+# top-level boxes or chunks looked at before giving up: a file of nothing but tiny ones would
+# otherwise take as many seeks as it has bytes / 8
+_MAX_BOXES = 4096
+# JPEG start-of-frame markers, which carry the image size: C0–CF but DHT, JPG and DAC
+_JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# ISO-BMFF boxes on the way from a track's media box to its sample descriptions
+_ISO_PATH = (b"minf", b"stbl", b"stsd")
+
+
+@dataclass(frozen=True)
+class VideoLimits:
+    """What one video may cost to decode (``services.settings``).
+
+    Parameters
+    ----------
+    max_frames : int
+        Frames a video may have (``HELIXLAB_MAX_VIDEO_FRAMES``).
+    max_frame_pixels : int
+        Width × height of a frame (``HELIXLAB_MAX_FRAME_PIXELS``).
+    """
+
+    max_frames: int
+    max_frame_pixels: int
+
+    @classmethod
+    def from_settings(cls) -> VideoLimits:
+        """This process's limits, from its settings (the environment)."""
+        settings = Settings()
+        return cls(settings.max_video_frames, settings.max_frame_pixels)
+
+    def check_pixels(self, path: Path, width: int, height: int, source: str) -> None:
+        """VideoError unless a ``width`` × ``height`` px frame is allowed; ``source`` says who
+        claims that size."""
+        if width * height > self.max_frame_pixels:
+            raise VideoError(
+                f"{path}: frames of {width}×{height} px ({source}) are more than the "
+                f"{self.max_frame_pixels} pixels a frame may have (HELIXLAB_MAX_FRAME_PIXELS)"
+            )
+
+    def check_frames(self, path: Path, count: int, what: str) -> None:
+        """VideoError if ``count`` frames are more than allowed; ``what`` says how many came."""
+        if count > self.max_frames:
+            raise VideoError(
+                f"{path}: {what}, more than the {self.max_frames} frames a video may have "
+                "(HELIXLAB_MAX_VIDEO_FRAMES)"
+            )
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` px from a JPEG's frame header, or None if ``data`` has none.
+
+    >>> import cv2, numpy as np
+    >>> ok, jpeg = cv2.imencode(".jpg", np.zeros((3, 5, 3), np.uint8))
+    >>> jpeg_size(jpeg.tobytes())
+    (5, 3)
+    """
+    if not data.startswith(b"\xff\xd8"):
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker in _JPEG_FRAMES:
+            if i + 9 > len(data):
+                return None
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height
+        if marker in (0xD9, 0xDA):  # the image or its scan began before any frame header
+            return None
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
+def declared_frame_size(path: Path) -> tuple[int, int] | None:
+    """The largest frame a video's headers declare, ``(width, height)`` px, without decoding.
+
+    Read from Y4M's stream header, a raw MJPEG stream's first frame header, AVI's main and
+    video stream headers and its first MJPEG frame, and MP4/MOV's visual sample entries; None
+    for other formats, or where the headers say nothing (OpenCV's figure, after FFmpeg has
+    opened the file, is checked then).
+    """
+    with open(path, "rb") as f:
+        data = f.read(_HEADER_BYTES)
+    sizes: list[tuple[int, int]] = []
+    if data.startswith(b"YUV4MPEG2"):
+        line = data.split(b"\n", 1)[0].split()
+        fields = {token[:1]: token[1:] for token in line[1:]}
+        try:
+            sizes.append((int(fields[b"W"]), int(fields[b"H"])))
+        except (KeyError, ValueError):
+            pass
+    elif data.startswith(b"\xff\xd8\xff"):
+        size = jpeg_size(data)
+        if size is not None:
+            sizes.append(size)
+    elif _is_avi(data[:12]):
+        sizes.extend(_avi_sizes(path))
+    elif _is_iso_media(data[:8]):
+        sizes.extend(_iso_sizes(path))
+    return max(sizes, key=lambda s: s[0] * s[1], default=None)
+
+
+def _avi_sizes(path: Path) -> list[tuple[int, int]]:
+    """Frame sizes an AVI declares: its main header, its video streams' formats, and its first
+    MJPEG frame's own header; read chunk by chunk, seeking past everything else."""
+    sizes: list[tuple[int, int]] = []
+    video_stream = False
+    visited = 0
+    with open(path, "rb") as f:
+        end_of_file = os.fstat(f.fileno()).st_size
+
+        def walk(start: int, end: int) -> bool:
+            """True once the first video frame was read: nothing after it is a header."""
+            nonlocal video_stream, visited
+            offset = start
+            while offset + 8 <= end and visited < _MAX_BOXES:
+                visited += 1
+                f.seek(offset)
+                header = f.read(12)
+                kind, size = header[:4], int.from_bytes(header[4:8], "little")
+                payload, stop = offset + 8, min(offset + 8 + size, end)
+                if kind == b"LIST":
+                    if header[8:12] in (b"hdrl", b"strl", b"movi", b"rec ") and walk(
+                        payload + 4, stop
+                    ):
+                        return True
+                elif kind in (b"avih", b"strh", b"strf"):
+                    f.seek(payload)
+                    data = f.read(min(size, 64))
+                    if kind == b"avih" and len(data) >= 40:
+                        sizes.append(struct.unpack("<II", data[32:40]))
+                    elif kind == b"strh":
+                        video_stream = data[:4] == b"vids"
+                    elif kind == b"strf" and video_stream and len(data) >= 12:
+                        width, height = struct.unpack("<ii", data[4:12])
+                        sizes.append((abs(width), abs(height)))  # negative height: top-down
+                elif kind[2:] == b"dc":  # a compressed frame: an MJPEG one says its size
+                    f.seek(payload)
+                    size_of_frame = jpeg_size(f.read(min(size, _HEADER_BYTES)))
+                    if size_of_frame is not None:
+                        sizes.append(size_of_frame)
+                    return True
+                offset = payload + size + (size & 1)  # chunks are padded to an even size
+            return False
+
+        walk(12, end_of_file)
+    return sizes
+
+
+def _iso_children(data: bytes) -> Iterator[tuple[bytes, bytes]]:
+    """``(type, payload)`` of the ISO-BMFF boxes in ``data``, up to the first cut off."""
+    i = 0
+    while i + 8 <= len(data):
+        size, kind = struct.unpack(">I4s", data[i : i + 8])
+        header = 8
+        if size == 1 and i + 16 <= len(data):
+            (size,) = struct.unpack(">Q", data[i + 8 : i + 16])
+            header = 16
+        elif size == 0:
+            size = len(data) - i
+        if size < header or i + size > len(data):
+            return
+        yield kind, data[i + header : i + size]
+        i += size
+
+
+def _iso_sizes(path: Path) -> list[tuple[int, int]]:
+    """Width and height of every visual sample entry of every video track of an MP4/MOV."""
+    size_total = path.stat().st_size
+    moov = b""
+    with open(path, "rb") as f:
+        offset = 0
+        for _ in range(_MAX_BOXES):
+            if offset + 8 > size_total:
+                break
+            f.seek(offset)
+            size, kind = struct.unpack(">I4s", f.read(8))
+            header = 8
+            if size == 1:
+                (size,) = struct.unpack(">Q", f.read(8))
+                header = 16
+            elif size == 0:
+                size = size_total - offset
+            if size < header:
+                break
+            if kind == b"moov":
+                if size > _MOOV_BYTES:
+                    return []
+                moov = f.read(size - header)
+                break
+            offset += size
+    sizes = []
+    for kind, trak in _iso_children(moov):
+        if kind != b"trak":
+            continue
+        boxes = dict(_iso_children(trak))
+        mdia = dict(_iso_children(boxes.get(b"mdia", b"")))
+        if mdia.get(b"hdlr", b"")[8:12] != b"vide":
+            continue
+        box = boxes.get(b"mdia", b"")
+        for name in _ISO_PATH:
+            box = dict(_iso_children(box)).get(name, b"")
+        # stsd: version and flags, an entry count, then one box per sample description
+        for _, entry in _iso_children(box[8:]):
+            if len(entry) >= 28:
+                sizes.append(struct.unpack(">HH", entry[24:28]))
+    return sizes
 
 
 def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> int:

@@ -45,6 +45,10 @@ def test_the_walkthrough_runs_as_written(tmp_path):
     assert final.is_watertight and thick.volume / final.volume > 3.9
     for name in ("fit.json", "reconstruction.json", "models.json"):
         assert (tmp_path / name).stat().st_size > 100
+    # the run opens in Foxglove (an MCAP with a summary) and as the paper's figures
+    assert (tmp_path / "record.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n"
+    assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert b"<svg" in (tmp_path / "shape.svg").read_bytes()[:2000]
 
 
 def test_the_run_command_is_the_one_tasks_py_knows():

@@ -8,12 +8,15 @@ import io
 import json
 import sqlite3
 
+import cv2
 import httpx
 import numpy as np
 import pytest
 import trimesh
+from mcap.reader import make_reader
 
 from api.schemas import FitOut, ReconstructionOut, TrackOut
+from pipeline.figures import FIGURE_NAMES, FIGURE_SIZES_PX
 from pipeline.synthetic import PAPER_ACTUATORS
 from tests.service import helixlab, serve, synth, truth
 
@@ -109,6 +112,42 @@ def test_meshes_download_watertight_with_the_strips_volume(service):
     )
 
 
+def test_record_and_figures_download_with_their_media_types(service):
+    server, folders, posted, _ = service
+    experiment = posted[RUNS[2]]["experiment_id"]
+    record = server.client.get(f"/experiments/{experiment}/record.mcap")
+    assert record.status_code == 200
+    assert record.headers["content-type"] == "application/x-mcap"
+    assert record.content.startswith(b"\x89MCAP0\r\n")
+    reader = make_reader(io.BytesIO(record.content))
+    counts = reader.get_summary().statistics.channel_message_counts
+    topics = {c.id: c.topic for c in reader.get_summary().channels.values()}
+    frames = len(truth(folders[RUNS[2]])["frames"])
+    assert {topics[i]: n for i, n in counts.items()}["/side/image"] == frames
+    links = server.client.get(f"/experiments/{experiment}").json()["links"]
+    for name in FIGURE_NAMES:
+        size = FIGURE_SIZES_PX[name]
+        png = server.client.get(links[f"figure {name}.png"].removeprefix("/api/v1"))
+        assert png.headers["content-type"] == "image/png"
+        image = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape[1::-1] == size and image.std() > 10, name
+        svg = server.client.get(links[f"figure {name}.svg"].removeprefix("/api/v1"))
+        assert svg.headers["content-type"].startswith("image/svg+xml")
+        assert b"<svg" in svg.content[:2000]
+    missing = server.client.get(f"/experiments/{experiment}/figures/nothing.png")
+    assert missing.status_code == 404 and "trajectory.png" in missing.json()["detail"]
+    both = server.client.get(
+        "/comparisons/figure.png", params=[("outer_diameter_mm", 8.5), ("outer_diameter_mm", 17)]
+    )
+    assert both.status_code == 200 and both.headers["content-type"] == "image/png"
+    image = cv2.imdecode(np.frombuffer(both.content, np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape[1::-1] == FIGURE_SIZES_PX["comparison"]
+    one = server.client.get("/comparisons/figure.png", params={"outer_diameter_mm": 17})
+    assert one.content != both.content
+    unknown = server.client.get("/comparisons/figure.png", params={"outer_diameter_mm": 3})
+    assert unknown.status_code == 404
+
+
 def test_models_by_diameter_and_comparisons_in_diameter_order(service):
     server, _, _, _ = service
     listed = server.client.get("/models").json()
@@ -136,22 +175,24 @@ def test_models_by_diameter_and_comparisons_in_diameter_order(service):
 def test_a_run_with_another_degree_reuses_the_tracking(service):
     server, _, posted, _ = service
     experiment = posted[RUNS[2]]["experiment_id"]
+    before = server.client.get(f"/experiments/{experiment}/meshes/final.stl").content
     response = server.client.post(
         f"/experiments/{experiment}/runs", json={"params": {"fit": {"degree": 4}}}
     )
     assert response.status_code == 202, response.text
     job = server.wait(response.json()["job_id"])
     hits = {s["name"]: s["cache_hit"] for s in job["stages"]}
-    # the fit is the one stage whose params changed; nothing downstream reads its output
+    # the fit's params changed; export draws the fit (figures, record), reconstruct does not
     assert hits == {
         "ingest": True,
         "track": True,
         "triangulate": True,
         "fit": False,
         "reconstruct": True,
-        "export": True,
+        "export": False,
     }
     assert server.client.get(f"/experiments/{experiment}/fit").json()["degree"] == 4
+    assert server.client.get(f"/experiments/{experiment}/meshes/final.stl").content == before
 
 
 def test_reproduce_matches_every_digest(service):

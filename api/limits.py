@@ -1,0 +1,187 @@
+"""Per-token limits of the API process: how fast a token may ask, how many jobs it may queue.
+
+Both are kept in this process's memory, keyed by the token's id. The request rate is a token
+bucket per API token (``HELIXLAB_RATE_LIMIT_PER_S``, ``HELIXLAB_RATE_LIMIT_BURST``); over it a
+request is answered 429 with ``Retry-After``. The jobs a token may have queued or running at once
+(``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN``) are counted from the job rows themselves, for the jobs
+this process queued for the token; one more is answered 429. Several API processes (scale-out)
+each keep their own counts, so the limits hold per process, and a restart forgets them.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+from fastapi import HTTPException
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.db import session_scope
+from services.models import Job
+from services.settings import Settings
+
+ACTIVE = ("queued", "running")
+
+
+class RateLimiter:
+    """A token bucket per key: ``burst`` requests at once, refilled at ``rate_per_s``.
+
+    Parameters
+    ----------
+    rate_per_s : float
+        Requests per second a key may make for ever, 1/s.
+    burst : int
+        Requests a key may make at once after a pause; the bucket's size.
+    clock : callable, optional
+        Seconds, monotonic (``time.monotonic``).
+
+    Examples
+    --------
+    >>> now = [0.0]
+    >>> limiter = RateLimiter(rate_per_s=2.0, burst=2, clock=lambda: now[0])
+    >>> [limiter.wait_s("a") for _ in range(3)]
+    [0.0, 0.0, 0.5]
+    >>> limiter.wait_s("b")  # every key has its own bucket
+    0.0
+    >>> now[0] = 0.5
+    >>> limiter.wait_s("a")
+    0.0
+    """
+
+    def __init__(
+        self, rate_per_s: float, burst: int, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        if not (math.isfinite(rate_per_s) and rate_per_s > 0) or burst < 1:
+            raise ValueError(f"rate_per_s must be > 0 and burst >= 1, got {rate_per_s}, {burst}")
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self._clock = clock
+        self._lock = threading.Lock()
+        # key -> (requests left in the bucket, when it was last filled)
+        self._buckets: dict[object, tuple[float, float]] = {}
+
+    def wait_s(self, key: object) -> float:
+        """Take one request from ``key``'s bucket: 0 if there was one, else the seconds, > 0,
+        until there is (nothing is taken then)."""
+        with self._lock:
+            now = self._clock()
+            left, filled = self._buckets.get(key, (float(self.burst), now))
+            left = min(float(self.burst), left + (now - filled) * self.rate_per_s)
+            if left >= 1.0:
+                self._buckets[key] = (left - 1.0, now)
+                return 0.0
+            self._buckets[key] = (left, now)
+            return (1.0 - left) / self.rate_per_s
+
+
+class JobQuota:
+    """Jobs queued or running per token, at most ``max_active`` each.
+
+    A request that may queue a job takes a :meth:`slot` first: it counts the token's jobs
+    still queued or running (and the slots other requests of the token hold), and refuses
+    with 429 at the limit; the request then hands the job it queued to :meth:`JobSlot.hold`.
+    Finished jobs are forgotten as they are counted, so what is kept is at most the limit.
+
+    Parameters
+    ----------
+    max_active : int
+        Jobs a token may have queued or running (``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN``).
+    sessions : sessionmaker
+        Where the jobs' rows are read, each count in a short session of its own.
+    """
+
+    def __init__(self, max_active: int, sessions: sessionmaker[Session]) -> None:
+        if max_active < 1:
+            raise ValueError(f"max_active must be >= 1, got {max_active}")
+        self.max_active = max_active
+        self._sessions = sessions
+        self._lock = threading.Lock()
+        self._jobs: dict[int, set[str]] = {}  # token id -> jobs it queued, maybe finished
+        self._pending: dict[int, int] = {}  # token id -> slots taken, no job held yet
+
+    def _active(self, token_id: int) -> int:
+        """The token's jobs queued or running, and its slots taken; forgets finished jobs."""
+        jobs = self._jobs.get(token_id, set())
+        if jobs:
+            with session_scope(self._sessions) as session:
+                running = set(
+                    session.scalars(select(Job.id).where(Job.id.in_(jobs), Job.status.in_(ACTIVE)))
+                )
+            self._jobs[token_id] = running
+        return len(self._jobs.get(token_id, ())) + self._pending.get(token_id, 0)
+
+    @contextmanager
+    def slot(self, token_id: int) -> Iterator[JobSlot]:
+        """A place for one more job of the token, for as long as the request runs.
+
+        Raises
+        ------
+        fastapi.HTTPException
+            429 when the token has ``max_active`` jobs queued or running already.
+        """
+        with self._lock:  # counted and taken at once: two requests cannot both take the last
+            active = self._active(token_id)
+            if active >= self.max_active:
+                jobs = "1 job" if active == 1 else f"{active} jobs"
+                raise HTTPException(
+                    429,
+                    f"this token has {jobs} queued or running, as many as it may "
+                    f"(HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN={self.max_active}); wait for one "
+                    "to finish",
+                )
+            self._pending[token_id] = self._pending.get(token_id, 0) + 1
+        slot = JobSlot(self, token_id)
+        try:
+            yield slot
+        finally:
+            with self._lock:
+                self._pending[token_id] -= 1
+
+    def hold(self, token_id: int, job_id: str) -> None:
+        """Count ``job_id`` against the token until it finishes."""
+        with self._lock:
+            self._jobs.setdefault(token_id, set()).add(job_id)
+
+
+class JobSlot:
+    """One request's place for a job; :meth:`hold` records the job queued in it."""
+
+    def __init__(self, quota: JobQuota, token_id: int) -> None:
+        self._quota = quota
+        self._token_id = token_id
+
+    def hold(self, job_id: str) -> None:
+        """Count ``job_id`` against the token until it finishes."""
+        self._quota.hold(self._token_id, job_id)
+
+
+class Limits:
+    """The API process's limiters: ``rate`` per token, ``jobs`` per token."""
+
+    def __init__(self, rate: RateLimiter, jobs: JobQuota) -> None:
+        self.rate = rate
+        self.jobs = jobs
+
+    @classmethod
+    def from_settings(cls, settings: Settings, sessions: sessionmaker[Session]) -> Limits:
+        return cls(
+            RateLimiter(settings.rate_limit_per_s, settings.rate_limit_burst),
+            JobQuota(settings.max_active_jobs_per_token, sessions),
+        )
+
+    def check_rate(self, token_id: int) -> None:
+        """Take one request from the token's bucket, or refuse with 429 and ``Retry-After``."""
+        wait_s = self.rate.wait_s(token_id)
+        if wait_s > 0:
+            retry = max(1, math.ceil(wait_s))
+            raise HTTPException(
+                429,
+                f"too many requests with this token (HELIXLAB_RATE_LIMIT_PER_S="
+                f"{self.rate.rate_per_s:g}, HELIXLAB_RATE_LIMIT_BURST={self.rate.burst}); "
+                f"retry after {retry} s",
+                headers={"Retry-After": str(retry)},
+            )

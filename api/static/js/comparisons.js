@@ -1,0 +1,115 @@
+// #/comparisons : per diameter, the runs' figures as mean ± sd, and the comparison figure.
+
+import { ApiError, download, getJson } from "./api.js";
+import { h, num } from "./dom.js";
+import { figure } from "./experiment.js";
+
+const QUANTITIES = [
+  ["final_displacement_mm", "Final tip displacement (mm)", 3],
+  ["final_height_mm", "Final height (mm)", 3],
+  ["final_rotation_rad", "Final rotation (rad)", 3],
+  ["t90_s", "t90 (s)", 3],
+  ["fit_rmse_mm", "Fit RMSE (mm)", 4],
+];
+
+export async function comparisonsView(main, signal) {
+  const problem = h("p", { class: "error", role: "alert" });
+  const csv = h("a", { href: "#" }, "comparisons.csv");
+  csv.addEventListener("click", (event) => {
+    event.preventDefault();
+    download("/comparisons?format=csv", "comparisons.csv").catch(
+      (error) => (problem.textContent = text(error)),
+    );
+  });
+  main.append(h("h1", {}, "Comparisons"), problem);
+  let found;
+  try {
+    found = (await getJson("/comparisons", { signal })).comparisons;
+  } catch (error) {
+    if (!signal.aborted) problem.textContent = text(error);
+    return;
+  }
+  if (!found.length) {
+    main.append(h("p", { class: "note" }, "No fitted runs to compare yet."));
+    return;
+  }
+  main.append(
+    h("div", { class: "scroll" }, table(found)),
+    h("p", {}, "Download: ", csv),
+    h("h2", {}, "Figure"),
+    h(
+      "div",
+      { class: "figures" },
+      figure("/comparisons/figure.png", "comparisons", "The diameters compared", signal),
+    ),
+  );
+}
+
+const text = (error) => (error instanceof ApiError ? error.detail : String(error));
+const spread = (s, digits) =>
+  s == null
+    ? "–"
+    : s.sd == null
+      ? num(s.mean, digits)
+      : `${num(s.mean, digits)} ± ${num(s.sd, digits)}`;
+
+function table(found) {
+  return h(
+    "table",
+    { id: "comparisons" },
+    h(
+      "thead",
+      {},
+      h(
+        "tr",
+        {},
+        h("th", { class: "num" }, "Diameter (mm)"),
+        h("th", { class: "num" }, "Runs"),
+        h("th", {}, "Voltages (V)"),
+        QUANTITIES.map(([, label]) => h("th", { class: "num" }, label)),
+        h("th", {}, "Mean coefficients (u)"),
+      ),
+    ),
+    h(
+      "tbody",
+      {},
+      found.map((c) =>
+        h(
+          "tr",
+          { dataset: { diameter: c.outer_diameter_mm } },
+          h("td", { class: "num" }, num(c.outer_diameter_mm, 2)),
+          h("td", { class: "num" }, c.runs),
+          h("td", {}, c.voltages_v.map((v) => num(v, 2)).join(", ")),
+          QUANTITIES.map(([key, , digits]) => h("td", { class: "num" }, spread(c[key], digits))),
+          h("td", {}, coefficients(c.coefficients_u)),
+        ),
+      ),
+    ),
+  );
+}
+
+function coefficients({ mean, sd }) {
+  return h(
+    "details",
+    {},
+    h("summary", {}, "x, y, z"),
+    h(
+      "table",
+      {},
+      ["x", "y", "z"].map((axis) =>
+        h(
+          "tr",
+          {},
+          h("th", {}, axis),
+          mean[axis].map((m, n) =>
+            h(
+              "td",
+              { class: "num" },
+              sd ? `${m.toPrecision(4)} ± ${sd[axis][n].toPrecision(2)}` : m.toPrecision(4),
+            ),
+          ),
+        ),
+      ),
+    ),
+  );
+}

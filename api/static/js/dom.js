@@ -1,0 +1,50 @@
+// A tiny element builder: text is always text (never parsed as HTML), so what the API returns
+// (labels, errors) cannot inject markup.
+
+/**
+ * Make an element. `props`: `class`, `dataset` (an object), `on<event>` (a listener), other keys
+ * as attributes (`true` for an empty attribute; null, undefined and false are left out).
+ * Children: nodes, strings, numbers, arrays of them, null (skipped).
+ */
+export function h(tag, props = {}, ...children) {
+  const element = document.createElement(tag);
+  for (const [key, value] of Object.entries(props ?? {})) {
+    if (value == null || value === false) continue;
+    if (key === "class") element.className = value;
+    else if (key === "dataset") Object.assign(element.dataset, value);
+    else if (key.startsWith("on")) element.addEventListener(key.slice(2), value);
+    else element.setAttribute(key, value === true ? "" : String(value));
+  }
+  element.append(...flatten(children));
+  return element;
+}
+
+function flatten(children) {
+  return children
+    .flat(Infinity)
+    .filter((child) => child != null && child !== false)
+    .map((child) => (child instanceof Node ? child : document.createTextNode(String(child))));
+}
+
+/** `x` with `digits` decimals, or an en dash for a missing value. */
+export function num(x, digits = 3) {
+  return x == null || Number.isNaN(x) ? "–" : Number(x).toFixed(digits);
+}
+
+/** A status word, styled by its value. */
+export const status = (value) => h("span", { class: `status status-${value}` }, value);
+
+/** Sleep `ms`, or stop early (rejecting) when `signal` aborts. */
+export function sleep(ms, signal) {
+  return new Promise((resolve, reject) => {
+    const timer = setTimeout(resolve, ms);
+    signal?.addEventListener(
+      "abort",
+      () => {
+        clearTimeout(timer);
+        reject(signal.reason);
+      },
+      { once: true },
+    );
+  });
+}

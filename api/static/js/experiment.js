@@ -1,0 +1,319 @@
+// #/experiments/<id> : metadata, the job's stages, and once it succeeded the results: the 3D
+// viewer, the figures, the fitted coefficients and the downloads.
+
+import { ApiError, download, finished, getJson, objectUrl, request } from "./api.js";
+import { h, num, sleep, status } from "./dom.js";
+import { createViewer } from "./viewer.js";
+
+const POLL_MS = 700;
+const FIGURES = [
+  ["trajectory", "Measured and fitted tip trajectory"],
+  ["shape", "Front and top views: rest and final shape, measured tips"],
+  ["sequence", "Shape sequence"],
+];
+const MESHES = ["final.stl", "final.glb", "animated.glb", "rest.stl"];
+
+export async function experimentView(main, signal, id) {
+  const problem = h("p", { class: "error", role: "alert" });
+  main.append(h("p", {}, h("a", { href: "#/" }, "← Experiments")), problem);
+  let experiment;
+  try {
+    experiment = await getJson(`/experiments/${id}`, { signal });
+  } catch (error) {
+    if (!signal.aborted) problem.textContent = message(error);
+    return;
+  }
+  const stages = h("section", { id: "stages" });
+  const results = h("section", { id: "results" });
+  main.append(
+    h("h1", {}, experiment.label || experiment.experiment_id),
+    metadataList(experiment),
+    h(
+      "details",
+      {},
+      h("summary", {}, "Metadata as uploaded"),
+      h("pre", { class: "json" }, JSON.stringify(experiment.metadata, null, 2)),
+    ),
+    h("h2", {}, "Stages"),
+    stages,
+    results,
+  );
+  if (!experiment.latest_job_id) {
+    stages.append(h("p", { class: "note" }, "No job has run."));
+    return;
+  }
+  let job;
+  try {
+    job = await followJob(experiment.latest_job_id, stages, signal);
+  } catch (error) {
+    if (!signal.aborted) problem.textContent = message(error);
+    return;
+  }
+  if (job.status === "succeeded") showResults(results, experiment, signal);
+  else
+    results.append(h("p", { class: "error" }, `The job failed: ${job.error ?? "see its stages"}`));
+}
+
+const message = (error) => (error instanceof ApiError ? error.detail : String(error));
+
+function metadataList(experiment) {
+  const actuator = experiment.metadata.actuator ?? {};
+  const rows = [
+    ["Experiment", experiment.experiment_id],
+    ["Outer diameter", `${num(experiment.outer_diameter_mm, 2)} mm`],
+    ["Voltage", `${num(experiment.voltage_v, 2)} V`],
+    ["Width × thickness", `${num(actuator.width_mm, 2)} × ${num(actuator.thickness_mm, 2)} mm`],
+    ["Coils, handedness", `${actuator.coils ?? 3}, ${actuator.handedness ?? "left"}`],
+    [
+      "Cameras",
+      experiment.metadata.calibration_id
+        ? `calibration ${experiment.metadata.calibration_id}`
+        : "in the metadata",
+    ],
+    ["Tracking", experiment.metadata.tracking?.method ?? "marker"],
+    ["Created", new Date(experiment.created_at).toLocaleString()],
+  ];
+  const statusCell = h("dd", { id: "experiment-status" }, status(experiment.status));
+  return h(
+    "dl",
+    { class: "meta" },
+    rows.map(([term, value]) => [h("dt", {}, term), h("dd", {}, value)]),
+    h("dt", {}, "Status"),
+    statusCell,
+  );
+}
+
+/** Show the job's stages, refreshed until it is finished; the finished job. */
+async function followJob(jobId, into, signal) {
+  for (;;) {
+    const job = await getJson(`/jobs/${jobId}`, { signal });
+    into.replaceChildren(stagesTable(job));
+    document.getElementById("experiment-status")?.replaceChildren(status(job.status));
+    if (finished(job.status)) return job;
+    await sleep(POLL_MS, signal);
+  }
+}
+
+function stagesTable(job) {
+  return h(
+    "table",
+    { dataset: { jobStatus: job.status } },
+    h(
+      "thead",
+      {},
+      h(
+        "tr",
+        {},
+        ["Stage", "Version", "Status", "Progress", "Cache hit", "Took", "Error"].map((t) =>
+          h("th", {}, t),
+        ),
+      ),
+    ),
+    h(
+      "tbody",
+      {},
+      job.stages.map((stage) =>
+        h(
+          "tr",
+          {},
+          h("td", {}, stage.name),
+          h("td", {}, stage.version),
+          h("td", {}, status(stage.status)),
+          h(
+            "td",
+            {},
+            h("progress", { max: 1, value: stage.progress }),
+            h("span", { class: "progress-text" }, `${Math.round(stage.progress * 100)} %`),
+          ),
+          h("td", {}, stage.cache_hit ? "yes" : "no"),
+          h("td", {}, took(stage)),
+          h("td", { class: "error" }, stage.error ?? ""),
+        ),
+      ),
+    ),
+  );
+}
+
+function took(stage) {
+  if (!stage.started_at || !stage.finished_at) return "";
+  return `${num((Date.parse(stage.finished_at) - Date.parse(stage.started_at)) / 1000, 2)} s`;
+}
+
+function showResults(into, experiment, signal) {
+  const id = experiment.experiment_id;
+  const viewer = h(
+    "div",
+    { class: "viewer", id: "viewer" },
+    h("p", { class: "note" }, "Loading the 3D view…"),
+  );
+  const figures = h("div", { class: "figures" });
+  const fit = h("div", { id: "fit" });
+  into.append(
+    h("h2", {}, "3D view"),
+    h(
+      "p",
+      { class: "note" },
+      "animated.glb with the measured tips (red); drag to orbit, scroll to zoom.",
+    ),
+    viewer,
+    h("h2", {}, "Downloads"),
+    downloads(experiment),
+    h("h2", {}, "Figures"),
+    figures,
+    h("h2", {}, "Fitted coefficients"),
+    fit,
+  );
+  loadViewer(viewer, id, signal);
+  for (const [name, caption] of FIGURES)
+    figures.append(figure(`/experiments/${id}/figures/${name}.png`, name, caption, signal));
+  loadFit(fit, id, signal);
+}
+
+async function loadViewer(into, id, signal) {
+  try {
+    const [glb, track] = await Promise.all([
+      request(`/experiments/${id}/meshes/animated.glb`, { signal }).then((r) => r.arrayBuffer()),
+      getJson(`/experiments/${id}/track`, { signal }),
+    ]);
+    into.replaceChildren();
+    await createViewer(into, glb, track.frames, signal);
+  } catch (error) {
+    if (!signal.aborted) {
+      into.dataset.state = "error";
+      into.replaceChildren(
+        h("p", { class: "error" }, `The 3D view could not be shown: ${message(error)}`),
+      );
+    }
+  }
+}
+
+function downloads(experiment) {
+  const id = experiment.experiment_id;
+  const items = [
+    ...MESHES.map((name) => [name, `/experiments/${id}/meshes/${name}`, name]),
+    ["record.mcap", `/experiments/${id}/record.mcap`, "record.mcap"],
+    ["track.csv", `/experiments/${id}/track?format=csv`, "track.csv"],
+  ];
+  return h(
+    "ul",
+    { class: "downloads", id: "downloads" },
+    items.map(([text, path, filename]) => {
+      const problem = h("span", { class: "error" });
+      const link = h("a", { href: "#", dataset: { download: filename } }, text);
+      link.addEventListener("click", async (event) => {
+        event.preventDefault();
+        problem.textContent = "";
+        try {
+          await download(path, filename);
+        } catch (error) {
+          problem.textContent = ` ${message(error)}`;
+        }
+      });
+      return h("li", {}, link, problem);
+    }),
+  );
+}
+
+/** A figure of the API as an image (fetched with the token), or why it is not there. */
+export function figure(path, name, caption, signal) {
+  const element = h(
+    "figure",
+    { dataset: { figure: name, state: "loading" } },
+    h("figcaption", {}, caption),
+  );
+  objectUrl(path, { signal }).then(
+    (url) => {
+      const image = h("img", { alt: caption, src: url });
+      image.addEventListener("load", () => (element.dataset.state = "loaded"), { once: true });
+      image.addEventListener("error", () => (element.dataset.state = "error"), { once: true });
+      signal.addEventListener("abort", () => URL.revokeObjectURL(url), { once: true });
+      // full size in a tab of its own: the object URL is of this page's origin
+      element.prepend(h("a", { href: url, target: "_blank", rel: "noopener" }, image));
+    },
+    (error) => {
+      if (signal.aborted) return;
+      const missing = error instanceof ApiError && error.status === 404;
+      element.dataset.state = missing ? "missing" : "error";
+      element.prepend(
+        h(
+          "p",
+          { class: "note placeholder" },
+          missing ? `This figure is not available (yet): ${error.detail}` : message(error),
+        ),
+      );
+    },
+  );
+  return element;
+}
+
+async function loadFit(into, id, signal) {
+  let fit;
+  try {
+    fit = await getJson(`/experiments/${id}/fit`, { signal });
+  } catch (error) {
+    if (!signal.aborted) into.replaceChildren(h("p", { class: "error" }, message(error)));
+    return;
+  }
+  const window_ = fit.window_s ?? [0, 0];
+  into.append(
+    h(
+      "p",
+      { class: "note" },
+      `Degree ${fit.degree}, onset ${num(fit.onset_s, 3)} s, `,
+      `window ${num(window_[0], 2)}–${num(window_[1], 2)} s after it; `,
+      "coefficients from the constant term up, in τ = t − onset (s) and in u = τ/T.",
+    ),
+    h(
+      "div",
+      { class: "fit-tables" },
+      ["x", "y", "z"].map((axis) => axisTable(fit, axis)),
+    ),
+  );
+}
+
+function axisTable(fit, axis) {
+  const s = fit.coefficients_s[axis];
+  const u = fit.coefficients_u[axis];
+  const ci = fit.ci95_s?.[axis] ?? [];
+  return h(
+    "table",
+    { class: "fit", dataset: { axis } },
+    h(
+      "caption",
+      {},
+      `${axis.toUpperCase()}: RMSE ${num(fit.rmse_mm?.[axis], 4)} mm, R² ${num(fit.r2?.[axis], 4)}`,
+    ),
+    h(
+      "thead",
+      {},
+      h(
+        "tr",
+        {},
+        h("th", {}, "term"),
+        h("th", { class: "num" }, "c (τ in s)"),
+        h("th", { class: "num" }, "95 % CI"),
+        h("th", { class: "num" }, "c (u)"),
+      ),
+    ),
+    h(
+      "tbody",
+      {},
+      s.map((c, n) =>
+        h(
+          "tr",
+          {},
+          h("td", {}, n === 0 ? "c0" : `c${n}·τ${n === 1 ? "" : superscript(n)}`),
+          h("td", { class: "num" }, c.toPrecision(5)),
+          h(
+            "td",
+            { class: "num" },
+            ci[n] ? `[${ci[n][0].toPrecision(3)}, ${ci[n][1].toPrecision(3)}]` : "–",
+          ),
+          h("td", { class: "num" }, u[n].toPrecision(5)),
+        ),
+      ),
+    ),
+  );
+}
+
+const superscript = (n) => String(n).replace(/\d/g, (d) => "⁰¹²³⁴⁵⁶⁷⁸⁹"[d]);

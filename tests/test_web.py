@@ -1,0 +1,332 @@
+"""The web page served at ``/``: its static routes, its build step, and the page itself driven
+in Debian's headless Chromium against a real ``helixlab serve`` (token, upload, progress,
+experiment page with the 3D view, figures and downloads, comparisons)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from api import web
+from pipeline.stages import RECORD_NAME, media_type
+from tests.service import API, serve, synth
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = Path("/usr/bin/chromium")
+# headless Chromium without a GPU, offline: WebGL through SwiftShader (ANGLE's CPU backend)
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+DOWNLOADS = {
+    "final.stl": ("model/stl", None),
+    "rest.stl": ("model/stl", None),
+    "final.glb": ("model/gltf-binary", b"glTF"),
+    "animated.glb": ("model/gltf-binary", b"glTF"),
+    RECORD_NAME: (media_type(RECORD_NAME), b"\x89MCAP0\r\n"),
+    "track.csv": ("text/csv", b"t_s,"),
+}
+
+
+def required(what: str, present: bool) -> None:
+    """Skip without ``what`` on a developer's machine; under CI its absence is a failure."""
+    if not present:
+        if os.environ.get("CI"):
+            pytest.fail(f"{what} is missing, and CI must run this test")
+        pytest.skip(f"{what} is missing")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("web")
+    with serve(root / "data") as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    return synth(tmp_path_factory.mktemp("run"), 17.0, 1.5, "--duration-s", "4", "--noise", "2")
+
+
+# -- the routes, over plain HTTP ---------------------------------------------------------------
+
+
+def test_the_page_and_its_files_are_served_without_a_token(server):
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    page = httpx.get(server.url + "/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert 'type="importmap"' in page.text
+    for path in re.findall(r'"(/static/[^"]+[^/])"', page.text):  # files, not the addons prefix
+        found = httpx.get(server.url + path)
+        assert found.status_code == 200, path
+    module = httpx.get(server.url + "/static/js/main.js")
+    assert module.headers["content-type"].startswith("text/javascript")
+    assert module.headers["cache-control"] == "no-cache"
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/static/nothing.js",
+        "/static/js",  # a folder is no file
+        "/static/%2e%2e/web.py",
+        "/static/..%2F..%2Fpyproject.toml",
+        "/static/%2Fetc%2Fpasswd",
+        "/static/js%00.js",
+    ],
+)
+def test_no_static_path_leaves_the_static_folder(server, path):
+    response = httpx.get(server.url + path)
+    assert response.status_code == 404, response.text
+    assert response.headers["content-type"] == "application/json"
+    assert "no static file" in response.json()["detail"]
+
+
+def test_the_page_is_no_api_operation(server):
+    paths = httpx.get(server.url + "/openapi.json").json()["paths"]
+    assert paths, "the API's operations are documented"
+    assert all(path.startswith(API) for path in paths), sorted(paths)
+
+
+def test_without_its_vendor_files_the_page_says_how_to_build_them(tmp_path, monkeypatch):
+    monkeypatch.setattr(web, "VENDOR_MANIFEST", tmp_path / "manifest.json")
+    response = web.index()
+    assert response.status_code == 503
+    assert b"npm ci --prefix tools/web" in response.body
+    assert b"tools/web/build.py" in response.body
+    (tmp_path / "manifest.json").write_text(json.dumps({"files": ["three/build/three.js"]}))
+    assert web.vendor_missing() == "missing three/build/three.js"
+    assert b"missing three/build/three.js" in web.index().body
+    (tmp_path / "three" / "build").mkdir(parents=True)
+    (tmp_path / "three" / "build" / "three.js").write_text("")
+    assert web.vendor_missing() is None
+
+
+def test_the_build_copies_the_pinned_three_and_every_module_it_imports(tmp_path):
+    package = ROOT / "tools" / "web" / "node_modules" / "three"
+    required("three in tools/web/node_modules (npm ci --prefix tools/web)", package.is_dir())
+    pinned = json.loads((ROOT / "tools" / "web" / "package.json").read_text())
+    lock = json.loads((ROOT / "tools" / "web" / "package-lock.json").read_text())
+    version = pinned["dependencies"]["three"]
+    assert re.fullmatch(r"\d+\.\d+\.\d+", version)
+    assert lock["packages"]["node_modules/three"]["version"] == version
+
+    out = tmp_path / "vendor"
+    built = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "web" / "build.py"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert built.returncode == 0, built.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["three"] == version
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == sorted(
+        [*manifest["files"], "manifest.json"]
+    )
+    # every relative import of every copied module resolves to a copied file
+    for name in manifest["files"]:
+        if name.endswith(".js"):
+            source = (out / name).read_text()
+            for target in re.findall(r"""\b(?:from|import)\s*['"](\.{1,2}/[^'"]+)['"]""", source):
+                assert ((out / name).parent / target).resolve().is_file(), (name, target)
+    # the page's import map names files the build made
+    index = (ROOT / "api" / "static" / "index.html").read_text()
+    importmap = json.loads(re.search(r'type="importmap">(.*?)</script>', index, re.S).group(1))
+    assert (out / importmap["imports"]["three"].removeprefix("/static/vendor/")).is_file()
+    assert (out / importmap["imports"]["three/addons/"].removeprefix("/static/vendor/")).is_dir()
+
+
+def test_the_build_refuses_a_missing_install_in_one_line(tmp_path):
+    script = tmp_path / "build.py"
+    script.write_text((ROOT / "tools" / "web" / "build.py").read_text())
+    (tmp_path / "package.json").write_text(json.dumps({"dependencies": {"three": "1.2.3"}}))
+    result = subprocess.run(
+        [sys.executable, str(script), "--out", str(tmp_path / "vendor")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "npm ci --prefix tools/web" in result.stderr
+    assert not (tmp_path / "vendor").exists()
+
+
+# -- the page, in a browser ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser():
+    required(str(CHROMIUM), CHROMIUM.exists())
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(
+            executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True
+        )
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+def differing_pixels(png: bytes, colour_hex: str, tolerance: int = 6) -> np.ndarray:
+    """Mask of the pixels of a PNG screenshot that are not ``colour_hex`` (``#rrggbb``)."""
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    rgb = [int(colour_hex[i : i + 2], 16) for i in (1, 3, 5)]
+    return np.abs(image - rgb[::-1]).max(axis=-1) > tolerance
+
+
+def frame_drawn(page) -> None:
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+
+
+def test_the_page_from_token_to_results(server, run, browser):
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    metadata = json.loads((run / "metadata.json").read_text())
+    actuator = metadata["actuator"]
+    operations = httpx.get(server.url + "/openapi.json").json()["paths"]
+
+    context = browser.new_context(viewport={"width": 1280, "height": 900}, accept_downloads=True)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    requests, problems = [], []  # every request: (url, its Authorization header)
+    page.on("request", lambda r: requests.append((r.url, r.headers.get("authorization"))))
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.goto(server.url + "/")
+
+    # a wrong token is refused with the API's detail; the right one opens the page
+    page.fill("#token-form input[name=token]", "not-a-token")
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#token-form .error:has-text('unknown token')")
+    page.fill("#token-form input[name=token]", server.token)
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#upload-form")
+
+    form = "#upload-form"
+    page.set_input_files(f"{form} input[name=side]", run / "side.mp4")
+    page.set_input_files(f"{form} input[name=iso]", run / "iso.mp4")
+    page.set_input_files(f"{form} input[name=cameras_file]", run / "metadata.json")
+    page.fill(f"{form} input[name=label]", "web run")
+    for name in ("outer_diameter_mm", "inner_radius_mm", "coils", "width_mm", "thickness_mm"):
+        page.fill(f"{form} input[name={name}]", str(actuator[name]))
+    page.select_option(f"{form} select[name=handedness]", actuator["handedness"])
+
+    # a bad upload shows what the API said
+    page.fill(f"{form} input[name=voltage_v]", "-1")
+    page.click(f"{form} button[type=submit]")
+    page.wait_for_selector("#upload-error:has-text('voltage_v')")
+    assert page.locator("#experiments tbody tr[data-experiment-id]").count() == 0
+
+    page.fill(f"{form} input[name=voltage_v]", str(metadata["voltage_v"]))
+    page.click(f"{form} button[type=submit]")
+    page.wait_for_selector("#upload-result:has-text('Uploaded')")
+    assert page.locator("#upload-error").inner_text() == ""
+    row = page.locator("#experiments tbody tr[data-experiment-id]")
+    row.wait_for()
+    page.wait_for_selector("#experiments tr[data-status=succeeded]", timeout=240_000)
+    assert row.locator("progress").evaluate("p => p.value") == 1
+    assert "100 %" in row.inner_text() and "succeeded" in row.inner_text()
+    assert "web run" in row.inner_text() and "17.00" in row.inner_text()
+
+    # the experiment: stages, 3D view, figures, coefficients, downloads
+    row.locator("a").click()
+    page.wait_for_selector("#stages table[data-job-status=succeeded]")
+    assert page.locator("#stages tbody tr").count() >= 6
+    viewer = page.locator("#viewer")
+    page.wait_for_selector("#viewer[data-state=ready]")
+    assert problems == []
+    canvas = viewer.locator("canvas")
+    background = canvas.get_attribute("data-background")
+    viewer.locator("button.play").click()  # pause
+    duration = float(viewer.get_attribute("data-duration"))
+    assert duration > 1.0
+    shots = {}
+    for t in (0.0, duration):
+        viewer.locator("input[type=range]").evaluate(
+            "(s, t) => { s.value = String(t); s.dispatchEvent(new Event('input')); }", t
+        )
+        frame_drawn(page)
+        shots[t] = differing_pixels(canvas.screenshot(), background)
+    area = shots[0.0].size
+    for t, drawn in shots.items():
+        assert drawn.sum() > 0.005 * area, f"at t = {t} s the canvas is mostly background"
+    # the animation moves the helix: rest and final frames differ in many pixels
+    assert (shots[0.0] ^ shots[duration]).sum() > 0.002 * area
+
+    figures = page.locator(".figures figure")
+    assert figures.count() == 3
+    for name in ("trajectory", "shape", "sequence"):
+        figure = page.locator(f"figure[data-figure={name}]")
+        page.wait_for_selector(f"figure[data-figure={name}]:not([data-state=loading])")
+        if any(p.startswith(f"{API}/experiments/{{experiment_id}}/figures") for p in operations):
+            assert figure.get_attribute("data-state") == "loaded", figure.inner_text()
+            assert figure.locator("img").evaluate("i => i.naturalWidth") > 100
+        else:  # the route is not there yet: the page says so
+            assert figure.get_attribute("data-state") == "missing"
+            assert "not available" in figure.inner_text()
+
+    page.wait_for_selector("#fit table[data-axis=z]")
+    assert page.locator("#fit table.fit").count() == 3
+    assert page.locator("#fit table[data-axis=x] tbody tr").count() == 6
+
+    downloads = []
+    page.on("download", lambda d: downloads.append(d))
+    for count, (filename, (content_type, magic)) in enumerate(DOWNLOADS.items(), start=1):
+        link = page.locator(f"#downloads a[data-download='{filename}']")
+        with page.expect_response(lambda r: API in r.url and r.request.method == "GET") as got:
+            link.click()
+        response = got.value
+        assert response.status == 200, (filename, response.url, response.text())
+        assert response.headers["content-type"].startswith(content_type), filename
+        for _ in range(100):  # the download event follows the response
+            if len(downloads) == count:
+                break
+            page.wait_for_timeout(100)
+        assert len(downloads) == count, f"no download of {filename}"
+        download = downloads[-1]
+        # named by the response's Content-Disposition where it has one
+        assert Path(download.suggested_filename).suffix == Path(filename).suffix
+        data = Path(download.path()).read_bytes()
+        assert len(data) > 80, filename
+        if magic is not None:
+            assert data.startswith(magic), filename
+
+    # the comparisons of the runs so far
+    page.click("nav a[href='#/comparisons']")
+    page.wait_for_selector("#comparisons tbody tr[data-diameter]")
+    assert "17.00" in page.locator("#comparisons tbody").inner_text()
+    comparison = page.locator("figure[data-figure=comparisons]")
+    page.wait_for_selector("figure[data-figure=comparisons]:not([data-state=loading])")
+    if {f"{API}/comparisons/figure.{{fmt}}", f"{API}/comparisons/figure.png"} & set(operations):
+        assert comparison.get_attribute("data-state") == "loaded", comparison.inner_text()
+    else:
+        assert comparison.get_attribute("data-state") == "missing"
+
+    context.close()
+    assert problems == []
+    # the token never travels in a URL, every API call carries it (the one before it, the
+    # wrong token), the page and its files need none, and nothing was asked of another host
+    urls = [url for url, _ in requests]
+    assert not [url for url in urls if server.token in url]
+    api_calls = [bearer for url, bearer in requests if url.startswith(server.url + API)]
+    assert api_calls[0] == "Bearer not-a-token"
+    assert len(api_calls) > 20 and set(api_calls[1:]) == {f"Bearer {server.token}"}
+    assert not [url for url, bearer in requests if "/static/" in url and bearer is not None]
+    assert all(url.startswith((server.url, "blob:")) for url in urls), sorted(set(urls))
