@@ -58,6 +58,15 @@ def _json(artifact) -> Response:
     return Response(artifact.data, media_type="application/json")
 
 
+def _download(artifact, filename: str) -> Response:
+    """An artifact as a file to save (``filename`` is ours: a name or an id, never the user's)."""
+    return Response(
+        artifact.data,
+        media_type=artifact.media_type,
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
 router = APIRouter(prefix=V1)
 
 
@@ -121,12 +130,12 @@ async def post_experiment(
                 upload.files.get("iso"),
                 idempotency_key,
                 recording=upload.files.get("recording"),
+                token_id=slot.token_id,
             )
             return experiment.id, job.id, created
 
     experiment_id, job_id, created = await run_in_threadpool(create)
     if created:  # after the rows are committed: a worker must find them
-        slot.hold(job_id)
         services.queue.enqueue(job_id)
     return JSONResponse(
         {"experiment_id": experiment_id, "job_id": job_id},
@@ -232,11 +241,7 @@ def get_mesh(
             "min_thickness_mm": min_thickness_mm,
         },
     )
-    return Response(
-        artifact.data,
-        media_type=artifact.media_type,
-        headers={"Content-Disposition": f'attachment; filename="{name}"'},
-    )
+    return _download(artifact, name)
 
 
 @router.get(
@@ -248,11 +253,7 @@ def get_mesh(
 def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
     artifact = ex.result(session, experiment_id, RECORD_NAME)
-    return Response(
-        artifact.data,
-        media_type=artifact.media_type,
-        headers={"Content-Disposition": f'attachment; filename="{experiment_id}.mcap"'},
-    )
+    return _download(artifact, f"{experiment_id}.mcap")
 
 
 @router.get(
@@ -297,9 +298,10 @@ def post_run(
     """Run again with changed stage params; stages whose inputs did not change are cache hits."""
     with session_scope(services.sessions) as session:
         experiment = ex.get_experiment(session, experiment_id)
-        job = ex.new_job(session, experiment, "run", body.params if body else {})
+        job = ex.new_job(
+            session, experiment, "run", body.params if body else {}, token_id=slot.token_id
+        )
         job_id = job.id
-    slot.hold(job_id)
     services.queue.enqueue(job_id)
     with session_scope(services.sessions) as session:
         out = job_out(session, ex.get_job(session, job_id))
@@ -327,7 +329,7 @@ async def post_reproduce(
 
     def start() -> str:
         with session_scope(services.sessions) as session:
-            return ex.reproduce(session, experiment_id).id
+            return ex.reproduce(session, experiment_id, token_id=slot.token_id).id
 
     def state(job_id: str) -> tuple[str, str | None, dict | None]:
         with session_scope(services.sessions) as session:
@@ -335,7 +337,6 @@ async def post_reproduce(
             return job.status, job.error, job.reproduction
 
     job_id = await run_in_threadpool(start)
-    slot.hold(job_id)
     await run_in_threadpool(services.queue.enqueue, job_id)
     deadline = time.monotonic() + wait_s
     while True:

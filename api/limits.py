@@ -1,11 +1,11 @@
 """Per-token limits of the API process: how fast a token may ask, how many jobs it may queue.
 
-Both are kept in this process's memory, keyed by the token's id. The request rate is a token
-bucket per API token (``HELIXLAB_RATE_LIMIT_PER_S``, ``HELIXLAB_RATE_LIMIT_BURST``); over it a
-request is answered 429 with ``Retry-After``. The jobs a token may have queued or running at once
-(``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN``) are counted from the job rows themselves, for the jobs
-this process queued for the token; one more is answered 429. Several API processes (scale-out)
-each keep their own counts, so the limits hold per process, and a restart forgets them.
+The request rate is a token bucket per API token (``HELIXLAB_RATE_LIMIT_PER_S``,
+``HELIXLAB_RATE_LIMIT_BURST``); over it a request is answered 429 with ``Retry-After``. It is
+kept per API process: several API processes (scale-out) each give a token its own bucket, and a
+restart refills them. The jobs a token may have queued or running at once
+(``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN``) are counted from the job rows, which name the token
+that made them, so every process counts the same jobs; one more is answered 429.
 """
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 from fastapi import HTTPException
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.db import session_scope
@@ -82,9 +83,10 @@ class JobQuota:
     """Jobs queued or running per token, at most ``max_active`` each.
 
     A request that may queue a job takes a :meth:`slot` first: it counts the token's jobs
-    still queued or running (and the slots other requests of the token hold), and refuses
-    with 429 at the limit; the request then hands the job it queued to :meth:`JobSlot.hold`.
-    Finished jobs are forgotten as they are counted, so what is kept is at most the limit.
+    still queued or running (the job rows carry the token that made them, so every API
+    process counts the same jobs) and the slots other requests of this process hold for it,
+    and refuses with 429 at the limit. The slot is held until the request's job row is
+    committed, so two requests cannot both take the last place.
 
     Parameters
     ----------
@@ -100,19 +102,17 @@ class JobQuota:
         self.max_active = max_active
         self._sessions = sessions
         self._lock = threading.Lock()
-        self._jobs: dict[int, set[str]] = {}  # token id -> jobs it queued, maybe finished
-        self._pending: dict[int, int] = {}  # token id -> slots taken, no job held yet
+        self._pending: dict[int, int] = {}  # token id -> slots taken, job not committed yet
 
     def _active(self, token_id: int) -> int:
-        """The token's jobs queued or running, and its slots taken; forgets finished jobs."""
-        jobs = self._jobs.get(token_id, set())
-        if jobs:
-            with session_scope(self._sessions) as session:
-                running = set(
-                    session.scalars(select(Job.id).where(Job.id.in_(jobs), Job.status.in_(ACTIVE)))
-                )
-            self._jobs[token_id] = running
-        return len(self._jobs.get(token_id, ())) + self._pending.get(token_id, 0)
+        """The token's jobs queued or running, and the slots this process holds for it."""
+        with session_scope(self._sessions) as session:
+            stored = session.scalar(
+                select(func.count())
+                .select_from(Job)
+                .where(Job.token_id == token_id, Job.status.in_(ACTIVE))
+            )
+        return stored + self._pending.get(token_id, 0)
 
     @contextmanager
     def slot(self, token_id: int) -> Iterator[JobSlot]:
@@ -123,7 +123,7 @@ class JobQuota:
         fastapi.HTTPException
             429 when the token has ``max_active`` jobs queued or running already.
         """
-        with self._lock:  # counted and taken at once: two requests cannot both take the last
+        with self._lock:  # counted and taken at once within this process
             active = self._active(token_id)
             if active >= self.max_active:
                 jobs = "1 job" if active == 1 else f"{active} jobs"
@@ -134,29 +134,18 @@ class JobQuota:
                     "to finish",
                 )
             self._pending[token_id] = self._pending.get(token_id, 0) + 1
-        slot = JobSlot(self, token_id)
         try:
-            yield slot
+            yield JobSlot(token_id)
         finally:
             with self._lock:
                 self._pending[token_id] -= 1
 
-    def hold(self, token_id: int, job_id: str) -> None:
-        """Count ``job_id`` against the token until it finishes."""
-        with self._lock:
-            self._jobs.setdefault(token_id, set()).add(job_id)
 
-
+@dataclass(frozen=True)
 class JobSlot:
-    """One request's place for a job; :meth:`hold` records the job queued in it."""
+    """One request's place for a job: the job it makes carries ``token_id``."""
 
-    def __init__(self, quota: JobQuota, token_id: int) -> None:
-        self._quota = quota
-        self._token_id = token_id
-
-    def hold(self, job_id: str) -> None:
-        """Count ``job_id`` against the token until it finishes."""
-        self._quota.hold(self._token_id, job_id)
+    token_id: int
 
 
 class Limits:

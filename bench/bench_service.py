@@ -322,7 +322,11 @@ def main() -> None:
         ]
         data = scratch / "data"
         data.mkdir()
-        with serve(data) as server:
+        # the hammer sends hundreds of requests at once with one token: past the default
+        # per-token rate limit, which is not what this measures
+        with serve(
+            data, HELIXLAB_RATE_LIMIT_PER_S="100000", HELIXLAB_RATE_LIMIT_BURST="100000"
+        ) as server:
             print(f"helixlab serve on {server.url}, data folder {data} (SQLite, SQLite queue)")
             upload(server, scratch, runs[0])
             one_job(server, runs)

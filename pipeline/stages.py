@@ -15,6 +15,7 @@ import json
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -435,22 +436,29 @@ def export_files(
         for name in ("side_track.json", "iso_track.json", "track.json", "fit.json")
     }
     reconstruction = json.loads(inputs["reconstruction.json"])
-    files = mesh_files(inputs["reconstruction.json"], params)
-    progress(0.3)
-    figures = experiment_figures(
-        track=documents["track.json"], fit=documents["fit.json"], reconstruction=reconstruction
-    )
-    files.update((name, figures[name]) for name in FIGURE_FILES)
-    progress(0.5)
-    files[RECORD_NAME] = record_bytes(
-        track=documents["track.json"],
-        side_track=documents["side_track.json"],
-        iso_track=documents["iso_track.json"],
-        fit=documents["fit.json"],
-        reconstruction=reconstruction,
-        cameras=params.cameras,
-        images=images,
-        jpeg_quality=params.jpeg_quality,
-    )
+    # the record's video decoding and JPEG encoding let go of the GIL: it is written in a
+    # thread beside the meshes and the figures, which hold it
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="record") as pool:
+        record = pool.submit(
+            record_bytes,
+            track=documents["track.json"],
+            side_track=documents["side_track.json"],
+            iso_track=documents["iso_track.json"],
+            fit=documents["fit.json"],
+            reconstruction=reconstruction,
+            cameras=params.cameras,
+            images=images,
+            jpeg_quality=params.jpeg_quality,
+        )
+        files = mesh_files(inputs["reconstruction.json"], params)
+        progress(0.3)
+        figures = experiment_figures(
+            track=documents["track.json"],
+            fit=documents["fit.json"],
+            reconstruction=reconstruction,
+        )
+        files.update((name, figures[name]) for name in FIGURE_FILES)
+        progress(0.6)
+        files[RECORD_NAME] = record.result()
     progress(1.0)
     return files

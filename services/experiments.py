@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 import uuid
-from collections import Counter, defaultdict
+from collections import Counter, OrderedDict, defaultdict
 from collections.abc import Mapping
 from typing import Any
 
@@ -116,6 +117,7 @@ def create_experiment(
     iso: UploadedFile | None,
     idempotency_key: str | None,
     recording: UploadedFile | None = None,
+    token_id: int | None = None,
 ) -> tuple[Experiment, Job, bool]:
     """The experiment and its first job (queued), and whether they are new.
 
@@ -157,7 +159,7 @@ def create_experiment(
             if existing.request_digest != request_digest:
                 raise Conflict("Idempotency-Key was used for a different request")
             first = session.scalar(
-                select(Job).where(Job.experiment_id == existing.id).order_by(Job.queued_at)
+                select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
             )
             return existing, first, False
 
@@ -202,11 +204,17 @@ def create_experiment(
     )
     session.add(experiment)
     session.flush()
-    job = new_job(session, experiment, "run", {})
+    job = new_job(session, experiment, "run", {}, token_id)
     return experiment, job, True
 
 
-def new_job(session: Session, experiment: Experiment, kind: str, params: Mapping) -> Job:
+def new_job(
+    session: Session,
+    experiment: Experiment,
+    kind: str,
+    params: Mapping,
+    token_id: int | None = None,
+) -> Job:
     """A queued job; the caller commits, then hands its id to the queue."""
     try:
         stage_params(experiment.stage_defaults, params)
@@ -219,20 +227,22 @@ def new_job(session: Session, experiment: Experiment, kind: str, params: Mapping
         status="queued",
         params=dict(params),
         attempts=0,
+        created_at=utcnow(),
         queued_at=utcnow(),
+        token_id=token_id,
     )
     session.add(job)
     session.flush()
     return job
 
 
-def reproduce(session: Session, experiment_id: str) -> Job:
+def reproduce(session: Session, experiment_id: str, token_id: int | None = None) -> Job:
     """A job that runs the newest finished run's stages again, with its params, uncached."""
     experiment = get_experiment(session, experiment_id)
     reference = latest_job(session, experiment_id, succeeded=True)
     if reference is None:
         raise Conflict("nothing to reproduce: the experiment has no finished run")
-    job = new_job(session, experiment, "reproduce", reference.params)
+    job = new_job(session, experiment, "reproduce", reference.params, token_id)
     job.reproduction = {"reference_job_id": reference.id}
     return job
 
@@ -255,7 +265,7 @@ def latest_job(session: Session, experiment_id: str, succeeded: bool = False) ->
     query = select(Job).where(Job.experiment_id == experiment_id)
     if succeeded:
         query = query.where(Job.status == "succeeded", Job.kind == "run")
-    return session.scalar(query.order_by(Job.queued_at.desc(), Job.id).limit(1))
+    return session.scalar(query.order_by(Job.created_at.desc(), Job.id).limit(1))
 
 
 def stage_runs(session: Session, job_id: str) -> list[StageRun]:
@@ -343,7 +353,7 @@ def mesh(
 def provenance(session: Session, experiment_id: str) -> list[dict[str, Any]]:
     get_experiment(session, experiment_id)
     jobs = session.scalars(
-        select(Job).where(Job.experiment_id == experiment_id).order_by(Job.queued_at)
+        select(Job).where(Job.experiment_id == experiment_id).order_by(Job.created_at)
     ).all()
     out = []
     for job in jobs:
@@ -388,6 +398,27 @@ def _latest_parameter_sets(
 
 def _document(session: Session, digest: str) -> dict[str, Any]:
     return json.loads(session.get(Artifact, digest).data)
+
+
+#: run summaries by (fit digest, reconstruction digest): the documents are content-addressed,
+#: so a summary never goes stale; reading and parsing them was most of ``/comparisons``' time
+_SUMMARIES: OrderedDict[tuple[str, str], compare.RunSummary] = OrderedDict()
+_SUMMARIES_MAX = 10_000
+_SUMMARIES_LOCK = threading.Lock()
+
+
+def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
+    key = (row.fit_digest, row.reconstruction_digest)
+    with _SUMMARIES_LOCK:
+        if key in _SUMMARIES:
+            _SUMMARIES.move_to_end(key)
+            return _SUMMARIES[key]
+    summary = compare.run_summary(_document(session, key[0]), _document(session, key[1]))
+    with _SUMMARIES_LOCK:
+        _SUMMARIES[key] = summary
+        while len(_SUMMARIES) > _SUMMARIES_MAX:
+            _SUMMARIES.popitem(last=False)
+    return summary
 
 
 def models(
@@ -445,11 +476,7 @@ def comparisons(session: Session, diameters: list[float]) -> list[compare.Diamet
     for r in _latest_parameter_sets(session):
         if diameters and r.outer_diameter_mm not in diameters:
             continue
-        by_diameter[r.outer_diameter_mm].append(
-            compare.run_summary(
-                _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
-            )
-        )
+        by_diameter[r.outer_diameter_mm].append(_run_summary(session, r))
     missing = [d for d in diameters if d not in by_diameter]
     if missing:
         raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")

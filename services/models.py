@@ -140,6 +140,11 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text)
     lease_owner: Mapped[str | None] = mapped_column(String(200))
     lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    #: when the job was made: the order of an experiment's jobs (``queued_at`` moves when the
+    #: sweeper hands the job to the queue again)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=now)
+    #: the token whose request made the job, for the per-token limit of active jobs
+    token_id: Mapped[int | None] = mapped_column(ForeignKey("tokens.id"), index=True)
     queued_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=now)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

@@ -244,6 +244,7 @@ def test_jobs_in_flight_per_token(run, tmp_path):
     with serve(data, worker=False, HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN="1") as server:
         first = post(server, side, iso, json.dumps({**metadata, "label": "first"}))
         assert first.status_code == 202, first.text
+        mine = {"Authorization": f"Bearer {server.token}"}
         experiment_id = first.json()["experiment_id"]
         for response in (
             post(server, side, iso, json.dumps({**metadata, "label": "second"})),
@@ -251,6 +252,11 @@ def test_jobs_in_flight_per_token(run, tmp_path):
             server.client.post(f"/experiments/{experiment_id}/reproduce", params={"wait_s": 0}),
         ):
             refused(response, 429, "1 job queued or running", "ACTIVE_JOBS_PER_TOKEN=1")
+        token = server.token
+    # the count is the job rows': a restarted (or another) API process keeps the limit
+    with serve(data, worker=False, HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN="1") as server:
+        again = post(server, side, iso, json.dumps({**metadata, "label": "second"}), token)
+        refused(again, 429, "1 job queued or running")
         # another token has jobs of its own to spend
         other = helixlab("token", "create", "--scope", "write", env=server.env).stdout.strip()
         theirs = post(server, side, iso, json.dumps({**metadata, "label": "theirs"}), other)
@@ -261,7 +267,7 @@ def test_jobs_in_flight_per_token(run, tmp_path):
         worker = start_worker(server.env, data)
         try:
             assert server.wait(first.json()["job_id"], timeout=120)["status"] == "succeeded"
-            again = server.client.post(f"/experiments/{experiment_id}/runs", json={})
+            again = server.client.post(f"/experiments/{experiment_id}/runs", json={}, headers=mine)
             assert again.status_code == 202, again.text
             assert server.wait(again.json()["job_id"], timeout=120)["status"] == "succeeded"
         finally:

@@ -10,14 +10,13 @@ from __future__ import annotations
 import os
 import signal
 import time
-import uuid
 
 import numpy as np
 import psycopg
 import pytest
-import redis
 
-from tests.service import postgres_database, serve, start_worker, synth, truth
+from tests.service import synth, truth
+from tests.test_soak import cluster as start_cluster
 
 DATABASE_URL = os.environ.get("DATABASE_URL")
 REDIS_URL = os.environ.get("REDIS_URL")
@@ -29,32 +28,8 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture
 def cluster(tmp_path):
     """The API (no worker in it) and two workers on PostgreSQL and Redis."""
-    queue = f"helixlab-test-{uuid.uuid4().hex[:8]}"
-    with postgres_database(DATABASE_URL) as database:
-        settings = {
-            "DATABASE_URL": database,
-            "REDIS_URL": REDIS_URL,
-            "HELIXLAB_QUEUE_NAME": queue,
-            "HELIXLAB_BLOB_DIR": str(tmp_path / "shared-blobs"),
-            "HELIXLAB_LEASE_S": "4",
-            "HELIXLAB_HEARTBEAT_S": "1",
-            "HELIXLAB_SWEEP_S": "1",
-            "HELIXLAB_REQUEUE_S": "20",
-        }
-        (tmp_path / "api").mkdir()
-        with serve(tmp_path / "api", worker=False, **settings) as server:
-            workers = [start_worker(server.env, tmp_path / "api") for _ in range(2)]
-            try:
-                yield server, workers, database
-            finally:
-                for worker in workers:
-                    if worker.poll() is None:
-                        worker.terminate()
-                        worker.wait(20)
-                client = redis.Redis.from_url(REDIS_URL)
-                for key in client.scan_iter(f"*{queue}*"):
-                    client.delete(key)
-                client.close()
+    with start_cluster(tmp_path, workers=2) as running:
+        yield running
 
 
 def _sql(database: str, query: str, *args) -> list[tuple]:
