@@ -132,6 +132,7 @@ async def post_experiment(
                 recording=upload.files.get("recording"),
                 token_id=slot.token_id,
             )
+            slot.bind(job.id)  # before the commit: the job counts once against the token
             return experiment.id, job.id, created
 
     experiment_id, job_id, created = await run_in_threadpool(create)
@@ -301,6 +302,7 @@ def post_run(
         job = ex.new_job(
             session, experiment, "run", body.params if body else {}, token_id=slot.token_id
         )
+        slot.bind(job.id)
         job_id = job.id
     services.queue.enqueue(job_id)
     with session_scope(services.sessions) as session:
@@ -329,7 +331,9 @@ async def post_reproduce(
 
     def start() -> str:
         with session_scope(services.sessions) as session:
-            return ex.reproduce(session, experiment_id, token_id=slot.token_id).id
+            job = ex.reproduce(session, experiment_id, token_id=slot.token_id)
+            slot.bind(job.id)
+            return job.id
 
     def state(job_id: str) -> tuple[str, str | None, dict | None]:
         with session_scope(services.sessions) as session:

@@ -15,7 +15,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 from fastapi import HTTPException
 from sqlalchemy import func, select
@@ -82,11 +81,13 @@ class RateLimiter:
 class JobQuota:
     """Jobs queued or running per token, at most ``max_active`` each.
 
-    A request that may queue a job takes a :meth:`slot` first: it counts the token's jobs
-    still queued or running (the job rows carry the token that made them, so every API
-    process counts the same jobs) and the slots other requests of this process hold for it,
-    and refuses with 429 at the limit. The slot is held until the request's job row is
-    committed, so two requests cannot both take the last place.
+    A request that may queue a job takes a :meth:`slot` first. The slot counts the token's
+    jobs queued or running (the job rows carry the token that made them, so every API process
+    counts the same jobs) plus the slots this process's other requests hold for it, and
+    refuses with 429 at the limit. A request binds its slot to the job it makes before the
+    job's row is committed (:meth:`JobSlot.bind`); the count leaves bound jobs' rows out, so a
+    request counts once, before and after its commit, and two requests cannot both take the
+    last place.
 
     Parameters
     ----------
@@ -102,17 +103,22 @@ class JobQuota:
         self.max_active = max_active
         self._sessions = sessions
         self._lock = threading.Lock()
-        self._pending: dict[int, int] = {}  # token id -> slots taken, job not committed yet
+        self._slots: dict[int, list[JobSlot]] = {}  # token id -> slots of requests running
 
     def _active(self, token_id: int) -> int:
-        """The token's jobs queued or running, and the slots this process holds for it."""
+        """The token's jobs queued or running and its slots here, each request once."""
+        slots = self._slots.get(token_id, [])
+        bound = [slot.job_id for slot in slots if slot.job_id is not None]
+        query = (
+            select(func.count())
+            .select_from(Job)
+            .where(Job.token_id == token_id, Job.status.in_(ACTIVE))
+        )
+        if bound:
+            query = query.where(Job.id.not_in(bound))
         with session_scope(self._sessions) as session:
-            stored = session.scalar(
-                select(func.count())
-                .select_from(Job)
-                .where(Job.token_id == token_id, Job.status.in_(ACTIVE))
-            )
-        return stored + self._pending.get(token_id, 0)
+            stored = session.scalar(query)
+        return stored + len(slots)
 
     @contextmanager
     def slot(self, token_id: int) -> Iterator[JobSlot]:
@@ -123,6 +129,7 @@ class JobQuota:
         fastapi.HTTPException
             429 when the token has ``max_active`` jobs queued or running already.
         """
+        slot = JobSlot(token_id)
         with self._lock:  # counted and taken at once within this process
             active = self._active(token_id)
             if active >= self.max_active:
@@ -133,19 +140,27 @@ class JobQuota:
                     f"(HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN={self.max_active}); wait for one "
                     "to finish",
                 )
-            self._pending[token_id] = self._pending.get(token_id, 0) + 1
+            self._slots.setdefault(token_id, []).append(slot)
         try:
-            yield JobSlot(token_id)
+            yield slot
         finally:
             with self._lock:
-                self._pending[token_id] -= 1
+                self._slots[token_id].remove(slot)
 
 
-@dataclass(frozen=True)
 class JobSlot:
-    """One request's place for a job: the job it makes carries ``token_id``."""
+    """One request's place for a job: the job it makes carries ``token_id``.
 
-    token_id: int
+    The request calls :meth:`bind` with the job's id before the job's row is committed.
+    """
+
+    def __init__(self, token_id: int) -> None:
+        self.token_id = token_id
+        self.job_id: str | None = None
+
+    def bind(self, job_id: str) -> None:
+        """This slot stands for job ``job_id`` (its row may be committed from now on)."""
+        self.job_id = job_id
 
 
 class Limits:
