@@ -136,6 +136,7 @@ async def post_experiment(
             return experiment.id, job.id, created
 
     experiment_id, job_id, created = await run_in_threadpool(create)
+    slot.release()  # the committed row counts now
     if created:  # after the rows are committed: a worker must find them
         services.queue.enqueue(job_id)
     return JSONResponse(
@@ -304,6 +305,7 @@ def post_run(
         )
         slot.bind(job.id)
         job_id = job.id
+    slot.release()
     services.queue.enqueue(job_id)
     with session_scope(services.sessions) as session:
         out = job_out(session, ex.get_job(session, job_id))
@@ -341,6 +343,7 @@ async def post_reproduce(
             return job.status, job.error, job.reproduction
 
     job_id = await run_in_threadpool(start)
+    slot.release()
     await run_in_threadpool(services.queue.enqueue, job_id)
     deadline = time.monotonic() + wait_s
     while True:

@@ -129,7 +129,7 @@ class JobQuota:
         fastapi.HTTPException
             429 when the token has ``max_active`` jobs queued or running already.
         """
-        slot = JobSlot(token_id)
+        slot = JobSlot(self, token_id)
         with self._lock:  # counted and taken at once within this process
             active = self._active(token_id)
             if active >= self.max_active:
@@ -144,23 +144,35 @@ class JobQuota:
         try:
             yield slot
         finally:
-            with self._lock:
-                self._slots[token_id].remove(slot)
+            slot.release()
+
+    def _release(self, slot: JobSlot) -> None:
+        with self._lock:
+            slots = self._slots.get(slot.token_id, [])
+            if slot in slots:
+                slots.remove(slot)
 
 
 class JobSlot:
     """One request's place for a job: the job it makes carries ``token_id``.
 
-    The request calls :meth:`bind` with the job's id before the job's row is committed.
+    The request calls :meth:`bind` with the job's id before the job's row is committed, and
+    :meth:`release` once it is: from then on the row counts, not the slot. (The request's end
+    releases it too; that can come well after the answer, when the job may have finished.)
     """
 
-    def __init__(self, token_id: int) -> None:
+    def __init__(self, quota: JobQuota, token_id: int) -> None:
+        self._quota = quota
         self.token_id = token_id
         self.job_id: str | None = None
 
     def bind(self, job_id: str) -> None:
         """This slot stands for job ``job_id`` (its row may be committed from now on)."""
         self.job_id = job_id
+
+    def release(self) -> None:
+        """Give the place back (the job's row, once committed, holds it); idempotent."""
+        self._quota._release(self)
 
 
 class Limits:

@@ -65,7 +65,7 @@ def machine_ticks() -> tuple[int, int]:
 
 def soak(folder: Path, runs: list[Path], workers: int) -> dict:
     """One soak with ``workers`` workers; its figures."""
-    limit = {"HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN": str(len(runs))}
+    limit = {"HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN": str(2 * len(runs))}
     with cluster(folder, workers=workers, **limit) as (server, started, database):
         pids = {"API": server.process.pid} | {
             f"worker {i + 1}": w.pid for i, w in enumerate(started)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -273,6 +274,27 @@ def test_jobs_in_flight_per_token(run, tmp_path):
         finally:
             worker.terminate()
             worker.wait(30)
+
+
+def test_concurrent_posts_fill_the_job_limit_exactly(run, tmp_path):
+    """Each request counts once, before and after its job's row is committed: as many
+    concurrent posts as the limit all get through, and the next one does not."""
+    side, iso = (run / "side.mp4").read_bytes(), (run / "iso.mp4").read_bytes()
+    metadata = json.loads((run / "metadata.json").read_text())
+    clients, each = 8, 2
+    with serve(
+        tmp_path / "data", worker=False, HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN=str(clients * each)
+    ) as server:
+
+        def posts(k: int) -> list[int]:
+            labels = [json.dumps({**metadata, "label": f"{k}-{j}"}) for j in range(each)]
+            return [post(server, side, iso, label).status_code for label in labels]
+
+        with ThreadPoolExecutor(clients) as pool:
+            codes = [code for part in pool.map(posts, range(clients)) for code in part]
+        assert codes == [202] * clients * each
+        over = post(server, side, iso, json.dumps({**metadata, "label": "one more"}))
+        refused(over, 429, f"{clients * each} jobs queued or running")
 
 
 def test_requests_per_token(tmp_path):

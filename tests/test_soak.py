@@ -199,8 +199,9 @@ def percentiles(values: Sequence[float]) -> dict[str, float]:
 @needs_scale_out
 def test_a_soak_of_concurrent_experiments_runs_each_job_once(tmp_path, capsys):
     folders = render_runs(tmp_path / "inputs", SOAK_COUNT)
-    # one token posts them all: its limit of active jobs must not refuse any
-    limit = {"HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN": str(SOAK_COUNT)}
+    # one token posts them all: its limit of active jobs must not refuse any (that the limit
+    # is exact under concurrent posts is test_limits.py's to show)
+    limit = {"HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN": str(2 * SOAK_COUNT)}
     with cluster(tmp_path, workers=2, **limit) as (server, workers, database):
         started = time.monotonic()
         posted = submit(server, folders)
