@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
+from api.schemas import multipart_body
 from services import calibrations as cal
 from services.db import session_scope
 from services.metadata import CamerasModel
@@ -63,35 +64,24 @@ def calibration_out(calibration: Calibration) -> dict[str, Any]:
     ).model_dump(mode="json")
 
 
-_MULTIPART = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["board", "images"],
-                    "properties": {
-                        "board": {
-                            "type": "string",
-                            "description": "JSON: "
-                            + ", ".join(
-                                f"{name} ({field.description})"
-                                for name, field in cal.Board.model_fields.items()
-                            ),
-                        },
-                        "images": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "a ZIP of side/ and iso/ folders of PNG or JPEG "
-                            "checkerboard images, paired by sorted name",
-                        },
-                    },
-                }
-            }
+_MULTIPART = multipart_body(
+    ["board", "images"],
+    {
+        "board": {
+            "type": "string",
+            "description": "JSON: "
+            + ", ".join(
+                f"{name} ({field.description})" for name, field in cal.Board.model_fields.items()
+            ),
         },
-    }
-}
+        "images": {
+            "type": "string",
+            "format": "binary",
+            "description": "a ZIP of side/ and iso/ folders of PNG or JPEG checkerboard "
+            "images, paired by sorted name",
+        },
+    },
+)
 
 
 @router.post(

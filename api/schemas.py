@@ -312,45 +312,34 @@ class ProvenanceRun(BaseModel):
     duration_s: float | None
 
 
-#: the multipart body of ``POST /experiments``, which the route streams itself
-EXPERIMENT_UPLOAD = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "description": "side and iso, or recording, with metadata",
-                    "required": ["metadata"],
-                    "properties": {
-                        "side": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "the side camera's video",
-                        },
-                        "iso": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "the iso camera's video",
-                        },
-                        "recording": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "instead of side and iso: one MCAP file with both "
-                            "cameras' images (metadata.recording names their topics)",
-                        },
-                        "metadata": {
-                            "type": "string",
-                            "description": "JSON: the experiment's metadata (SPEC §5): "
-                            "label, actuator, voltage_v, onset_s, cameras or calibration_id, "
-                            "tracking, reconstruct, recording",
-                        },
-                    },
-                }
-            }
+def multipart_body(required: list[str], properties: dict[str, dict], **schema: str) -> dict:
+    """``openapi_extra`` documenting a multipart body that a route streams itself."""
+    body = {"type": "object", **schema, "required": required, "properties": properties}
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": body}}}}
+
+
+def _file(description: str) -> dict[str, str]:
+    return {"type": "string", "format": "binary", "description": description}
+
+
+#: the multipart body of ``POST /experiments``
+EXPERIMENT_UPLOAD = multipart_body(
+    ["metadata"],
+    {
+        "side": _file("the side camera's video"),
+        "iso": _file("the iso camera's video"),
+        "recording": _file(
+            "instead of side and iso: one MCAP file with both cameras' images "
+            "(metadata.recording names their topics)"
+        ),
+        "metadata": {
+            "type": "string",
+            "description": "JSON: the experiment's metadata (SPEC §5): label, actuator, "
+            "voltage_v, onset_s, cameras or calibration_id, tracking, reconstruct, recording",
         },
-    }
-}
+    },
+    description="side and iso, or recording, with metadata",
+)
 
 
 class ReproducedArtifact(BaseModel):
