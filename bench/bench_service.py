@@ -111,16 +111,8 @@ def random_file(path: Path, size: int) -> Path:
 
 
 def post(server: Server, side: Path, iso: Path, metadata: str) -> httpx.Response:
-    with side.open("rb") as s, iso.open("rb") as i:
-        # file objects: httpx streams the body from them in 64 KiB chunks
-        return server.client.post(
-            "/experiments",
-            files={
-                "side": ("side.mp4", s, "video/mp4"),
-                "iso": ("iso.mp4", i, "video/mp4"),
-                "metadata": (None, metadata),
-            },
-        )
+    # file objects: httpx streams the body from them in 64 KiB chunks
+    return server.post_experiment(side.parent, side=side, iso=iso, metadata=metadata)
 
 
 def copy_seconds(source: Path, target: Path, *, fsync: bool) -> float:

@@ -60,7 +60,7 @@ from pipeline.actuator import Actuator
 from pipeline.compare import fit_from_document
 from pipeline.fit import AXES, TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
-from pipeline.model import rest_helix
+from pipeline.model import reconstruction_from_document, rest_helix
 
 #: the figures of one run, each written as ``<name>.<format>``
 FIGURE_NAMES = ("trajectory", "shape", "sequence")
@@ -196,9 +196,6 @@ def measured_tips(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 def _reconstruction(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray, Actuator]:
     """The reconstruction, frame times ``(F,)`` s and actuator of a reconstruction document."""
-    # imported here: the export stage in pipeline.stages draws these figures
-    from pipeline.stages import reconstruction_from_document
-
     if not isinstance(document, Mapping):
         raise ValueError(
             f"reconstruction document must be an object, got {type(document).__name__}"

@@ -6,6 +6,7 @@ each function takes arrays and returns values or bytes; callers do the file I/O.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,6 +71,27 @@ def reconstruction_document(
         "rest_backbone_mm": backbone(rest_helix(actuator), s)[0],
         "final_backbone_mm": backbone(final, s)[0],
     }
+
+
+def reconstruction_from_document(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray]:
+    """The reconstruction and frame times a ``reconstruction.json`` holds."""
+    actuator = Actuator.from_dict(document["actuator"])
+    frames = document["frames"]
+    column = {k: np.array([f[k] for f in frames], dtype=np.float64) for k in frames[0]}
+    helix = Helix(
+        actuator.inner_radius_mm,
+        column["outer_radius_mm"],
+        column["coils"],
+        column["height_mm"],
+        column["rotation_rad"],
+        column["torsion_factor"],
+        q=actuator.q,
+    )
+    feasible = np.ones(len(frames), dtype=bool)
+    rec = Reconstruction(
+        document["model"], helix, column["arc_length_mm"], column["tip_residual_mm"], feasible
+    )
+    return rec, column["t_s"]
 
 
 @dataclass(frozen=True)

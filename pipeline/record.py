@@ -90,6 +90,7 @@ from pipeline.camera import Camera
 from pipeline.compare import fit_from_document
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.mesh import strip_faces, strip_vertices
+from pipeline.model import reconstruction_from_document
 from pipeline.serialize import canonical_json
 
 #: the MCAP header's library field; a fixed name, so that the bytes do not depend on versions
@@ -199,9 +200,6 @@ def record_bytes(
     unknown = sorted(set(images) - set(CAMERA_NAMES))
     if unknown:
         raise ValueError(f"images: unknown camera(s) {', '.join(unknown)}; expected side, iso")
-    # pipeline.stages imports this module for its export stage: imported here, not above
-    from pipeline.stages import reconstruction_from_document
-
     cams = None if cameras is None else cameras_from_metadata(cameras)
     offsets = {"side": 0.0, "iso": _number(track.get("iso_offset_s", 0.0), "iso_offset_s")}
     small: list[_Message] = []

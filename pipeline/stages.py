@@ -25,9 +25,15 @@ from pipeline.actuator import Actuator
 from pipeline.calibration import cameras_from_metadata
 from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
-from pipeline.kinematics import MODELS, Helix, Reconstruction
+from pipeline.kinematics import MODELS
 from pipeline.mesh import MeshOptions
-from pipeline.model import MESH_NAMES, export_meshes, reconstruct, reconstruction_document
+from pipeline.model import (
+    MESH_NAMES,
+    export_meshes,
+    reconstruct,
+    reconstruction_document,
+    reconstruction_from_document,
+)
 from pipeline.record import record_bytes
 from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
@@ -342,27 +348,6 @@ RECONSTRUCT = Stage(
     ("reconstruction.json",),
     run_reconstruct,
 )
-
-
-def reconstruction_from_document(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray]:
-    """The reconstruction and frame times a ``reconstruction.json`` holds."""
-    actuator = Actuator.from_dict(document["actuator"])
-    frames = document["frames"]
-    column = {k: np.array([f[k] for f in frames], dtype=np.float64) for k in frames[0]}
-    helix = Helix(
-        actuator.inner_radius_mm,
-        column["outer_radius_mm"],
-        column["coils"],
-        column["height_mm"],
-        column["rotation_rad"],
-        column["torsion_factor"],
-        q=actuator.q,
-    )
-    feasible = np.ones(len(frames), dtype=bool)
-    rec = Reconstruction(
-        document["model"], helix, column["arc_length_mm"], column["tip_residual_mm"], feasible
-    )
-    return rec, column["t_s"]
 
 
 # -- export ---------------------------------------------------------------------------------

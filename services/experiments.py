@@ -91,9 +91,9 @@ def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int])
     try:
         check_start(blobs.path(upload.blob.digest), expected_size=size)
     except VideoError as e:
-        reason = str(e).split(": ", 1)[-1]  # the path is the store's, not the client's
-        status = 415 if reason.startswith("not a video") else 422
-        raise ServiceError(f"{camera}: {reason}", status) from None
+        status = 415 if e.reason.startswith("not a video") else 422
+        # the reason alone: the path is the store's, not the client's
+        raise ServiceError(f"{camera}: {e.reason}", status) from None
 
 
 def _split(

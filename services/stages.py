@@ -33,18 +33,14 @@ from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
 from services.video import VideoError, frame_count_hint, probe_video, read_frames
 
 
-def _reason(error: VideoError, path: Path | str) -> str:
-    """The error without the blob store's path of the file: a job's error is shown to users."""
-    return str(error).replace(f"{path}: ", "").replace(str(path), "the video")
-
-
 def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
     probes = {}
     for done, (camera, size) in enumerate((("side", params.side_size), ("iso", params.iso_size))):
         try:
             info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=size)
         except VideoError as e:
-            raise StageFailed(f"{camera} video: {_reason(e, inputs[f'{camera}.video'])}") from None
+            # the reason alone: the path is the blob store's, and a job's error is shown to users
+            raise StageFailed(f"{camera} video: {e.reason}") from None
         probes[camera] = {
             "frame_count": info.frame_count,
             "width": info.width,
@@ -88,7 +84,7 @@ def track_camera(
             initial = params.initial_tip_px_side if camera == "side" else params.initial_tip_px_iso
             track = track_markerless(images(), initial, progress=report, total=total)
     except VideoError as e:
-        raise StageFailed(f"{camera} video: {_reason(e, path)}") from None
+        raise StageFailed(f"{camera} video: {e.reason}") from None
     if params.interpolate_max_gap:
         track = interpolate_gaps(track, params.interpolate_max_gap, times)
     return camera_track_document(camera, times, track, described[0].timestamps_source)
@@ -124,10 +120,8 @@ def run_export(inputs: Mapping[str, Any], params: ExportParams, progress: Progre
     try:
         return export_files(inputs, params, progress, images)
     except VideoError as e:
-        reason = str(e)
-        for name in VIDEO_INPUTS:
-            reason = reason.replace(f"{inputs[name]}: ", f"{name.split('.')[0]} video: ")
-        raise StageFailed(f"record.mcap images: {reason}") from None
+        camera = "side" if str(e.path) == str(inputs["side.video"]) else "iso"
+        raise StageFailed(f"record.mcap images: {camera} video: {e.reason}") from None
     except ValueError as e:  # documents the record or a figure cannot be drawn from
         raise StageFailed(f"export: {e}") from None
 

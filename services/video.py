@@ -72,7 +72,15 @@ _ISO_FIRST_BOXES = {b"ftyp", b"moov", b"mdat", b"wide", b"free", b"skip", b"pnot
 
 
 class VideoError(ValueError):
-    """A file that cannot serve as an experiment's video; the message names the file and why."""
+    """A file that cannot serve as an experiment's video; the message names the file and why.
+
+    ``reason`` is the why alone, for messages about a file whose path is not the reader's
+    (a blob in the store): the uploader knows it by the camera's name.
+    """
+
+    def __init__(self, path: Path | str, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path, self.reason = path, reason
 
 
 @dataclass(frozen=True)
@@ -276,7 +284,7 @@ class _Decoder:
         capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         try:
             if not capture.isOpened():
-                raise VideoError(f"{path}: {_unopenable_reason(path, head)}")
+                raise VideoError(path, f"{_unopenable_reason(path, head)}")
             self.limits.check_pixels(
                 path,
                 _whole(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
@@ -305,8 +313,9 @@ class _Decoder:
                         self._check_size()
                     elif image.shape != first_shape:
                         raise VideoError(
-                            f"{path}: frame {self.count} is {_wh(image.shape)} px, "
-                            f"the first frame {_wh(first_shape)} px"
+                            path,
+                            f"frame {self.count} is {_wh(image.shape)} px, "
+                            f"the first frame {_wh(first_shape)} px",
                         )
                 self.count += 1
                 self.limits.check_frames(path, self.count, f"frame {self.count} decodes")
@@ -316,12 +325,12 @@ class _Decoder:
             capture.release()
         if claimed is not None and self.count < claimed:
             raise VideoError(
-                f"{path}: truncated: read {self.count} of the {claimed} frames the container lists"
+                path, f"truncated: read {self.count} of the {claimed} frames the container lists"
             )
         if self.count == 0:
-            raise VideoError(f"{path}: not a video: it opens but no frame decodes")
+            raise VideoError(path, "not a video: it opens but no frame decodes")
         if self.count < 2:
-            raise VideoError(f"{path}: only 1 frame decodes, at least 2 are needed")
+            raise VideoError(path, "only 1 frame decodes, at least 2 are needed")
         self.source, self.untimed_frames = timeline.source, timeline.untimed
         self.fps = declared_fps if self.source == "frame-rate" else (self.count - 1) / timeline.t_s
 
@@ -343,8 +352,9 @@ class _Decoder:
                 image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
                 if image is None:
                     raise VideoError(
-                        f"{path}: frame {frame.index} does not decode as an image "
-                        f"(format {frame.format!r}, {data.size} bytes)"
+                        path,
+                        f"frame {frame.index} does not decode as an image "
+                        f"(format {frame.format!r}, {data.size} bytes)",
                     )
                 if first_shape is None:
                     first_shape, first_t = image.shape, frame.t_s
@@ -353,17 +363,18 @@ class _Decoder:
                     self._check_size()
                 elif image.shape != first_shape:
                     raise VideoError(
-                        f"{path}: frame {self.count} is {_wh(image.shape)} px, "
-                        f"the first frame {_wh(first_shape)} px"
+                        path,
+                        f"frame {self.count} is {_wh(image.shape)} px, "
+                        f"the first frame {_wh(first_shape)} px",
                     )
                 last_t = frame.t_s
                 self.count += 1
                 limits.check_frames(path, self.count, f"frame {self.count} decodes")
                 yield self.count - 1, frame.t_s, image
         except recording.RecordingError as e:
-            raise VideoError(f"{path}: {e}") from None
+            raise VideoError(path, f"{e}") from None
         if self.count < 2:
-            raise VideoError(f"{path}: {self.count} image(s) decode, at least 2 are needed")
+            raise VideoError(path, f"{self.count} image(s) decode, at least 2 are needed")
         self.source, self.untimed_frames = "container", 0
         self.fps = (self.count - 1) / (last_t - first_t)
 
@@ -371,8 +382,9 @@ class _Decoder:
         if self.expected_size is not None and self.size != self.expected_size:
             width, height = self.expected_size
             raise VideoError(
-                f"{self.path}: frames are {self.size[0]}×{self.size[1]} px, "
-                f"the camera's image_size is {width}×{height} px"
+                self.path,
+                f"frames are {self.size[0]}×{self.size[1]} px, "
+                f"the camera's image_size is {width}×{height} px",
             )
 
 
@@ -460,11 +472,11 @@ def _head(path: Path) -> bytes:
         with open(path, "rb") as f:
             return f.read(16)
     except FileNotFoundError:
-        raise VideoError(f"{path}: no such file") from None
+        raise VideoError(path, "no such file") from None
     except IsADirectoryError:
-        raise VideoError(f"{path}: a directory, not a video") from None
+        raise VideoError(path, "a directory, not a video") from None
     except OSError as e:
-        raise VideoError(f"{path}: cannot be read: {e.strerror}") from None
+        raise VideoError(path, f"cannot be read: {e.strerror}") from None
 
 
 def _is_raw_stream(head: bytes) -> bool:
@@ -568,16 +580,18 @@ class VideoLimits:
         claims that size."""
         if width * height > self.max_frame_pixels:
             raise VideoError(
-                f"{path}: frames of {width}×{height} px ({source}) are more than the "
-                f"{self.max_frame_pixels} pixels a frame may have (HELIXLAB_MAX_FRAME_PIXELS)"
+                path,
+                f"frames of {width}×{height} px ({source}) are more than the "
+                f"{self.max_frame_pixels} pixels a frame may have (HELIXLAB_MAX_FRAME_PIXELS)",
             )
 
     def check_frames(self, path: Path, count: int, what: str) -> None:
         """VideoError if ``count`` frames are more than allowed; ``what`` says how many came."""
         if count > self.max_frames:
             raise VideoError(
-                f"{path}: {what}, more than the {self.max_frames} frames a video may have "
-                "(HELIXLAB_MAX_VIDEO_FRAMES)"
+                path,
+                f"{what}, more than the {self.max_frames} frames a video may have "
+                "(HELIXLAB_MAX_VIDEO_FRAMES)",
             )
 
 

@@ -46,13 +46,21 @@ class Server:
             base_url=url + API, timeout=120, headers={"Authorization": f"Bearer {token}"}
         )
 
-    def post_experiment(self, folder: Path, key: str | None = None, **files) -> httpx.Response:
+    def post_experiment(
+        self,
+        folder: Path,
+        key: str | None = None,
+        client: httpx.Client | None = None,
+        **files,
+    ) -> httpx.Response:
+        """POST a run's folder (its videos streamed from the files), with ``client`` if given
+        (one per thread) or this server's own; ``files`` replace side, iso or metadata."""
         headers = {"Idempotency-Key": key} if key else {}
         side = files.get("side", folder / "side.mp4")
         iso = files.get("iso", folder / "iso.mp4")
         metadata = files.get("metadata", (folder / "metadata.json").read_text())
         with open(side, "rb") as s, open(iso, "rb") as i:
-            return self.client.post(
+            return (client or self.client).post(
                 "/experiments",
                 files={
                     "side": ("side.mp4", s, "video/mp4"),

@@ -135,15 +135,7 @@ def submit(server: Server, folders: Sequence[Path], clients: int = CLIENTS) -> l
         with httpx.Client(base_url=server.url + API, headers=headers, timeout=120) as client:
             for folder in folders[k::clients]:
                 submitted = datetime.now(UTC)
-                with (folder / "side.mp4").open("rb") as s, (folder / "iso.mp4").open("rb") as i:
-                    response = client.post(
-                        "/experiments",
-                        files={
-                            "side": ("side.mp4", s, "video/mp4"),
-                            "iso": ("iso.mp4", i, "video/mp4"),
-                            "metadata": (None, (folder / "metadata.json").read_text()),
-                        },
-                    )
+                response = server.post_experiment(folder, client=client)
                 assert response.status_code == 202, response.text
                 posted.append({**response.json(), "submitted": submitted})
         return posted
