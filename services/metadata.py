@@ -9,11 +9,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
-from pipeline.camera import CalibrationError, Camera
+from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Channel = Annotated[int, Field(ge=0, le=255)]
@@ -139,6 +140,79 @@ class ReconstructModel(Strict):
     torsion_factor: Finite = 0.0
 
 
+Matrix3 = tuple[
+    tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
+]
+
+
+class BaseFrameModel(Strict):
+    """Where the actuator's base frame (SPEC §2) stands in the cameras' world."""
+
+    R: Matrix3 = Field(
+        description="the base frame's axes in the cameras' world: X_world = R·X_base + t_mm"
+    )
+    t_mm: tuple[Finite, Finite, Finite] = Field(
+        description="the base frame's origin (the clamp centre) in the cameras' world, mm"
+    )
+
+    @model_validator(mode="after")
+    def _rotation(self) -> BaseFrameModel:
+        R = np.asarray(self.R, dtype=np.float64)
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL or np.linalg.det(R) < 0:
+            raise ValueError("R must be a rotation: orthonormal (RᵀR = I) with det +1")
+        return self
+
+
+class ViewPointsModel(Strict):
+    """Pixels clicked on one view's rest frame."""
+
+    clamp: Pixel = Field(description="the clamp centre (spiral centre), [u, v] px")
+    tip: Pixel = Field(description="the tip at rest, [u, v] px")
+    plane: Pixel | None = Field(
+        None, description="a third point on the rest spiral, [u, v] px (with up = plane)"
+    )
+
+
+class BasePointsModel(Strict):
+    """The base frame given by pixels clicked on a rest frame of both views (SPEC §5)."""
+
+    side: ViewPointsModel
+    iso: ViewPointsModel
+    up: Literal["side", "plane"] = Field(
+        "side",
+        description="z from the side camera's image-up made orthogonal to x (side), or normal "
+        "to the plane of clamp, tip and the clicked plane point (plane)",
+    )
+
+    @model_validator(mode="after")
+    def _plane(self) -> BasePointsModel:
+        if self.up == "plane" and (self.side.plane is None or self.iso.plane is None):
+            raise ValueError("up = plane needs a plane point in both side and iso")
+        for name in ("side", "iso"):
+            view = getattr(self, name)
+            if view.clamp == view.tip:
+                raise ValueError(f"{name}: the clamp and the tip are the same pixel")
+        return self
+
+
+Box = tuple[Finite, Finite, Finite, Finite]
+
+
+class RoiModel(Strict):
+    """Where the actuator moves in each view; the trackers look nowhere else."""
+
+    side: Box | None = Field(None, description="[u0, v0, u1, v1] px of the side view")
+    iso: Box | None = Field(None, description="[u0, v0, u1, v1] px of the iso view")
+
+    @model_validator(mode="after")
+    def _boxes(self) -> RoiModel:
+        for name in ("side", "iso"):
+            box = getattr(self, name)
+            if box is not None and not (0 <= box[0] < box[2] and 0 <= box[1] < box[3]):
+                raise ValueError(f"{name} must be [u0, v0, u1, v1] with 0 <= u0 < u1, 0 <= v0 < v1")
+        return self
+
+
 Topic = Annotated[str, Field(min_length=1, max_length=500, pattern=r"^[^\x00-\x1f\x7f]+$")]
 
 
@@ -178,6 +252,15 @@ class ExperimentMetadata(Strict):
         description="with a recording upload (one MCAP file instead of the side and iso "
         "videos; required then, refused with videos): the cameras' image topics",
     )
+    base_frame: BaseFrameModel | None = Field(
+        None,
+        description="where the actuator stands in the cameras' world; without it (and without "
+        "base_points_px) the cameras are taken to be in the base frame already",
+    )
+    base_points_px: BasePointsModel | None = Field(
+        None, description="the base frame from pixels clicked on a rest frame of both views"
+    )
+    roi_px: RoiModel | None = Field(None, description="where the actuator moves in each view")
 
     @field_validator("label")
     @classmethod
@@ -188,6 +271,8 @@ class ExperimentMetadata(Strict):
     def _one_calibration(self) -> ExperimentMetadata:
         if (self.cameras is None) == (self.calibration_id is None):
             raise ValueError("give either cameras or calibration_id")
+        if self.base_frame is not None and self.base_points_px is not None:
+            raise ValueError("give base_frame or base_points_px, not both")
         return self
 
 
