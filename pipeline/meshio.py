@@ -10,18 +10,22 @@ Units
 -----
 STL has no unit field; slicers and CAD programs read it as millimetres, which is what we write.
 
-glTF's unit is the metre. A .glb keeps its vertex data in millimetres (the accessors hold the
-same numbers as the STL, to float32 precision) and its one node carries
-``scale = [0.001, 0.001, 0.001]``. So every glTF reader shows the actuator at its real size, and
-so does trimesh, which applies node transforms when it loads a scene::
+glTF's unit is the metre and its up axis +Y (glTF 2.0 §3.4); helixlab's base frame is z up.
+A .glb keeps its vertex data in millimetres in the base frame (the accessors hold the same
+numbers as the STL, to float32 precision), and its one node carries
+``scale = [0.001, 0.001, 0.001]`` and a turn of −90° about x (``rotation``, a quaternion),
+which takes the base frame's z to glTF's +Y and keeps x as +X. So every glTF reader (three.js,
+Blender, stock viewers, trimesh, which applies node transforms when it loads a scene) shows the
+actuator upright and at its real size::
 
-    mesh = trimesh.load(path, file_type="glb", force="mesh")  # coordinates in metres
+    mesh = trimesh.load(path, file_type="glb", force="mesh")  # metres, +Y up
     mesh.units                                                # "meters"
-    mesh.convert_units("mm")                                  # the STL's numbers again
+
+The base frame's (x, y, z) mm is glTF's (x, z, −y) / 1000 m.
 
 The .glb deliberately writes no ``extras: {"units": "mm"}``: trimesh copies a mesh's extras
 into ``mesh.units``, which would then label coordinates that it has scaled to metres as mm.
-Whoever wants millimetres for CAD or printing takes the STL.
+Whoever wants millimetres in the base frame for CAD or printing takes the STL.
 
 The animated .glb
 -----------------
@@ -29,8 +33,11 @@ The base mesh is the rest shape. The frames' displacements from it span few dime
 helix has five parameters), so the morph targets are a basis of them — their leading
 principal directions, as few as reproduce every vertex of every frame within
 ``max_error_mm`` — and each frame is one key of a LINEAR animation of the node's ``weights``:
-that frame's coordinates in the basis. Weights are linear in the vertices, so between two keys
-a viewer shows exactly the linear interpolation of the two frames. A run of 600 frames of 2,500
+that frame's coordinates in the basis. Importers such as Blender's clamp morph weights to
+[0, 1], so each direction is written as two targets, + and −, and a frame's coordinate c as
+the weights (max(c, 0), max(−c, 0)); their difference is c, and it stays linear between keys.
+Weights are linear in the vertices, so between two keys a viewer shows exactly the linear
+interpolation of the two frames. A run of 600 frames of 2,500
 vertices takes about ten targets, whether its frames are smooth or carry tracking noise (which
 no thinning of keyframes could drop). No NORMAL attribute is written: glTF readers then
 compute flat normals, right for a strip with sharp edges and still right while it moves.
@@ -66,6 +73,8 @@ _CHUNK_BIN = 0x004E4942
 
 # the node scale that shows millimetre vertex data at its size in glTF's metres
 _MM_TO_M = 0.001
+# the node rotation (quaternion x, y, z, w) of −90° about x: the base frame's z up to glTF's +Y
+_Z_UP_TO_Y_UP = [-(0.5**0.5), 0.0, 0.0, 0.5**0.5]
 
 _MATERIAL = {
     "name": "helixlab strip",
@@ -89,7 +98,8 @@ class AnimationReport:
     keys : int
         Keys of the animation: the frames, and the rest shape when ``rest_time_s`` was given.
     targets : int
-        Morph targets, the basis the frames are written in.
+        Morph targets: the basis the frames are written in, each direction as a + and a −
+        target where the frames take it both ways (weights stay in [0, 1]).
     max_vertex_error_mm : float
         Largest distance, over every frame and vertex, between the frame and its expression in
         the basis, mm (measured in float64; float32 storage adds about 1e-7 of the
@@ -255,6 +265,7 @@ def animated_glb_bytes(
         raise ValueError(f"max_error_mm must be finite and >= 0, got {max_error_mm}")
 
     basis, weights, max_error = _shape_basis(frames - rest, max_error_mm)
+    basis, weights = _signed_targets(basis, weights)
 
     gltf = _Gltf()
     primitive = gltf.primitive(rest, faces)
@@ -346,6 +357,37 @@ def _shape_basis(
     )
 
 
+def _signed_targets(basis: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Targets and weights with every weight in [0, 1]: each direction as + and −.
+
+    A direction whose coordinates are never negative (or never positive) keeps one target.
+
+    Parameters
+    ----------
+    basis : (C, V, 3) float, mm
+    weights : (K, C) float in [-1, 1]
+
+    Returns
+    -------
+    basis : (C', V, 3) float, mm
+    weights : (K, C') float in [0, 1]
+        ``weights @ basis`` is the input's, exactly.
+
+    >>> basis, weights = _signed_targets(np.ones((1, 1, 3)), np.array([[-0.5], [1.0]]))
+    >>> basis[:, 0, 0].tolist(), weights.tolist()
+    ([1.0, -1.0], [[0.0, 0.5], [1.0, 0.0]])
+    """
+    targets, keys = [], []
+    for direction, coordinate in zip(basis, weights.T, strict=True):
+        if (coordinate > 0).any() or not (coordinate < 0).any():
+            targets.append(direction)
+            keys.append(np.maximum(coordinate, 0.0))
+        if (coordinate < 0).any():
+            targets.append(-direction)
+            keys.append(np.maximum(-coordinate, 0.0))
+    return np.stack(targets), np.stack(keys, axis=1)
+
+
 def _principal_directions(flat: np.ndarray, rank: int) -> np.ndarray:
     """``(rank, D)`` orthonormal leading principal directions of the rows of ``flat (K, D)``."""
     rng = np.random.default_rng(0)
@@ -419,9 +461,11 @@ class _Gltf:
 
     def mesh_node(self, name: str, primitive: dict[str, Any], **mesh: Any) -> None:
         """Make ``primitive`` the document's one mesh, on its one node, which scales the mm
-        vertex data to glTF's metres."""
+        vertex data to glTF's metres and turns the base frame's z up to glTF's +Y."""
         self.tree["meshes"] = [{"name": name, "primitives": [primitive], **mesh}]
-        self.tree["nodes"] = [{"mesh": 0, "name": name, "scale": [_MM_TO_M] * 3}]
+        self.tree["nodes"] = [
+            {"mesh": 0, "name": name, "rotation": _Z_UP_TO_Y_UP, "scale": [_MM_TO_M] * 3}
+        ]
 
     def primitive(self, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
         """A triangle primitive (POSITION and indices) with the document's material."""

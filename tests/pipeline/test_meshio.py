@@ -25,6 +25,12 @@ FLOAT32_SLACK_MM = 1e-4
 STATIONS = 625  # 2,500 vertices, 4,996 faces: the size of a real actuator mesh
 
 
+def upright_m(vertices_mm: np.ndarray) -> np.ndarray:
+    """Base-frame vertices (x, y, z) mm as glTF shows them: (x, z, −y) m, +Y up."""
+    x, y, z = np.moveaxis(np.asarray(vertices_mm, dtype=float), -1, 0)
+    return np.stack([x, z, -y], axis=-1) / 1000
+
+
 # -- test meshes ---------------------------------------------------------------------------
 
 
@@ -214,7 +220,8 @@ def test_glb_reloads_at_real_size_in_metres(name, request):
     mesh = trimesh.load(io.BytesIO(data), file_type="glb", force="mesh")
     assert len(mesh.vertices) == len(vertices)
     assert mesh.units == "meters"
-    np.testing.assert_allclose(mesh.vertices, vertices / 1000, rtol=0, atol=1e-9)
+    # upright: the base frame's z is glTF's +Y (SPEC §3), as every glTF reader shows it
+    np.testing.assert_allclose(mesh.vertices, upright_m(vertices), rtol=0, atol=1e-9)
     np.testing.assert_array_equal(mesh.faces, faces)
     assert mesh.is_watertight
     assert mesh.volume == pytest.approx(trimesh.Trimesh(vertices, faces).volume * 1e-9, rel=1e-5)
@@ -226,6 +233,8 @@ def test_glb_keeps_millimetres_in_the_buffer(strip):
     assert gltf["asset"] == {"version": "2.0", "generator": "helixlab"}
     (node,) = gltf["nodes"]
     assert node["scale"] == [0.001, 0.001, 0.001] and node["name"] == "strip"
+    # −90° about x: (x, y, z) → (x, z, −y)
+    np.testing.assert_allclose(node["rotation"], [-(0.5**0.5), 0, 0, 0.5**0.5], atol=1e-15)
     (primitive,) = gltf["meshes"][0]["primitives"]
     assert set(primitive["attributes"]) == {"POSITION"}
     position = gltf["accessors"][primitive["attributes"]["POSITION"]]
@@ -293,7 +302,8 @@ def test_animation_keys_are_the_frames_in_a_few_targets(motion):
     np.testing.assert_array_equal(keys, times.astype(np.float32))
     assert gltf["accessors"][sampler["input"]]["max"] == [float(np.float32(times[-1]))]
     weights = accessor(gltf, binary, sampler["output"]).reshape(len(keys), -1)
-    assert np.abs(weights).max() == pytest.approx(1.0)
+    # within [0, 1], which importers such as Blender's clamp to (SPEC §3)
+    assert weights.min() >= 0 and weights.max() == pytest.approx(1.0)
 
 
 def test_animation_reproduces_every_frame(motion):
@@ -323,7 +333,7 @@ def test_noisy_frames_still_take_few_targets(strip):
 
 def test_animation_base_mesh_is_the_rest_shape(motion):
     mesh = trimesh.load(io.BytesIO(motion["glb"]), file_type="glb", force="mesh")
-    np.testing.assert_allclose(mesh.vertices * 1000, motion["rest"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(mesh.vertices, upright_m(motion["rest"]), rtol=0, atol=1e-8)
 
 
 def test_animation_is_deterministic(motion):

@@ -1,8 +1,10 @@
-// The 3D view: animated.glb (pipeline/meshio.py: mm vertex data under a node scaled by 0.001,
-// morph targets keyed by the run's time in s) with the measured tips over it, on one clock.
+// The 3D view: animated.glb (pipeline/meshio.py: mm vertex data under a node scaled by 0.001
+// and turned upright, morph targets keyed by the run's time in s) with the measured tips over
+// it, on one clock.
 //
-// The data is in helixlab's base frame (z up, metres once scaled); three.js has y up, so
-// everything goes under one root rotated −90° about x, which takes +z to +y.
+// The .glb is upright already (+y up, as glTF says). The tips are in helixlab's base frame
+// (z up, mm), so they go under a root rotated −90° about x, which takes +z to +y, as the
+// .glb's node does.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -51,8 +53,7 @@ export async function createViewer(host, glb, frames, signal) {
 
   const root = new THREE.Group(); // base frame: z up
   root.rotation.x = -Math.PI / 2;
-  scene.add(root);
-  root.add(gltf.scene);
+  scene.add(root, gltf.scene);
 
   const tips = frames
     .filter((f) => Array.isArray(f.tip_mm) && f.tip_mm.every((c) => c != null))
@@ -72,7 +73,7 @@ export async function createViewer(host, glb, frames, signal) {
   const box = new THREE.Box3();
   for (const t of [0, duration]) {
     setTime(t);
-    root.updateMatrixWorld(true);
+    scene.updateMatrixWorld(true);
     box.expandByObject(gltf.scene, true);
   }
   box.expandByObject(trail);
