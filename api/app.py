@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
     EXPERIMENT_UPLOAD,
@@ -469,6 +470,7 @@ def create_app(services: Services) -> FastAPI:
     app.include_router(
         calibrations_router, responses=errors(400, 401, 403, 404, 413, 415, 422, 429, 503, 507)
     )
+    app.include_router(foxglove_router, responses=errors(401, 429, 503))
     app.include_router(web_router)
 
     @app.exception_handler(ex.ServiceError)

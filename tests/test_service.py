@@ -112,6 +112,45 @@ def test_meshes_download_watertight_with_the_strips_volume(service):
     )
 
 
+def layout_topics(layout: dict) -> set[str]:
+    """Every topic a Foxglove layout's panels name (images, annotations, 3D topics, plots)."""
+    topics = set()
+    for config in layout["configById"].values():
+        mode = config.get("imageMode", {})
+        topics |= {mode[key] for key in ("imageTopic", "calibrationTopic") if key in mode}
+        topics |= set(mode.get("annotations", {})) | set(config.get("topics", {}))
+        topics |= {path["value"].split(".")[0] for path in config.get("paths", [])}
+    return topics
+
+
+def test_the_foxglove_layout_opens_a_record_with_its_panels(service):
+    server, _, posted, _ = service
+    response = server.client.get("/foxglove/layout.json")
+    assert response.status_code == 200
+    assert "attachment" in response.headers["content-disposition"]
+    layout = response.json()
+    assert set(layout) >= {"configById", "layout", "globalVariables", "playbackConfig"}
+    panels = {name.split("!")[0] for name in layout["configById"]}
+    assert panels == {"3D", "Image", "Plot"}
+
+    record = server.client.get(f"/experiments/{posted[RUNS[2]]['experiment_id']}/record.mcap")
+    reader = make_reader(io.BytesIO(record.content))
+    channels = {c.topic for c in reader.get_summary().channels.values()}
+    assert layout_topics(layout) <= channels, layout_topics(layout) - channels
+    # each plotted path is a field of the /fit messages
+    _, _, message = next(reader.iter_messages(topics=["/fit"]))
+    sample = json.loads(message.data)
+    for config in layout["configById"].values():
+        for path in config.get("paths", []):
+            value = sample
+            for key in path["value"].split(".")[1:]:
+                value = value[key]
+            assert isinstance(value, float), path
+
+    anonymous = httpx.get(f"{server.url}/api/v1/foxglove/layout.json")
+    assert anonymous.status_code == 401
+
+
 def test_record_and_figures_download_with_their_media_types(service):
     server, folders, posted, _ = service
     experiment = posted[RUNS[2]]["experiment_id"]
