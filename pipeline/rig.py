@@ -15,17 +15,8 @@ import numpy as np
 
 from pipeline.actuator import Actuator
 from pipeline.camera import Camera
-from pipeline.kinematics import Helix, backbone
-
-
-def rest_helix(actuator: Actuator) -> Helix:
-    """The actuator's backbone at rest: flat (v = 0), unrotated, as cut."""
-    return Helix(
-        inner_radius_mm=actuator.inner_radius_mm,
-        outer_radius_mm=actuator.outer_radius_mm,
-        coils=actuator.coils,
-        q=actuator.q,
-    )
+from pipeline.kinematics import backbone
+from pipeline.model import rest_helix
 
 
 def rest_tip_mm(actuator: Actuator) -> np.ndarray:
