@@ -22,6 +22,7 @@ from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
 from api.limits import Limits
 from api.schemas import (
     EXPERIMENT_UPLOAD,
+    PREVIEW_UPLOAD,
     ExperimentCreated,
     ExperimentOut,
     FitOut,
@@ -45,6 +46,7 @@ from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
 from services.figures import comparison_figure_bytes
+from services.previews import first_frame_png
 from services.uploads import UploadError, read_multipart
 
 V1 = "/api/v1"
@@ -144,6 +146,27 @@ async def post_experiment(
         status_code=202,
         headers={"Location": f"{V1}/jobs/{job_id}"},
     )
+
+
+@router.post(
+    "/previews",
+    tags=["experiments"],
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"image/png": {}},
+            "description": "The video's first frame as the pipeline decodes it, at the "
+            "video's own size (u = column, v = row: SPEC §5's pixels)",
+        },
+        **errors(400, 401, 403, 413, 415, 422, 429, 503, 507),
+    },
+    openapi_extra=PREVIEW_UPLOAD,
+)
+async def post_preview(request: Request, services: ServicesDep, _token: WriteToken) -> Response:
+    """The first frame of a video (multipart ``video``) as PNG, for clicking the rig's points
+    on it; for codecs a browser cannot decode. Nothing is stored."""
+    data = await first_frame_png(request, services.settings.max_upload_bytes)
+    return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
 @router.get(

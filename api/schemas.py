@@ -342,6 +342,19 @@ EXPERIMENT_UPLOAD = multipart_body(
 )
 
 
+#: the multipart body of ``POST /previews``
+PREVIEW_UPLOAD = multipart_body(
+    ["video"],
+    {
+        "video": _file(
+            "a video file, any container and codec the pipeline reads (MPEG-4 Part 2, H.264, "
+            "HEVC, VP9, MJPEG, …), at most HELIXLAB_MAX_UPLOAD_BYTES"
+        )
+    },
+    description="one video",
+)
+
+
 class ReproducedArtifact(BaseModel):
     stage: str
     name: str
