@@ -330,3 +330,271 @@ def test_the_page_from_token_to_results(server, run, browser):
     assert len(api_calls) > 20 and set(api_calls[1:]) == {f"Bearer {server.token}"}
     assert not [url for url, bearer in requests if "/static/" in url and bearer is not None]
     assert all(url.startswith((server.url, "blob:")) for url in urls), sorted(set(urls))
+
+
+# -- the upload form's first frames: rig points, start tip, region of interest ----------------
+
+
+def webm(source: Path, out: Path) -> Path:
+    """``source`` re-encoded as VP9 in WebM (what a browser decodes itself), every frame with
+    its time, at a quality the trackers do not notice."""
+    av = pytest.importorskip("av")
+    from fractions import Fraction
+
+    from services.video import read_frames
+
+    millisecond = Fraction(1, 1000)
+    with av.open(str(out), "w") as container:
+        stream = container.add_stream(
+            "libvpx-vp9", rate=30, options={"crf": "12", "b:v": "0", "deadline": "realtime"}
+        )
+        for frame in read_frames(source):
+            if frame.index == 0:
+                height, width = frame.image.shape[:2]
+                stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+                stream.time_base = stream.codec_context.time_base = millisecond
+            encoded = av.VideoFrame.from_ndarray(frame.image, format="bgr24")
+            encoded.pts, encoded.time_base = round(frame.t_s * 1000), millisecond
+            for packet in stream.encode(encoded):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return out
+
+
+def rig_truth(metadata: dict) -> dict[str, dict[str, np.ndarray]]:
+    """Where each camera sees the clamp centre (the base frame's origin) and the rest tip."""
+    from pipeline.actuator import Actuator
+    from pipeline.calibration import cameras_from_metadata
+    from pipeline.rig import rest_tip_mm
+
+    cameras = cameras_from_metadata(metadata["cameras"])
+    points = np.array([[0.0, 0.0, 0.0], rest_tip_mm(Actuator.from_dict(metadata["actuator"]))])
+    return {
+        name: dict(zip(("clamp", "tip"), camera.project(points), strict=True))
+        for name, camera in cameras.items()
+    }
+
+
+def signed_in(browser, server, scale: float):
+    """A page at ``/`` past the token form, at device pixel ratio ``scale``."""
+    context = browser.new_context(
+        viewport={"width": 1280, "height": 900}, device_scale_factor=scale
+    )
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    page.goto(server.url + "/")
+    page.fill("#token-form input[name=token]", server.token)
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#upload-form")
+    return context, page
+
+
+def fill_form(page, run: Path, cameras_file: Path) -> None:
+    metadata = json.loads((run / "metadata.json").read_text())
+    form = "#upload-form"
+    page.set_input_files(f"{form} input[name=cameras_file]", cameras_file)
+    page.fill(f"{form} input[name=label]", "clicked rig")
+    page.fill(f"{form} input[name=voltage_v]", str(metadata["voltage_v"]))
+    for name in ("outer_diameter_mm", "inner_radius_mm", "coils", "width_mm", "thickness_mm"):
+        page.fill(f"{form} input[name={name}]", str(metadata["actuator"][name]))
+    page.select_option(f"{form} select[name=handedness]", metadata["actuator"]["handedness"])
+
+
+def on_page(page, view: str, uv) -> tuple[float, float]:
+    """The page position (CSS px) of frame pixel ``uv`` of a view's canvas, from its box now."""
+    canvas = page.locator(f".rig-view[data-view={view}] canvas")
+    canvas.scroll_into_view_if_needed()
+    box = canvas.bounding_box()
+    width, height = (
+        int(canvas.get_attribute("data-width")),
+        int(canvas.get_attribute("data-height")),
+    )
+    # pixel centres at integers: pixel u spans [u - 0.5, u + 0.5]
+    return (
+        box["x"] + (uv[0] + 0.5) * box["width"] / width,
+        box["y"] + (uv[1] + 0.5) * box["height"] / height,
+    )
+
+
+def click_frame(page, view: str, uv) -> None:
+    page.mouse.click(*on_page(page, view, uv))
+
+
+def drag_frame(page, view: str, start, end) -> None:
+    page.mouse.move(*on_page(page, view, start))
+    page.mouse.down()
+    page.mouse.move(*on_page(page, view, end), steps=6)
+    page.mouse.up()
+
+
+def submitted(page, server) -> dict:
+    """Submit the form; the stored experiment once its job has succeeded."""
+    page.click("#upload-form button[type=submit]")
+    page.wait_for_selector("#upload-result:has-text('Uploaded')")
+    href = page.locator("#upload-result a").get_attribute("href")
+    experiment = server.client.get(f"/experiments/{href.rsplit('/', 1)[1]}").json()
+    job = server.wait(experiment["latest_job_id"], timeout=240)
+    assert job["status"] == "succeeded", job
+    return experiment
+
+
+def assert_near(clicked, truth, what: str) -> None:
+    error = float(np.hypot(*(np.asarray(clicked) - truth)))
+    assert error <= 1.0, f"{what}: clicked {clicked}, truth {truth.round(2).tolist()}"
+
+
+@pytest.fixture(scope="module")
+def marker_run(tmp_path_factory) -> Path:
+    return synth(tmp_path_factory.mktemp("marker"), 17.0, 1.5, "--duration-s", "3")
+
+
+@pytest.fixture(scope="module")
+def markerless_run(tmp_path_factory) -> Path:
+    folder = synth(
+        tmp_path_factory.mktemp("markerless"),
+        17.0,
+        1.5,
+        "--duration-s",
+        "3",
+        "--method",
+        "markerless",
+    )
+    webm(folder / "side.mp4", folder / "side.webm")
+    return folder
+
+
+def test_clicked_rig_points_and_region_reach_the_metadata(server, marker_run, browser):
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    run = marker_run
+    metadata = json.loads((run / "metadata.json").read_text())
+    truth = rig_truth(metadata)
+    context, page = signed_in(browser, server, scale=1)
+    problems, previews = [], []
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.on("request", lambda r: previews.append(r.url) if r.url.endswith("/previews") else None)
+    fill_form(page, run, run / "metadata.json")
+    rig = page.locator("#rig-points")
+    assert "Choose the side video" in rig.locator("[data-view=side] .rig-say").inner_text()
+
+    # MPEG-4 Part 2, which no browser decodes: both first frames come from the server
+    page.set_input_files("#upload-form input[name=side]", run / "side.mp4")
+    page.set_input_files("#upload-form input[name=iso]", run / "iso.mp4")
+    for view in ("side", "iso"):
+        page.wait_for_selector(f".rig-view[data-view={view}][data-state=ready]")
+        assert rig.locator(f"[data-view={view}]").get_attribute("data-source") == "server"
+        canvas = rig.locator(f"[data-view={view}] canvas")
+        assert (canvas.get_attribute("data-width"), canvas.get_attribute("data-height")) == (
+            "640",
+            "480",
+        )
+    assert len(previews) == 2
+    # the markerless start tip is not asked for with a marker
+    assert rig.locator("[data-view=side] label[data-point=start]").is_hidden()
+
+    side = rig.locator("[data-view=side]")
+    assert "centre of the clamp" in side.locator(".rig-say").inner_text()
+    click_frame(page, "side", (20, 20))  # a slip, undone
+    assert side.get_attribute("data-step") == "tip"
+    side.locator("button.undo").click()
+    assert side.get_attribute("data-step") == "clamp"
+    assert side.locator(".rig-readout li").count() == 0
+    click_frame(page, "side", truth["side"]["clamp"])
+    assert "tip of the strip at rest" in side.locator(".rig-say").inner_text()
+    click_frame(page, "side", truth["side"]["tip"])
+    assert side.get_attribute("data-step") == "done"
+    drag_frame(page, "side", (150, 120), (580, 300))
+
+    # half the points is refused by the page, saying what is missing
+    page.click("#upload-form button[type=submit]")
+    page.wait_for_selector("#upload-error:has-text('iso view has no clamp centre')")
+
+    click_frame(page, "iso", truth["iso"]["clamp"])
+    click_frame(page, "iso", truth["iso"]["tip"])
+    drag_frame(page, "iso", (600, 440), (100, 60))  # dragged up and left: the same box
+    iso = rig.locator("[data-view=iso]")
+    assert iso.locator(".rig-readout li").count() == 3  # clamp, tip, region
+
+    # the marks are drawn where clicked: the canvas differs from the bare frame there
+    shot = canvas_pixels(iso.locator("canvas"))
+    box = iso.locator("canvas").bounding_box()
+    at = np.array(on_page(page, "iso", truth["iso"]["clamp"])) - (box["x"], box["y"])
+    ring = shot[int(at[1]) - 9 : int(at[1]) + 10, int(at[0]) - 9 : int(at[0]) + 10]
+    assert ((ring[..., 0] > 200) & (ring[..., 2] < 60)).any()  # cyan, on a grey bench
+
+    stored = submitted(page, server)["metadata"]
+    points = stored["base_points_px"]
+    assert points["up"] == "side"
+    for view in ("side", "iso"):
+        for key in ("clamp", "tip"):
+            assert_near(points[view][key], truth[view][key], f"{view} {key}")
+    assert stored["roi_px"]["side"] == pytest.approx([150, 120, 580, 300], abs=1.0)
+    assert stored["roi_px"]["iso"] == pytest.approx([100, 60, 600, 440], abs=1.0)
+    assert stored["tracking"]["method"] == "marker"
+    assert problems == []
+    context.close()
+
+
+def canvas_pixels(canvas) -> np.ndarray:
+    """A canvas as it is on screen, BGR."""
+    return cv2.imdecode(np.frombuffer(canvas.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_markerless_start_tips_with_a_browser_decoded_view_at_double_density(
+    server, markerless_run, browser, tmp_path
+):
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    run = markerless_run
+    metadata = json.loads((run / "metadata.json").read_text())
+    truth = rig_truth(metadata)
+    start = metadata["tracking"]["initial_tip_px"]
+    # the cameras file says markerless and no start tips: those are the clicks'
+    cameras_file = tmp_path / "cameras.json"
+    cameras_file.write_text(
+        json.dumps({"cameras": metadata["cameras"], "tracking": {"method": "markerless"}})
+    )
+    context, page = signed_in(browser, server, scale=2)
+    problems, previews = [], []
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.on("request", lambda r: previews.append(r.url) if r.url.endswith("/previews") else None)
+    fill_form(page, run, cameras_file)
+    # the method follows the cameras file once it is read
+    page.wait_for_function(
+        "document.querySelector('#rig-points select[name=tracking_method]').value === 'markerless'"
+    )
+
+    # VP9 the browser decodes itself; MPEG-4 Part 2 goes to the server
+    page.set_input_files("#upload-form input[name=side]", run / "side.webm")
+    page.set_input_files("#upload-form input[name=iso]", run / "iso.mp4")
+    rig = page.locator("#rig-points")
+    for view, source in (("side", "browser"), ("iso", "server")):
+        page.wait_for_selector(f".rig-view[data-view={view}][data-state=ready]")
+        assert rig.locator(f"[data-view={view}]").get_attribute("data-source") == source
+    assert len(previews) == 1
+    canvas = rig.locator("[data-view=side] canvas")
+    # the backing store is the on-screen box at two device pixels per CSS pixel
+    backing = canvas.evaluate("c => [c.width, c.getBoundingClientRect().width]")
+    assert backing[0] == pytest.approx(2 * backing[1], abs=1)
+
+    for view in ("side", "iso"):
+        click_frame(page, view, truth[view]["clamp"])
+        click_frame(page, view, truth[view]["tip"])
+        assert rig.locator(f"[data-view={view}]").get_attribute("data-step") == "start"
+    # no start tips yet: the page says which are missing
+    page.click("#upload-form button[type=submit]")
+    page.wait_for_selector("#upload-error:has-text('start tip in both views')")
+    click_frame(page, "side", start["side"])
+    rig.locator("[data-view=iso] button.same").click()  # at rest: the tip clicked already
+    drag_frame(page, "side", (200, 100), (600, 300))
+    page.locator("#rig-points").screenshot(path=str(tmp_path / "form.png"))
+
+    stored = submitted(page, server)["metadata"]
+    for view in ("side", "iso"):
+        for key in ("clamp", "tip"):
+            assert_near(stored["base_points_px"][view][key], truth[view][key], f"{view} {key}")
+        assert_near(stored["tracking"]["initial_tip_px"][view], np.array(start[view]), view)
+    assert stored["tracking"]["method"] == "markerless"
+    assert set(stored["roi_px"]) == {"side"} or stored["roi_px"].get("iso") is None
+    assert stored["roi_px"]["side"] == pytest.approx([200, 100, 600, 300], abs=1.0)
+    assert problems == []
+    context.close()

@@ -26,6 +26,9 @@ function flatten(children) {
     .map((child) => (child instanceof Node ? child : document.createTextNode(String(child))));
 }
 
+/** A refusal by the page itself, before anything is sent: its message says what to fix. */
+export class InputError extends Error {}
+
 /** `x` with `digits` decimals, or an en dash for a missing value. */
 export function num(x, digits = 3) {
   return x == null || Number.isNaN(x) ? "–" : Number(x).toFixed(digits);

@@ -1,7 +1,8 @@
 // #/ : the experiments, with a live progress bar per unfinished job, and the upload form.
 
 import { ApiError, finished, getJson, jobProgress, request } from "./api.js";
-import { h, num, sleep, status } from "./dom.js";
+import { h, InputError, num, sleep, status } from "./dom.js";
+import { rigPoints } from "./rigpoints.js";
 
 const POLL_MS = 700;
 
@@ -246,6 +247,8 @@ function uploadForm(uploaded) {
     problem,
     done,
   );
+  const rig = rigPoints(form); // the first frames, clicked: base_points_px, roi_px
+  form.insertBefore(rig.element, submit);
 
   form.addEventListener("submit", async (event) => {
     event.preventDefault();
@@ -253,7 +256,7 @@ function uploadForm(uploaded) {
     done.textContent = "";
     submit.disabled = true;
     try {
-      const metadata = await buildMetadata(form, byCalibration.checked);
+      const metadata = await rig.apply(await buildMetadata(form, byCalibration.checked));
       const data = new FormData();
       data.append("side", form.elements.side.files[0]);
       data.append("iso", form.elements.iso.files[0]);
@@ -270,6 +273,7 @@ function uploadForm(uploaded) {
       );
       form.elements.side.value = "";
       form.elements.iso.value = "";
+      rig.reset();
       uploaded();
     } catch (error) {
       problem.textContent =
@@ -280,8 +284,6 @@ function uploadForm(uploaded) {
   });
   return form;
 }
-
-class InputError extends Error {}
 
 /** The SPEC §5 metadata document from the form's fields (left empty: the API's default). */
 async function buildMetadata(form, fromCalibration) {
