@@ -402,18 +402,19 @@ def fill_form(page, run: Path, cameras_file: Path) -> None:
 
 
 def on_page(page, view: str, uv) -> tuple[float, float]:
-    """The page position (CSS px) of frame pixel ``uv`` of a view's canvas, from its box now."""
+    """The page position (CSS px) of frame pixel ``uv`` of a view's canvas, from its box and
+    zoom now."""
     canvas = page.locator(f".rig-view[data-view={view}] canvas")
     canvas.scroll_into_view_if_needed()
     box = canvas.bounding_box()
-    width, height = (
-        int(canvas.get_attribute("data-width")),
-        int(canvas.get_attribute("data-height")),
+    width, height, zoom, origin_u, origin_v = canvas.evaluate(
+        "c => [c.dataset.width, c.dataset.height, c.dataset.zoom, c.dataset.originU, "
+        "c.dataset.originV].map(Number)"
     )
     # pixel centres at integers: pixel u spans [u - 0.5, u + 0.5]
     return (
-        box["x"] + (uv[0] + 0.5) * box["width"] / width,
-        box["y"] + (uv[1] + 0.5) * box["height"] / height,
+        box["x"] + (uv[0] + 0.5 - origin_u) * box["width"] * zoom / width,
+        box["y"] + (uv[1] + 0.5 - origin_v) * box["height"] * zoom / height,
     )
 
 
@@ -510,7 +511,14 @@ def test_clicked_rig_points_and_region_reach_the_metadata(server, marker_run, br
     page.wait_for_selector("#upload-error:has-text('iso view has no clamp centre')")
 
     click_frame(page, "iso", truth["iso"]["clamp"])
+    # zoomed in about the tip (the wheel keeps the pixel under the pointer), clicked there
+    page.mouse.move(*on_page(page, "iso", truth["iso"]["tip"]))
+    page.mouse.wheel(0, -1040)  # e^(1040 · 0.002) = 8 times
+    canvas = rig.locator("[data-view=iso] canvas")
+    page.wait_for_function("c => Number(c.dataset.zoom) > 7.9", arg=canvas.element_handle())
     click_frame(page, "iso", truth["iso"]["tip"])
+    page.mouse.wheel(0, 3000)
+    page.wait_for_function("c => c.dataset.zoom === '1'", arg=canvas.element_handle())
     drag_frame(page, "iso", (600, 440), (100, 60))  # dragged up and left: the same box
     iso = rig.locator("[data-view=iso]")
     assert iso.locator(".rig-readout li").count() == 3  # clamp, tip, region

@@ -6,9 +6,10 @@
 //
 // Coordinates are the video frame's pixels as OpenCV counts them: u the column, v the row,
 // integers at pixel centres, so the frame spans [-0.5, width - 0.5]. A click's position in
-// CSS pixels is scaled by the frame's size over the canvas's on-screen box; the canvas's own
-// backing store is the on-screen box times the device pixel ratio (sharp marks on any
-// screen) and never enters the conversion.
+// CSS pixels is scaled by the frame's size over the canvas's on-screen box (and by the zoom:
+// the wheel magnifies up to MAX_ZOOM times about the pointer, for HD frames shown small); the
+// canvas's own backing store is the on-screen box times the device pixel ratio (sharp marks
+// on any screen) and never enters the conversion.
 //
 // The first frame: the browser's own decoder when it can (H.264, VP9, AV1: no upload), else
 // POST /previews, which decodes it as the pipeline does (MPEG-4 Part 2, MJPEG, lab codecs).
@@ -31,6 +32,7 @@ const POINTS = [
 const COLOURS = { clamp: "#00d0ff", tip: "#ff9f0a", start: "#ff2dd4", roi: "#ffe14d" };
 const DRAG_CSS_PX = 5; // a press that moves farther is a box, not a click
 const BROWSER_DECODE_MS = 5000; // past this the browser is taken not to decode the video
+const MAX_ZOOM = 16;
 
 /**
  * The first-frames fieldset for `form` (whose file inputs are named side and iso). Returns
@@ -88,7 +90,8 @@ export function rigPoints(form) {
       "Click on each view's first frame: the clamp centre, then the tip at rest; helixlab " +
         "places the actuator's base frame from them (origin at the clamp, x towards the tip, " +
         "z up in the side view). Drag a box to limit tracking to where the actuator moves. " +
-        "Leave it all if the cameras are in the actuator's base frame already.",
+        "Scroll over a frame to zoom in for precision. Leave it all if the cameras are in " +
+        "the actuator's base frame already.",
     ),
     h("label", { class: "inline" }, "Tracking", method),
     h(
@@ -201,11 +204,16 @@ function makeView(name, title) {
   let history = []; // [kind, value before] per action, for undo
   let press = null; // { x, y (CSS px), at: [u, v] } while the button is down
   let box = null; // the box being dragged, frame px
+  // what the canvas shows: the frame from `origin` (frame px from its top-left corner, edges,
+  // not centres), magnified `zoom` times; 1 and [0, 0] show it whole
+  let zoom = 1;
+  let origin = [0, 0];
 
   function load(file, expectedSize = () => null) {
     const mine = ++loading;
     frame?.image.close?.();
     frame = null;
+    setView(1, [0, 0]);
     marks = { clamp: null, tip: null, start: null, roi: null };
     history = [];
     step = enabled[0];
@@ -308,11 +316,50 @@ function makeView(name, title) {
 
   /** The event's position in frame pixels (u, v), inside the frame, to 0.1 px. */
   function toFrame(event) {
-    const rect = canvas.getBoundingClientRect(); // the canvas has no border or padding
-    const u = ((event.clientX - rect.left) / rect.width) * frame.width - 0.5;
-    const v = ((event.clientY - rect.top) / rect.height) * frame.height - 0.5;
-    return [clampTo(u, frame.width - 1), clampTo(v, frame.height - 1)];
+    const [x, y] = edges(event);
+    // pixel centres at integers: the pixel u covers [u - 0.5, u + 0.5)
+    return [clampTo(x - 0.5, frame.width - 1), clampTo(y - 0.5, frame.height - 1)];
   }
+
+  /** The event's position in frame px from the frame's top-left corner (pixel edges). */
+  function edges(event) {
+    const rect = canvas.getBoundingClientRect(); // the canvas has no border or padding
+    return [
+      origin[0] + ((event.clientX - rect.left) / rect.width) * (frame.width / zoom),
+      origin[1] + ((event.clientY - rect.top) / rect.height) * (frame.height / zoom),
+    ];
+  }
+
+  function setView(magnification, corner) {
+    zoom = magnification;
+    origin = corner;
+    // for the tests and anyone scripting the page: how a click maps to frame pixels
+    Object.assign(canvas.dataset, { zoom, originU: origin[0], originV: origin[1] });
+  }
+
+  // the wheel zooms about the pointer: the frame pixel under it stays under it
+  canvas.addEventListener(
+    "wheel",
+    (event) => {
+      if (!frame) return;
+      event.preventDefault();
+      const rect = canvas.getBoundingClientRect();
+      const at = edges(event);
+      const next = Math.min(MAX_ZOOM, Math.max(1, zoom * Math.exp(-event.deltaY * 0.002)));
+      const fraction = [
+        (event.clientX - rect.left) / rect.width,
+        (event.clientY - rect.top) / rect.height,
+      ];
+      const size = [frame.width / next, frame.height / next];
+      const full = [frame.width, frame.height];
+      setView(
+        next,
+        [0, 1].map((i) => Math.min(full[i] - size[i], Math.max(0, at[i] - fraction[i] * size[i]))),
+      );
+      draw();
+    },
+    { passive: false },
+  );
 
   // -- what is on screen ----------------------------------------------------------------------
   function update() {
@@ -373,10 +420,13 @@ function makeView(name, title) {
     context.setTransform(1, 0, 0, 1, 0, 0);
     context.clearRect(0, 0, width, height);
     if (!frame) return;
-    context.imageSmoothingEnabled = true;
-    context.drawImage(frame.image, 0, 0, width, height);
-    const scale = width / frame.width; // backing-store px per frame px
-    const at = ([u, v]) => [(u + 0.5) * scale, (v + 0.5) * scale]; // pixel centre
+    // magnified, the frame's own pixels show: what is clicked is what was recorded
+    context.imageSmoothingEnabled = zoom < 4;
+    const shown = [frame.width / zoom, frame.height / zoom];
+    context.drawImage(frame.image, ...origin, ...shown, 0, 0, width, height);
+    const scale = width / shown[0]; // backing-store px per frame px
+    // a pixel's centre, u + 0.5 from the frame's edge
+    const at = ([u, v]) => [(u + 0.5 - origin[0]) * scale, (v + 0.5 - origin[1]) * scale];
     const unit = ratio; // one CSS px
     for (const [key, label] of POINTS) {
       if (!enabled.includes(key) || !marks[key]) continue;
