@@ -478,6 +478,11 @@ def test_clicked_rig_points_and_region_reach_the_metadata(server, marker_run, br
     rig = page.locator("#rig-points")
     assert "Choose the side video" in rig.locator("[data-view=side] .rig-say").inner_text()
 
+    # what is no video is refused, by the browser and then by the server, saying so
+    page.set_input_files("#upload-form input[name=side]", run / "metadata.json")
+    page.wait_for_selector(".rig-view[data-view=side][data-state=error]")
+    assert "not a video" in rig.locator("[data-view=side] .rig-say").inner_text()
+
     # MPEG-4 Part 2, which no browser decodes: both first frames come from the server
     page.set_input_files("#upload-form input[name=side]", run / "side.mp4")
     page.set_input_files("#upload-form input[name=iso]", run / "iso.mp4")
@@ -489,7 +494,7 @@ def test_clicked_rig_points_and_region_reach_the_metadata(server, marker_run, br
             "640",
             "480",
         )
-    assert len(previews) == 2
+    assert len(previews) == 3
     # the markerless start tip is not asked for with a marker
     assert rig.locator("[data-view=side] label[data-point=start]").is_hidden()
 

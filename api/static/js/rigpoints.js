@@ -77,6 +77,12 @@ export function rigPoints(form) {
         method.value = known.tracking.method;
         refresh();
       }
+      // a frame the browser decoded at another size than the camera's is not the pipeline's
+      for (const [name] of VIEWS) {
+        const expected = known.cameras?.[name]?.image_size;
+        if (views[name].source() === "browser" && !fits(views[name].frameSize(), expected))
+          views[name].load(form.elements[name].files[0], () => expected);
+      }
     })();
   });
 
@@ -111,7 +117,7 @@ export function rigPoints(form) {
       const size = views[name].frameSize();
       const expected = known.cameras?.[name]?.image_size;
       const clicked = Object.values(points[name]).some(Boolean);
-      if (clicked && size && Array.isArray(expected) && `${size}` !== `${expected}`)
+      if (clicked && size && !fits(size, expected))
         throw new InputError(
           `first frames: the ${name} video's first frame is ${size.join(" × ")} px, but the ` +
             `${name} camera's image_size is ${expected.join(" × ")} px`,
@@ -457,6 +463,7 @@ function makeView(name, title) {
     load,
     setMarkerless,
     frameSize: () => (frame ? [frame.width, frame.height] : null),
+    source: () => frame?.source ?? null,
     points: () => ({
       clamp: marks.clamp,
       tip: marks.tip,
@@ -507,6 +514,10 @@ const swatch = (key) => h("span", { class: "swatch", style: `background: ${COLOU
 const pixel = ([u, v]) => `(${u.toFixed(1)}, ${v.toFixed(1)}) px`;
 const clampTo = (x, high) => Math.round(Math.min(Math.max(x, 0), high) * 10) / 10;
 
+/** Whether a frame of `size` [w, h] px fits a camera's `imageSize` (true when unknown). */
+const fits = (size, imageSize) =>
+  !Array.isArray(imageSize) || (size[0] === imageSize[0] && size[1] === imageSize[1]);
+
 /** [u0, v0, u1, v1] of the box with corners `a` and `b`. */
 function ordered(a, b) {
   return [Math.min(a[0], b[0]), Math.min(a[1], b[1]), Math.max(a[0], b[0]), Math.max(a[1], b[1])];
@@ -521,9 +532,7 @@ function ordered(a, b) {
 async function firstFrame(file, expectedSize) {
   try {
     const decoded = await browserFrame(file);
-    const size = expectedSize();
-    const fits = !size || (decoded.width === size[0] && decoded.height === size[1]);
-    if (fits) return decoded;
+    if (fits([decoded.width, decoded.height], expectedSize())) return decoded;
   } catch {
     // not a codec this browser decodes: the server's reader does
   }
