@@ -163,8 +163,7 @@ async def post_experiment(
     openapi_extra=PREVIEW_UPLOAD,
 )
 async def post_preview(request: Request, services: ServicesDep, _token: WriteToken) -> Response:
-    """The first frame of a video (multipart ``video``) as PNG, for clicking the rig's points
-    on it; for codecs a browser cannot decode. Nothing is stored."""
+    """A video's first frame (multipart ``video``) as PNG, as the pipeline decodes it."""
     data = await first_frame_png(request, services.settings.max_upload_bytes)
     return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
 
