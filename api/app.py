@@ -22,12 +22,15 @@ from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
 from api.limits import Limits
 from api.schemas import (
     EXPERIMENT_UPLOAD,
+    ComparisonsOut,
     ExperimentCreated,
     ExperimentOut,
     FitOut,
     HealthOut,
     JobOut,
     JobStatusOut,
+    ModelsOut,
+    PredictionOut,
     ProvenanceRun,
     ReconstructionOut,
     ReproductionOut,
@@ -51,6 +54,14 @@ V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: SPEC §5: runs whose track failed the quality gates enter the science only when asked for
+IncludeFailed = Annotated[
+    bool,
+    Query(
+        description="use the runs whose track failed the quality gates too; without it they "
+        "are left out and listed under excluded"
+    ),
+]
 RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
 
 
@@ -369,18 +380,23 @@ def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
     return job_out(session, ex.get_job(session, job_id))
 
 
-@router.get("/models", tags=["models"], responses=errors(401, 422, 429))
+@router.get(
+    "/models", tags=["models"], responses={200: {"model": ModelsOut}, **errors(401, 422, 429)}
+)
 def get_models(
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
     voltage_v: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
+    include_failed: IncludeFailed = False,
 ) -> dict:
     """Fitted parameter sets of a diameter; without ``outer_diameter_mm``, the diameters."""
-    return ex.models(session, outer_diameter_mm, voltage_v)
+    return ex.models(session, outer_diameter_mm, voltage_v, include_failed)
 
 
-@router.get("/models/predict", tags=["models"], responses=READ_ONE)
+@router.get(
+    "/models/predict", tags=["models"], responses={200: {"model": PredictionOut}, **READ_ONE}
+)
 def get_prediction(
     session: SessionDep,
     _token: ReadToken,
@@ -388,30 +404,44 @@ def get_prediction(
         float, Query(gt=0, allow_inf_nan=False, examples=[8.5, 10.5, 17.0])
     ],
     voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False, examples=[1.5])],
+    include_failed: IncludeFailed = False,
 ) -> dict:
     """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
-    return ex.predict(session, outer_diameter_mm, voltage_v)
+    return ex.predict(session, outer_diameter_mm, voltage_v, include_failed)
+
+
+def _excluded_csv(excluded: list[dict[str, Any]]) -> dict[float, list[str]]:
+    """Per diameter, each left-out run as the CSV's ``excluded`` column describes it."""
+    by_diameter: dict[float, list[str]] = {}
+    for run in excluded:
+        text = f"{run['label']} ({run['experiment_id']}): {'; '.join(run['reasons'])}"
+        by_diameter.setdefault(run["outer_diameter_mm"], []).append(text)
+    return by_diameter
 
 
 @router.get(
     "/comparisons",
     tags=["models"],
-    responses={200: {"content": {"application/json": {}, "text/csv": {}}}, **READ_ONE},
+    responses={
+        200: {"model": ComparisonsOut, "content": {"application/json": {}, "text/csv": {}}},
+        **READ_ONE,
+    },
 )
 def get_comparisons(
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
     format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+    include_failed: IncludeFailed = False,
 ) -> Response:
     """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
-    (mean ± sd); ordered by diameter."""
-    found = ex.comparisons(session, outer_diameter_mm)
+    (mean ± sd); ordered by diameter; the runs left out for failing the quality gates."""
+    found, excluded = ex.comparisons(session, outer_diameter_mm, include_failed)
     if format == "csv":
         out = io.StringIO()
-        csv.writer(out).writerows(to_csv_rows(found))
+        csv.writer(out).writerows(to_csv_rows(found, _excluded_csv(excluded)))
         return Response(out.getvalue(), media_type="text/csv")
-    return JSONResponse({"comparisons": [c.to_dict() for c in found]})
+    return JSONResponse({"comparisons": [c.to_dict() for c in found], "excluded": excluded})
 
 
 @router.get(
@@ -425,9 +455,11 @@ def get_comparison_figure(
     _token: ReadToken,
     fmt: Annotated[str, Path(pattern="^(png|svg)$")],
     outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    include_failed: IncludeFailed = False,
 ) -> Response:
-    """The diameters side by side: tip displacement against time, and the final shapes."""
-    data = comparison_figure_bytes(session, outer_diameter_mm, fmt)
+    """The diameters side by side: tip displacement against time, and the final shapes; the
+    runs left out for failing the quality gates named under them."""
+    data = comparison_figure_bytes(session, outer_diameter_mm, fmt, include_failed)
     return Response(data, media_type=media_type(f"figure.{fmt}"))
 
 

@@ -119,6 +119,17 @@ class JobOut(BaseModel):
     reproduction: dict[str, Any] | None = None
 
 
+class RunQuality(BaseModel):
+    """A run's verdict on its track's quality gates (the track's ``quality``, SPEC §5)."""
+
+    passed: bool = Field(
+        description="whether the track passed every quality gate; a failed run keeps its "
+        "outputs but is left out of /models, /models/predict and /comparisons unless "
+        "include_failed=true"
+    )
+    reasons: list[str] = Field(description="one sentence per gate failed; empty when passed")
+
+
 class ExperimentOut(BaseModel):
     experiment_id: str
     label: str
@@ -128,6 +139,10 @@ class ExperimentOut(BaseModel):
     metadata: dict[str, Any]
     created_at: UtcDatetime
     latest_job_id: str | None
+    quality: RunQuality | None = Field(
+        description="the quality verdict of the newest succeeded run; null when no run has "
+        "succeeded yet"
+    )
     links: dict[str, str]
 
 
@@ -185,6 +200,7 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
         metadata=experiment.metadata_doc,
         created_at=experiment.created_at,
         latest_job_id=latest.id if latest else None,
+        quality=ex.experiment_quality(session, experiment.id),
         links=links,
     ).model_dump(mode="json")
 
@@ -285,6 +301,70 @@ class ReconstructionOut(BaseModel):
     frames: list[ReconstructionFrame]
     rest_backbone_mm: list[tuple[float, float, float]]
     final_backbone_mm: list[tuple[float, float, float]]
+
+
+# -- the science: models, predictions, comparisons (SPEC §5 "Quality in the science") ------
+
+
+class ExcludedRun(BaseModel):
+    """A run left out of the answer because its track failed the quality gates."""
+
+    experiment_id: str
+    job_id: str = Field(description="the run whose parameter set was left out")
+    label: str = Field(description="the experiment's label")
+    outer_diameter_mm: float
+    voltage_v: float
+    reasons: list[str] = Field(description="why its track failed, one sentence per gate")
+
+
+EXCLUDED = Field(
+    description="the runs of what was asked for whose track failed the quality gates, left "
+    "out of the answer; empty with include_failed=true, which uses them"
+)
+
+
+class ModelOut(BaseModel):
+    experiment_id: str
+    job_id: str = Field(description="the run that made this parameter set")
+    voltage_v: float
+    fit: FitOut = Field(description="the parameter set (SPEC §4), as GET .../fit gives it")
+    quality: RunQuality | None = Field(
+        description="the run's quality verdict; failed only with include_failed=true"
+    )
+
+
+class DiameterRuns(BaseModel):
+    outer_diameter_mm: float
+    runs: int = Field(description="experiments with a fitted run that enters the science")
+
+
+class ModelsOut(BaseModel):
+    """``GET /models``: a diameter's parameter sets, or without one the diameters there are."""
+
+    outer_diameter_mm: float | None = Field(None, description="the diameter asked for")
+    models: list[ModelOut] | None = Field(None, description="with outer_diameter_mm")
+    diameters: list[DiameterRuns] | None = Field(None, description="without outer_diameter_mm")
+    excluded: list[ExcludedRun] = EXCLUDED
+
+
+class PredictionOut(BaseModel):
+    """``GET /models/predict``: the predicted trajectory and final helix (SPEC §4)."""
+
+    outer_diameter_mm: float
+    voltage_v: float
+    extrapolated: bool = Field(description="outside the voltages of the runs")
+    runs: int = Field(description="runs the voltage model was fitted to")
+    voltage_model: dict[str, Any]
+    trajectory: dict[str, Any]
+    final_helix: dict[str, Any]
+    excluded: list[ExcludedRun] = EXCLUDED
+
+
+class ComparisonsOut(BaseModel):
+    """``GET /comparisons``: per diameter, its runs' figures as mean and sd."""
+
+    comparisons: list[dict[str, Any]]
+    excluded: list[ExcludedRun] = EXCLUDED
 
 
 class HealthOut(BaseModel):

@@ -433,20 +433,36 @@ def compare(runs_by_diameter: Mapping[float, Sequence[RunSummary]]) -> list[Diam
     return out
 
 
-def to_csv_rows(comparisons: Sequence[DiameterComparison]) -> list[list[Any]]:
+def to_csv_rows(
+    comparisons: Sequence[DiameterComparison],
+    excluded: Mapping[float, Sequence[str]] | None = None,
+) -> list[list[Any]]:
     """A header and one row per diameter, for ``GET /comparisons?format=csv``.
 
     Columns: ``outer_diameter_mm``, ``runs``, then ``<figure>_mean`` and ``<figure>_sd`` for
     each of :data:`QUANTITIES` (``final_height_mm_mean``, …), then ``coef_<axis>_u<n>_mean``
-    and ``coef_<axis>_u<n>_sd`` (mm) for each axis and power up to the largest degree. Cells
-    without a value — an sd of a single run, a power beyond a diameter's degree — are None,
-    which ``csv.writer`` writes as an empty cell.
+    and ``coef_<axis>_u<n>_sd`` (mm) for each axis and power up to the largest degree, then
+    ``excluded_runs`` and ``excluded``: how many of the diameter's runs were left out of it and
+    why, one description per run joined by `` | ``. Cells without a value — an sd of a single
+    run, a power beyond a diameter's degree — are None, which ``csv.writer`` writes as an empty
+    cell. A diameter whose runs were all left out has a row of its own with 0 runs and only
+    those two cells filled.
+
+    Parameters
+    ----------
+    comparisons : sequence of DiameterComparison
+        Ascending in diameter, as :func:`compare` makes them.
+    excluded : mapping of float to sequence of str, optional
+        Outer diameter (mm) → a description of each of its runs left out.
 
     Examples
     --------
     >>> to_csv_rows([])[0][:4]
     ['outer_diameter_mm', 'runs', 'final_displacement_mm_mean', 'final_displacement_mm_sd']
+    >>> to_csv_rows([], {8.5: ["run 3: reprojection RMS 40 px is over 2 px"]})[1][-3:]
+    [None, 1, 'run 3: reprojection RMS 40 px is over 2 px']
     """
+    excluded = {float(d): list(runs) for d, runs in (excluded or {}).items()}
     degree = max((c.degree for c in comparisons), default=0)
     header = ["outer_diameter_mm", "runs"]
     header += [f"{name}_{stat}" for name in QUANTITIES for stat in ("mean", "sd")]
@@ -456,8 +472,15 @@ def to_csv_rows(comparisons: Sequence[DiameterComparison]) -> list[list[Any]]:
         for n in range(degree + 1)
         for stat in ("mean", "sd")
     ]
+    header += ["excluded_runs", "excluded"]
+    by_diameter = {c.outer_diameter_mm: c for c in comparisons}
     rows: list[list[Any]] = [header]
-    for c in comparisons:
+    for d in sorted(by_diameter.keys() | excluded.keys()):
+        c = by_diameter.get(d)
+        left_out = excluded.get(d, [])
+        if c is None:
+            rows.append([d, 0] + [None] * (len(header) - 4) + [len(left_out), " | ".join(left_out)])
+            continue
         row: list[Any] = [c.outer_diameter_mm, c.runs]
         for name in QUANTITIES:
             row += [c.quantities[name].mean, c.quantities[name].sd]
@@ -468,6 +491,7 @@ def to_csv_rows(comparisons: Sequence[DiameterComparison]) -> list[list[Any]]:
                     continue
                 sd = None if c.coefficients_sd_u is None else float(c.coefficients_sd_u[i, n])
                 row += [float(c.coefficients_mean_u[i, n]), sd]
+        row += [len(left_out), " | ".join(left_out)]
         rows.append(row)
     return rows
 

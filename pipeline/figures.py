@@ -18,7 +18,7 @@ a JSON round trip:
 Across diameters (:func:`comparison_figure`, ``GET /comparisons/figure.png``): the fitted tip
 displacement |Δp| (mm) against the time since the onset (s), one line per run and one colour
 per diameter, over the final shapes of each diameter's runs in front view, side by side on
-one scale.
+one scale; a footnote under them may list the runs left out (the caller's lines).
 
 The figures are drawn on :class:`matplotlib.figure.Figure` with an explicit
 :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`, never through pyplot. matplotlib's
@@ -78,6 +78,12 @@ FIGURE_SIZES_PX = {
     "sequence": (1200, 600),
     "comparison": (1400, 800),
 }
+
+#: the comparison figure's footnote: its most lines, their font size (points) and the height
+#: each line takes (px); eight lines keep more than half of the figure for the plots
+FOOTNOTE_MAX_LINES = 8
+FOOTNOTE_FONT_SIZE = 9.0
+FOOTNOTE_LINE_PX = 16
 
 #: width and height of each figure's SVG, points (1/72 inch)
 FIGURE_SIZES_PT = {name: (w * 72 / DPI, h * 72 / DPI) for name, (w, h) in FIGURE_SIZES_PX.items()}
@@ -606,15 +612,29 @@ class ComparisonRun:
         )
 
 
-def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[ComparisonRun]]]) -> None:
+def _draw_comparison(
+    figure: Figure, runs: list[tuple[float, Sequence[ComparisonRun]]], footnote: Sequence[str]
+) -> None:
+    # the footnote's lines take room from the plots, below the x axis' label
+    note_px = FOOTNOTE_LINE_PX * len(footnote) + (8 if footnote else 0)
     grid = _grid(
         figure,
         2,
         len(runs),
-        margins_px=(75, 20, 65, 55),
+        margins_px=(75, 20, 65, 55 + note_px),
         gaps_px=(80, 85),
         height_ratios=(1.2, 1.0),
     )
+    if footnote:
+        figure.text(
+            10 / figure.bbox.width,
+            8 / figure.bbox.height,
+            "\n".join(footnote),
+            fontsize=FOOTNOTE_FONT_SIZE,
+            linespacing=1.2,
+            color="#5b6470",
+            verticalalignment="bottom",
+        )
     trend = figure.add_subplot(grid[0, :])
     views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
     palette = matplotlib.colormaps["tab10"]
@@ -680,7 +700,9 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
 
 
 def comparison_figure(
-    runs_by_diameter: Mapping[float, Sequence[ComparisonRun]], fmt: str = "png"
+    runs_by_diameter: Mapping[float, Sequence[ComparisonRun]],
+    fmt: str = "png",
+    footnote: Sequence[str] = (),
 ) -> bytes:
     """The comparison figure of ``GET /comparisons/figure.png``, of size
     ``FIGURE_SIZES_PX["comparison"]``.
@@ -691,6 +713,9 @@ def comparison_figure(
         Outer diameter (mm) → its runs; drawn in ascending diameter, coloured in the order of
         matplotlib's ``tab10`` palette.
     fmt : {"png", "svg"}
+    footnote : sequence of str
+        Lines written under the plots (the runs left out, say), at most
+        :data:`FOOTNOTE_MAX_LINES`; the plots give up the room they take.
 
     Returns
     -------
@@ -699,11 +724,15 @@ def comparison_figure(
     Raises
     ------
     ValueError
-        If there are no diameters, a diameter is not positive and finite or has no runs, or
-        the format is unknown.
+        If there are no diameters, a diameter is not positive and finite or has no runs, the
+        format is unknown, or the footnote is not a sequence of at most
+        :data:`FOOTNOTE_MAX_LINES` strings.
     """
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    footnote = list(footnote)
+    if len(footnote) > FOOTNOTE_MAX_LINES or not all(isinstance(x, str) for x in footnote):
+        raise ValueError(f"footnote must be at most {FOOTNOTE_MAX_LINES} strings")
     if not runs_by_diameter:
         raise ValueError("no diameters to compare")
     runs = []
@@ -714,5 +743,5 @@ def comparison_figure(
         if not diameter_runs:
             raise ValueError(f"no runs for outer_diameter_mm = {d:g}")
         runs.append((d, list(diameter_runs)))
-    files = _render("comparison", lambda f: _draw_comparison(f, runs), (fmt,))
+    files = _render("comparison", lambda f: _draw_comparison(f, runs, footnote), (fmt,))
     return files[f"comparison.{fmt}"]

@@ -7,8 +7,9 @@ import json
 import threading
 import uuid
 from collections import Counter, OrderedDict, defaultdict
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Callable, Hashable, Mapping
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 from sqlalchemy import select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
@@ -18,7 +19,7 @@ from sqlalchemy.orm import Session
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.serialize import canonical_json
-from pipeline.stages import ExportParams, mesh_files, params_from_dict
+from pipeline.stages import TRIANGULATE, ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
 from services.metadata import ExperimentMetadata, parse_metadata, stage_defaults
 from services.models import (
@@ -400,36 +401,169 @@ def _document(session: Session, digest: str) -> dict[str, Any]:
     return json.loads(session.get(Artifact, digest).data)
 
 
-#: run summaries by (fit digest, reconstruction digest): the documents are content-addressed,
-#: so a summary never goes stale; reading and parsing them was most of ``/comparisons``' time
-_SUMMARIES: OrderedDict[tuple[str, str], compare.RunSummary] = OrderedDict()
-_SUMMARIES_MAX = 10_000
-_SUMMARIES_LOCK = threading.Lock()
+Value = TypeVar("Value")
+
+
+class _ContentCache(Generic[Value]):
+    """What was read from content-addressed documents, by their digests: a value made from a
+    document never goes stale, so the cache only bounds its size (least recently used out)."""
+
+    def __init__(self, size: int) -> None:
+        self._values: OrderedDict[Hashable, Value] = OrderedDict()
+        self._size = size
+        self._lock = threading.Lock()
+
+    def get(self, key: Hashable, make: Callable[[], Value]) -> Value:
+        with self._lock:
+            if key in self._values:
+                self._values.move_to_end(key)
+                return self._values[key]
+        value = make()  # outside the lock: reading the documents is the slow part
+        with self._lock:
+            self._values[key] = value
+            while len(self._values) > self._size:
+                self._values.popitem(last=False)
+        return value
+
+
+#: run summaries by (fit digest, reconstruction digest); reading and parsing the documents
+#: was most of ``/comparisons``' time
+_SUMMARIES: _ContentCache[compare.RunSummary] = _ContentCache(10_000)
+
+#: each track's ``{"passed", "reasons"}`` by the track document's digest: a track holds every
+#: frame, and only its verdict is wanted
+_QUALITIES: _ContentCache[dict[str, Any]] = _ContentCache(10_000)
 
 
 def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
     key = (row.fit_digest, row.reconstruction_digest)
-    with _SUMMARIES_LOCK:
-        if key in _SUMMARIES:
-            _SUMMARIES.move_to_end(key)
-            return _SUMMARIES[key]
-    summary = compare.run_summary(_document(session, key[0]), _document(session, key[1]))
-    with _SUMMARIES_LOCK:
-        _SUMMARIES[key] = summary
-        while len(_SUMMARIES) > _SUMMARIES_MAX:
-            _SUMMARIES.popitem(last=False)
-    return summary
+    return _SUMMARIES.get(
+        key, lambda: compare.run_summary(_document(session, key[0]), _document(session, key[1]))
+    )
+
+
+# -- quality in the science (SPEC §5) -------------------------------------------------------
+
+
+def _verdict(session: Session, track_digest: str) -> dict[str, Any]:
+    quality = _document(session, track_digest)["quality"]
+    return {"passed": bool(quality["passed"]), "reasons": list(quality["reasons"])}
+
+
+def run_qualities(session: Session, job_ids: list[str]) -> dict[str, dict[str, Any]]:
+    """Each run's track verdict, ``{"passed": bool, "reasons": [str]}``, by job id.
+
+    A run whose triangulate stage made no track (none yet) is not in the answer.
+    """
+    if not job_ids:
+        return {}
+    outputs = session.execute(
+        select(StageRun.job_id, StageRun.outputs).where(
+            StageRun.job_id.in_(job_ids),
+            StageRun.name == TRIANGULATE.name,
+            StageRun.status == "succeeded",
+        )
+    )
+    return {
+        job_id: _QUALITIES.get(
+            made["track.json"], lambda d=made["track.json"]: _verdict(session, d)
+        )
+        for job_id, made in outputs
+        if "track.json" in made
+    }
+
+
+def experiment_quality(session: Session, experiment_id: str) -> dict[str, Any] | None:
+    """The verdict of the experiment's newest succeeded run; None before one succeeded."""
+    job = latest_job(session, experiment_id, succeeded=True)
+    return None if job is None else run_qualities(session, [job.id]).get(job.id)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The runs that enter ``/models``, ``/comparisons`` and their figure, and those that do
+    not because their track failed the quality gates.
+
+    Attributes
+    ----------
+    runs : list of ParameterSet
+        One per experiment (its newest run's), in :func:`_latest_parameter_sets`' order.
+    excluded : list of dict
+        The runs left out: ``experiment_id``, ``job_id``, ``label``, ``outer_diameter_mm``,
+        ``voltage_v``, ``reasons``; empty when failed runs were asked for.
+    quality : dict of str to dict
+        Every selected or excluded run's verdict by job id (see :func:`run_qualities`).
+    """
+
+    runs: list[ParameterSet]
+    excluded: list[dict[str, Any]]
+    quality: dict[str, dict[str, Any]]
+
+    def none_left(self, of: str = "") -> NotFound:
+        """The refusal when only failed runs are there (``of`` says of what: "of a 17 mm
+        actuator")."""
+        reasons = sorted({reason for run in self.excluded for reason in run["reasons"]})
+        n = len(self.excluded)
+        runs = "the only fitted run" if n == 1 else f"all {n} fitted runs"
+        return NotFound(
+            f"{runs}{' ' + of if of else ''} failed the quality gates ({'; '.join(reasons)}); "
+            "ask with include_failed=true to use them anyway"
+        )
+
+
+def select_runs(
+    session: Session,
+    outer_diameter_mm: float | None = None,
+    voltage_v: float | None = None,
+    include_failed: bool = False,
+) -> Selection:
+    """The experiments' newest parameter sets, without the runs that failed the quality
+    gates unless ``include_failed``; a run without a track verdict is not failed."""
+    rows = _latest_parameter_sets(session, outer_diameter_mm, voltage_v)
+    quality = run_qualities(session, [r.job_id for r in rows])
+    failed = (
+        []
+        if include_failed
+        else [r for r in rows if not quality.get(r.job_id, {}).get("passed", True)]
+    )
+    if not failed:
+        return Selection(rows, [], quality)
+    labels = dict(
+        session.execute(
+            select(Experiment.id, Experiment.label).where(
+                Experiment.id.in_([r.experiment_id for r in failed])
+            )
+        ).all()
+    )
+    excluded = [
+        {
+            "experiment_id": r.experiment_id,
+            "job_id": r.job_id,
+            "label": labels[r.experiment_id],
+            "outer_diameter_mm": r.outer_diameter_mm,
+            "voltage_v": r.voltage_v,
+            "reasons": quality[r.job_id]["reasons"],
+        }
+        for r in failed
+    ]
+    left_out = {id(r) for r in failed}
+    return Selection([r for r in rows if id(r) not in left_out], excluded, quality)
 
 
 def models(
-    session: Session, outer_diameter_mm: float | None, voltage_v: float | None
+    session: Session,
+    outer_diameter_mm: float | None,
+    voltage_v: float | None,
+    include_failed: bool = False,
 ) -> dict[str, Any]:
-    """Fitted parameter sets of a diameter; without one, the diameters there are."""
-    rows = _latest_parameter_sets(session, outer_diameter_mm, voltage_v)
+    """Fitted parameter sets of a diameter; without one, the diameters there are. Runs that
+    failed the quality gates are listed under ``excluded`` instead, unless ``include_failed``."""
+    chosen = select_runs(session, outer_diameter_mm, voltage_v, include_failed)
     if outer_diameter_mm is None:
-        counts = Counter(r.outer_diameter_mm for r in rows)
+        counts = Counter(r.outer_diameter_mm for r in chosen.runs)
         return {
-            "diameters": [{"outer_diameter_mm": d, "runs": n} for d, n in sorted(counts.items())]
+            "diameters": [{"outer_diameter_mm": d, "runs": n} for d, n in sorted(counts.items())],
+            "excluded": chosen.excluded,
         }
     return {
         "outer_diameter_mm": outer_diameter_mm,
@@ -439,9 +573,11 @@ def models(
                 "job_id": r.job_id,
                 "voltage_v": r.voltage_v,
                 "fit": _document(session, r.fit_digest),
+                "quality": chosen.quality.get(r.job_id),
             }
-            for r in rows
+            for r in chosen.runs
         ],
+        "excluded": chosen.excluded,
     }
 
 
@@ -459,8 +595,13 @@ def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry
     )
 
 
-def predict(session: Session, outer_diameter_mm: float, voltage_v: float) -> dict[str, Any]:
-    rows = _latest_parameter_sets(session, outer_diameter_mm)
+def predict(
+    session: Session, outer_diameter_mm: float, voltage_v: float, include_failed: bool = False
+) -> dict[str, Any]:
+    chosen = select_runs(session, outer_diameter_mm, include_failed=include_failed)
+    rows = chosen.runs
+    if not rows and chosen.excluded:
+        raise chosen.none_left(f"of a {outer_diameter_mm:g} mm actuator")
     if not rows:
         raise NotFound(f"no fitted runs of a {outer_diameter_mm:g} mm actuator")
     fits = [(_document(session, r.fit_digest), r.voltage_v) for r in rows]
@@ -468,16 +609,44 @@ def predict(session: Session, outer_diameter_mm: float, voltage_v: float) -> dic
         prediction = compare.predict(fits, _actuator_of(session, rows), voltage_v)
     except ValueError as e:
         raise Invalid(str(e)) from None
-    return {"outer_diameter_mm": outer_diameter_mm, "runs": len(rows), **prediction}
+    return {
+        "outer_diameter_mm": outer_diameter_mm,
+        "runs": len(rows),
+        **prediction,
+        "excluded": chosen.excluded,
+    }
 
 
-def comparisons(session: Session, diameters: list[float]) -> list[compare.DiameterComparison]:
-    by_diameter: dict[float, list[compare.RunSummary]] = defaultdict(list)
-    for r in _latest_parameter_sets(session):
-        if diameters and r.outer_diameter_mm not in diameters:
-            continue
-        by_diameter[r.outer_diameter_mm].append(_run_summary(session, r))
-    missing = [d for d in diameters if d not in by_diameter]
+def comparison_selection(
+    session: Session, diameters: list[float], include_failed: bool = False
+) -> Selection:
+    """The runs ``/comparisons`` and its figure compare: of ``diameters`` (every diameter when
+    empty); a diameter asked for whose runs all failed, or that has none, is a 404."""
+    chosen = select_runs(session, include_failed=include_failed)
+    if diameters:
+        wanted = set(diameters)
+        chosen = Selection(
+            [r for r in chosen.runs if r.outer_diameter_mm in wanted],
+            [r for r in chosen.excluded if r["outer_diameter_mm"] in wanted],
+            chosen.quality,
+        )
+    present = {r.outer_diameter_mm for r in chosen.runs}
+    for d in diameters:
+        failed = [r for r in chosen.excluded if r["outer_diameter_mm"] == d]
+        if d not in present and failed:
+            raise Selection([], failed, chosen.quality).none_left(f"of a {d:g} mm actuator")
+    missing = [d for d in diameters if d not in present]
     if missing:
         raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")
-    return compare.compare(by_diameter)
+    return chosen
+
+
+def comparisons(
+    session: Session, diameters: list[float], include_failed: bool = False
+) -> tuple[list[compare.DiameterComparison], list[dict[str, Any]]]:
+    """Per diameter, its runs compared; and the runs left out for failing the quality gates."""
+    chosen = comparison_selection(session, diameters, include_failed)
+    by_diameter: dict[float, list[compare.RunSummary]] = defaultdict(list)
+    for r in chosen.runs:
+        by_diameter[r.outer_diameter_mm].append(_run_summary(session, r))
+    return compare.compare(by_diameter), chosen.excluded

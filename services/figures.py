@@ -3,43 +3,69 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import Any
 
 from sqlalchemy.orm import Session
 
 from pipeline import figures
-from services.experiments import Invalid, NotFound, _document, _latest_parameter_sets
+from services.experiments import Invalid, NotFound, _document, comparison_selection
+
+#: runs the figure's footnote names one by one; the rest are counted
+FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2
+#: characters of a footnote line: the figure's width at its font size
+FOOTNOTE_LINE_CHARS = 220
 
 
-def comparison_figure_bytes(session: Session, diameters: list[float], fmt: str = "png") -> bytes:
+def _line(text: str) -> str:
+    return text if len(text) <= FOOTNOTE_LINE_CHARS else text[: FOOTNOTE_LINE_CHARS - 1] + "…"
+
+
+def excluded_footnote(excluded: list[dict[str, Any]]) -> list[str]:
+    """The figure's lines naming the runs left out for failing the quality gates, and why."""
+    if not excluded:
+        return []
+    lines = [
+        f"Left out, failed the quality gates ({len(excluded)}; include_failed=true draws them):"
+    ]
+    for run in excluded[:FOOTNOTE_RUNS]:
+        where = f"{run['outer_diameter_mm']:g} mm, {run['voltage_v']:g} V"
+        lines.append(_line(f"{run['label']} ({where}): {'; '.join(run['reasons'])}"))
+    if len(excluded) > FOOTNOTE_RUNS:
+        lines.append(f"… and {len(excluded) - FOOTNOTE_RUNS} more (GET /comparisons lists them)")
+    return lines
+
+
+def comparison_figure_bytes(
+    session: Session, diameters: list[float], fmt: str = "png", include_failed: bool = False
+) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
     Every experiment counts once, with its newest run's parameter set; ``diameters`` empty
-    means every diameter there is. Each run is drawn from its fit and reconstruction
-    documents: the fitted |Δp| over time and the final shape (its measured points are not
-    drawn: a parameter set does not name its track).
+    means every diameter there is. Runs whose track failed the quality gates are left out
+    unless ``include_failed``, and named in a footnote. Each run is drawn from its fit and
+    reconstruction documents: the fitted |Δp| over time and the final shape (its measured
+    points are not drawn: a parameter set does not name its track).
 
     Raises
     ------
     Invalid
         If ``fmt`` is not one of :data:`pipeline.figures.FORMATS` (422).
     NotFound
-        If a diameter asked for has no fitted runs, or none asked for and there are no fitted
-        runs at all (404).
+        If a diameter asked for has no fitted runs or only failed ones, or none asked for and
+        there are no runs to draw at all (404).
     """
     if fmt not in figures.FORMATS:
         raise Invalid(f"format must be one of {', '.join(figures.FORMATS)}, got {fmt!r}")
+    chosen = comparison_selection(session, diameters, include_failed)
     by_diameter: dict[float, list[figures.ComparisonRun]] = defaultdict(list)
-    for r in _latest_parameter_sets(session):
-        if diameters and r.outer_diameter_mm not in diameters:
-            continue
+    for r in chosen.runs:
         by_diameter[r.outer_diameter_mm].append(
             figures.ComparisonRun.from_documents(
                 _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
             )
         )
-    missing = [d for d in diameters if d not in by_diameter]
-    if missing:
-        raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")
+    if not by_diameter and chosen.excluded:
+        raise chosen.none_left()
     if not by_diameter:
         raise NotFound("no fitted runs to compare yet")
-    return figures.comparison_figure(by_diameter, fmt)
+    return figures.comparison_figure(by_diameter, fmt, excluded_footnote(chosen.excluded))

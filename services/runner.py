@@ -345,20 +345,31 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
     experiment = session.get(Experiment, job.experiment_id)
     dialect = session.get_bind().dialect.name
     insert = pg_insert if dialect == "postgresql" else sqlite_insert
-    session.execute(
-        insert(ParameterSet)
-        .values(
-            experiment_id=experiment.id,
-            job_id=job.id,
-            fit_digest=digests["fit.json"],
-            reconstruction_digest=digests["reconstruction.json"],
-            outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
-            voltage_v=experiment.voltage_v,
-            degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
-            created_at=utcnow(),
-        )
-        .on_conflict_do_nothing()
+    made = insert(ParameterSet).values(
+        experiment_id=experiment.id,
+        job_id=job.id,
+        fit_digest=digests["fit.json"],
+        reconstruction_digest=digests["reconstruction.json"],
+        outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
+        voltage_v=experiment.voltage_v,
+        degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
+        created_at=utcnow(),
     )
+    if job.kind == "run":
+        # a run that fits what an earlier one did makes the set its own and the newest: the
+        # experiment's newest run is what /models and /comparisons use, and its track's quality
+        # (other gates, same fit) is what admits the set to them
+        made = made.on_conflict_do_update(
+            index_elements=["experiment_id", "fit_digest"],
+            set_={
+                "job_id": job.id,
+                "reconstruction_digest": made.excluded.reconstruction_digest,
+                "created_at": made.excluded.created_at,
+            },
+        )
+    else:
+        made = made.on_conflict_do_nothing()
+    session.execute(made)
     options_key = DEFAULT_OPTIONS_KEY
     for name in ("final.stl", "final.glb", "animated.glb", "rest.stl"):
         session.execute(
