@@ -290,12 +290,14 @@ def test_comparison_json_and_csv():
     assert header[:2] == ["outer_diameter_mm", "runs"]
     for name in ("final_height_mm_mean", "final_height_mm_sd", "t90_s_mean", "coef_x_u3_mean"):
         assert name in header
-    assert header[-1] == "coef_z_u5_sd" and len(header) == 2 + 2 * 5 + 2 * 3 * 6
+    assert header[-3:] == ["coef_z_u5_sd", "excluded_runs", "excluded"]
+    assert len(header) == 2 + 2 * 5 + 2 * 3 * 6 + 2
     row = dict(zip(header, rows[3], strict=True))
     c = comparisons[2]
     assert row["outer_diameter_mm"] == 17.0 and row["runs"] == 6
     assert row["final_height_mm_sd"] == c.quantities["final_height_mm"].sd
     assert row["coef_y_u4_mean"] == c.coefficients_mean_u[1, 4]
+    assert (row["excluded_runs"], row["excluded"]) == (0, "")
 
 
 def one_run(degree: int = 5, value: float = 1.0, voltage_v: float | None = 1.5) -> RunSummary:
@@ -328,6 +330,22 @@ def test_a_single_run_has_no_sd_and_empty_csv_cells():
     assert parsed[1]["t90_s_sd"] == "" and parsed[1]["coef_x_u3_mean"] == "1.0"
     # a degree-3 diameter has no u⁴, u⁵ coefficients to show next to a degree-5 one
     assert parsed[1]["coef_x_u4_mean"] == "" and parsed[0]["coef_x_u4_mean"] == "1.0"
+
+
+def test_csv_counts_and_names_the_runs_left_out():
+    comparisons = compare({17.0: [one_run(), one_run(value=2.0)]})
+    left_out = {17.0: ["run 3: reprojection RMS 40 px is over 2 px"], 8.5: ["a: lost", "b: lost"]}
+    rows = to_csv_rows(comparisons, left_out)
+    header = rows[0]
+    assert all(len(r) == len(header) for r in rows)
+    # in diameter order, a diameter of only left-out runs too, with no figures of its own
+    small, large = (dict(zip(header, r, strict=True)) for r in rows[1:])
+    assert (small["outer_diameter_mm"], small["runs"], small["excluded_runs"]) == (8.5, 0, 2)
+    assert small["excluded"] == "a: lost | b: lost"
+    assert small["t90_s_mean"] is None and small["coef_x_u0_mean"] is None
+    assert (large["runs"], large["excluded_runs"]) == (2, 1)
+    assert large["t90_s_mean"] == pytest.approx(3.0)
+    assert large["excluded"] == "run 3: reprojection RMS 40 px is over 2 px"
 
 
 def test_compare_refuses_what_cannot_be_compared():

@@ -34,6 +34,24 @@ export function num(x, digits = 3) {
 /** A status word, styled by its value. */
 export const status = (value) => h("span", { class: `status status-${value}` }, value);
 
+/**
+ * The badge of a run's quality verdict, `{passed, reasons}` (null before a run succeeded): the
+ * reasons of a failed one on hover. A failed run is left out of the models and comparisons.
+ */
+export function qualityBadge(quality) {
+  if (!quality) return h("span", { class: "quality", dataset: { quality: "none" } }, "–");
+  const verdict = quality.passed ? "passed" : "failed";
+  return h(
+    "span",
+    {
+      class: `quality quality-${verdict}`,
+      dataset: { quality: verdict },
+      title: quality.passed ? null : quality.reasons.join("\n"),
+    },
+    quality.passed ? "quality passed" : "quality failed",
+  );
+}
+
 /** Sleep `ms`, or stop early (rejecting) when `signal` aborts. */
 export function sleep(ms, signal) {
   return new Promise((resolve, reject) => {

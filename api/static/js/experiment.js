@@ -2,7 +2,7 @@
 // viewer, the figures, the fitted coefficients and the downloads.
 
 import { ApiError, download, finished, getJson, objectUrl, request } from "./api.js";
-import { h, num, sleep, status } from "./dom.js";
+import { h, num, qualityBadge, sleep, status } from "./dom.js";
 import { createViewer } from "./viewer.js";
 
 const POLL_MS = 700;
@@ -49,7 +49,10 @@ export async function experimentView(main, signal, id) {
     if (!signal.aborted) problem.textContent = message(error);
     return;
   }
-  if (job.status === "succeeded") showResults(results, experiment, signal);
+  if (job.status === "succeeded") {
+    refreshQuality(id, signal);
+    showResults(results, experiment, signal);
+  }
   else
     results.append(h("p", { class: "error" }, `The job failed: ${job.error ?? "see its stages"}`));
 }
@@ -80,7 +83,39 @@ function metadataList(experiment) {
     rows.map(([term, value]) => [h("dt", {}, term), h("dd", {}, value)]),
     h("dt", {}, "Status"),
     statusCell,
+    h("dt", {}, "Quality"),
+    h("dd", { id: "experiment-quality" }, qualityDetails(experiment.quality)),
   );
+}
+
+/** The newest succeeded run's quality: its badge, and why a failed run failed. */
+function qualityDetails(quality) {
+  if (!quality) return h("span", { class: "note" }, "no run has succeeded yet");
+  return [
+    qualityBadge(quality),
+    quality.passed
+      ? null
+      : [
+          h("ul", { class: "quality-reasons" }, quality.reasons.map((r) => h("li", {}, r))),
+          h(
+            "p",
+            { class: "note" },
+            "Left out of the models and comparisons (include_failed=true uses it).",
+          ),
+        ],
+  ];
+}
+
+/** Show the quality of the run that has just succeeded. */
+async function refreshQuality(id, signal) {
+  try {
+    const experiment = await getJson(`/experiments/${id}`, { signal });
+    document
+      .getElementById("experiment-quality")
+      ?.replaceWith(h("dd", { id: "experiment-quality" }, qualityDetails(experiment.quality)));
+  } catch {
+    // the badge stays as it was; the page's other parts report what is wrong
+  }
 }
 
 /** Show the job's stages, refreshed until it is finished; the finished job. */

@@ -1,7 +1,7 @@
 // #/ : the experiments, with a live progress bar per unfinished job, and the upload form.
 
 import { ApiError, finished, getJson, jobProgress, request } from "./api.js";
-import { h, num, sleep, status } from "./dom.js";
+import { h, num, qualityBadge, sleep, status } from "./dom.js";
 
 const POLL_MS = 700;
 
@@ -21,6 +21,7 @@ export function experimentsView(main, signal) {
         h("th", { class: "num" }, "Voltage (V)"),
         h("th", {}, "Status"),
         h("th", {}, "Progress"),
+        h("th", {}, "Quality"),
       ),
     ),
     body,
@@ -62,7 +63,10 @@ async function poll(body, problem, poller, signal) {
             progress = jobProgress(job);
           }
           if (!finished(state) && state !== "none") active = true;
+          // a job that finished since the listing: one more listing brings its quality
+          if (state !== experiment.status) active = true;
           update(row, state, progress);
+          showQuality(row, experiment.quality);
         }),
       );
       if (!experiments.length) body.replaceChildren(emptyRow());
@@ -86,13 +90,14 @@ async function poll(body, problem, poller, signal) {
 }
 
 function emptyRow() {
-  return h("tr", { class: "empty" }, h("td", { colspan: 5, class: "note" }, "No experiments yet."));
+  return h("tr", { class: "empty" }, h("td", { colspan: 6, class: "note" }, "No experiments yet."));
 }
 
 function makeRow(experiment) {
   const bar = h("progress", { max: 1, value: 0 });
   const text = h("span", { class: "progress-text" });
   const state = h("td", { class: "status-cell" });
+  const quality = h("td", { class: "quality-cell" });
   const tr = h(
     "tr",
     { dataset: { experimentId: experiment.experiment_id } },
@@ -109,9 +114,10 @@ function makeRow(experiment) {
     h("td", { class: "num" }, num(experiment.voltage_v, 2)),
     state,
     h("td", {}, bar, text),
+    quality,
   );
   document.querySelector("#experiments tr.empty")?.remove();
-  return { tr, bar, text, state };
+  return { tr, bar, text, state, quality };
 }
 
 function update(row, state, progress) {
@@ -119,6 +125,12 @@ function update(row, state, progress) {
   row.state.replaceChildren(status(state));
   row.bar.value = progress;
   row.text.textContent = `${Math.round(progress * 100)} %`;
+}
+
+/** The badge of the newest succeeded run's quality (its reasons on hover). */
+function showQuality(row, quality) {
+  row.tr.dataset.quality = quality ? (quality.passed ? "passed" : "failed") : "none";
+  row.quality.replaceChildren(qualityBadge(quality));
 }
 
 // -- the upload form -------------------------------------------------------------------------
