@@ -244,6 +244,8 @@ def test_the_page_from_token_to_results(server, run, browser):
     assert row.locator("progress").evaluate("p => p.value") == 1
     assert "100 %" in row.inner_text() and "succeeded" in row.inner_text()
     assert "web run" in row.inner_text() and "17.00" in row.inner_text()
+    # the listing after the job finished brings its quality
+    row.locator(".quality[data-quality=passed]").wait_for()
 
     # the experiment: stages, 3D view, figures, coefficients, downloads
     row.locator("a").click()
@@ -330,3 +332,68 @@ def test_the_page_from_token_to_results(server, run, browser):
     assert len(api_calls) > 20 and set(api_calls[1:]) == {f"Bearer {server.token}"}
     assert not [url for url, bearer in requests if "/static/" in url and bearer is not None]
     assert all(url.startswith((server.url, "blob:")) for url in urls), sorted(set(urls))
+
+
+def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
+    """A run whose track failed the quality gates (its iso camera 4 mm off) and a good one of
+    the same videos: a badge each in the list, the reasons on the experiment's page."""
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    metadata = json.loads((run / "metadata.json").read_text())
+    labels = {"good": "good run", "failed": "misplaced run"}
+    with serve(tmp_path / "data") as server:
+        posted = {}
+        for name, label in labels.items():
+            metadata["label"] = label
+            if name == "failed":
+                metadata["cameras"]["iso"]["t"][1] += 4.0
+            response = server.post_experiment(run, metadata=json.dumps(metadata))
+            assert response.status_code == 202, response.text
+            posted[name] = response.json()
+        for created in posted.values():
+            assert server.wait(created["job_id"])["status"] == "succeeded"
+        reasons = server.client.get(f"/experiments/{posted['failed']['experiment_id']}").json()[
+            "quality"
+        ]["reasons"]
+        assert reasons and reasons[0].startswith("reprojection RMS")
+
+        context = browser.new_context(viewport={"width": 1280, "height": 900})
+        page = context.new_page()
+        page.set_default_timeout(30_000)
+        problems = []
+        page.on("pageerror", lambda e: problems.append(str(e)))
+        page.goto(server.url + "/")
+        page.fill("#token-form input[name=token]", server.token)
+        page.click("#token-form button[type=submit]")
+
+        rows = {
+            name: page.locator(f"#experiments tr[data-experiment-id='{created['experiment_id']}']")
+            for name, created in posted.items()
+        }
+        good = rows["good"].locator(".quality")
+        failed = rows["failed"].locator(".quality")
+        failed.wait_for()
+        assert good.inner_text() == "quality passed" and good.get_attribute("title") is None
+        assert failed.inner_text() == "quality failed"
+        assert failed.get_attribute("title") == "\n".join(reasons)  # the reasons on hover
+
+        rows["failed"].locator("a").click()
+        quality = page.locator("#experiment-quality")
+        quality.locator(".quality").wait_for()
+        assert quality.locator(".quality").inner_text() == "quality failed"
+        assert quality.locator("ul.quality-reasons li").all_inner_texts() == reasons
+        assert "Left out of the models and comparisons" in quality.inner_text()
+
+        page.goto(f"{server.url}/#/experiments/{posted['good']['experiment_id']}")
+        page.locator("#experiment-quality .quality[data-quality=passed]").wait_for()
+        assert page.locator("#experiment-quality").inner_text() == "quality passed"
+
+        # the comparisons name the run they left out, and why
+        page.click("nav a[href='#/comparisons']")
+        left_out = page.locator(
+            f"#excluded li[data-experiment-id='{posted['failed']['experiment_id']}']"
+        )
+        left_out.wait_for()
+        assert "misplaced run" in left_out.inner_text() and reasons[0] in left_out.inner_text()
+        assert page.locator("#comparisons tbody tr[data-diameter]").inner_text().split()[1] == "1"
+        context.close()
+    assert problems == []

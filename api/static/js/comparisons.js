@@ -22,19 +22,20 @@ export async function comparisonsView(main, signal) {
     );
   });
   main.append(h("h1", {}, "Comparisons"), problem);
-  let found;
+  let found, excluded;
   try {
-    found = (await getJson("/comparisons", { signal })).comparisons;
+    ({ comparisons: found, excluded = [] } = await getJson("/comparisons", { signal }));
   } catch (error) {
     if (!signal.aborted) problem.textContent = text(error);
     return;
   }
   if (!found.length) {
-    main.append(h("p", { class: "note" }, "No fitted runs to compare yet."));
+    main.append(h("p", { class: "note" }, "No fitted runs to compare yet."), ...leftOut(excluded));
     return;
   }
   main.append(
     h("div", { class: "scroll" }, table(found)),
+    ...leftOut(excluded),
     h("p", {}, "Download: ", csv),
     h("h2", {}, "Figure"),
     h(
@@ -43,6 +44,30 @@ export async function comparisonsView(main, signal) {
       figure("/comparisons/figure.png", "comparisons", "The diameters compared", signal),
     ),
   );
+}
+
+/**
+ * The runs left out of the comparisons for failing the quality gates, with their reasons: a
+ * section in a list to spread, empty when none was left out.
+ */
+function leftOut(excluded) {
+  if (!excluded.length) return [];
+  const item = (run) =>
+    h(
+      "li",
+      { dataset: { experimentId: run.experiment_id } },
+      h("a", { href: `#/experiments/${run.experiment_id}` }, run.label || run.experiment_id),
+      ` (${num(run.outer_diameter_mm, 2)} mm, ${num(run.voltage_v, 2)} V): `,
+      run.reasons.join("; "),
+    );
+  return [
+    h(
+      "section",
+      { id: "excluded" },
+      h("h2", {}, "Left out: failed the quality gates"),
+      h("ul", {}, excluded.map(item)),
+    ),
+  ];
 }
 
 const text = (error) => (error instanceof ApiError ? error.detail : String(error));
