@@ -14,13 +14,16 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 
 import cv2
 import numpy as np
 import pytest
 
 from api.schemas import ComparisonsOut, ExperimentOut, ModelsOut, PredictionOut
-from tests.service import serve, synth
+from tests.service import postgres_database, serve, synth
+
+DATABASE_URL = os.environ.get("DATABASE_URL")
 
 #: the misplaced iso camera's offset along its own y axis, mm: the reprojection RMS it gives is
 #: tens of pixels, far over any gate
@@ -251,3 +254,25 @@ def test_include_failed_is_documented_and_validated(lab):
     schemas = spec["components"]["schemas"]
     assert schemas["ExperimentOut"]["properties"]["quality"]["description"]
     assert schemas["ExcludedRun"]["properties"]["reasons"]["description"]
+
+
+@pytest.mark.skipif(not DATABASE_URL, reason="DATABASE_URL names no PostgreSQL")
+def test_a_rerun_with_a_wider_gate_admits_its_run_on_postgres(tmp_path):
+    """The parameter set a rerun makes again becomes the rerun's, on PostgreSQL's upsert too."""
+    folder = synth(tmp_path / "run", 17.0, 1.5, "--duration-s", "2", "--noise", "2")
+    with (
+        postgres_database(DATABASE_URL) as database,
+        serve(tmp_path / "data", DATABASE_URL=database) as server,
+    ):
+        created = server.post_experiment(folder, metadata=misplaced(folder, "misplaced")).json()
+        assert server.wait(created["job_id"])["status"] == "succeeded"
+        models = server.client.get("/models", params={"outer_diameter_mm": 17}).json()
+        assert models["models"] == [] and ids(models["excluded"]) == ids([created])
+        rerun = server.client.post(
+            f"/experiments/{created['experiment_id']}/runs",
+            json={"params": {"triangulate": {"max_rms_px": 1000}}},
+        ).json()
+        assert server.wait(rerun["job_id"])["status"] == "succeeded"
+        models = server.client.get("/models", params={"outer_diameter_mm": 17}).json()
+        assert [m["job_id"] for m in models["models"]] == [rerun["job_id"]]
+        assert models["excluded"] == []
