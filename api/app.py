@@ -171,10 +171,9 @@ def get_experiments(
     label: Annotated[str | None, Query(max_length=500)] = None,
 ) -> list[dict[str, Any]]:
     """Experiments, filtered by diameter, voltage or label."""
-    return [
-        experiment_out(session, e)
-        for e in ex.list_experiments(session, outer_diameter_mm, voltage_v, label)
-    ]
+    experiments = ex.list_experiments(session, outer_diameter_mm, voltage_v, label)
+    qualities = ex.experiment_qualities(session, [e.id for e in experiments])
+    return [experiment_out(session, e, qualities[e.id]) for e in experiments]
 
 
 @router.get(
@@ -185,7 +184,9 @@ def get_experiments(
 )
 def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
-    return experiment_out(session, ex.get_experiment(session, experiment_id))
+    experiment = ex.get_experiment(session, experiment_id)
+    quality = ex.experiment_qualities(session, [experiment.id])[experiment.id]
+    return experiment_out(session, experiment, quality)
 
 
 @router.get(

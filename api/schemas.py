@@ -176,7 +176,11 @@ def job_out(session: Session, job: Job) -> dict[str, Any]:
     ).model_dump(mode="json")
 
 
-def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
+def experiment_out(
+    session: Session, experiment: Experiment, quality: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The experiment as ``GET /experiments`` shows it, with its newest succeeded run's
+    ``quality`` (:func:`services.experiments.experiment_qualities`)."""
     latest = ex.latest_job(session, experiment.id)
     base = f"{V1}/experiments/{experiment.id}"
     links = {
@@ -200,7 +204,7 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
         metadata=experiment.metadata_doc,
         created_at=experiment.created_at,
         latest_job_id=latest.id if latest else None,
-        quality=ex.experiment_quality(session, experiment.id),
+        quality=quality,
         links=links,
     ).model_dump(mode="json")
 

@@ -403,36 +403,50 @@ def _document(session: Session, digest: str) -> dict[str, Any]:
 
 Value = TypeVar("Value")
 
+#: ids per ``IN (…)`` of one query: SQLite and PostgreSQL cap the parameters of a statement
+IN_CHUNK = 500
 
-class _ContentCache(Generic[Value]):
-    """What was read from content-addressed documents, by their digests: a value made from a
-    document never goes stale, so the cache only bounds its size (least recently used out)."""
+
+def _chunks(ids: list[str]) -> list[list[str]]:
+    return [ids[i : i + IN_CHUNK] for i in range(0, len(ids), IN_CHUNK)]
+
+
+class _Cache(Generic[Value]):
+    """Values that never go stale, by key: the cache only bounds its size (least recently
+    used out)."""
 
     def __init__(self, size: int) -> None:
         self._values: OrderedDict[Hashable, Value] = OrderedDict()
         self._size = size
         self._lock = threading.Lock()
 
-    def get(self, key: Hashable, make: Callable[[], Value]) -> Value:
+    def lookup(self, key: Hashable) -> Value | None:
         with self._lock:
-            if key in self._values:
-                self._values.move_to_end(key)
-                return self._values[key]
-        value = make()  # outside the lock: reading the documents is the slow part
+            if key not in self._values:
+                return None
+            self._values.move_to_end(key)
+            return self._values[key]
+
+    def store(self, key: Hashable, value: Value) -> Value:
         with self._lock:
             self._values[key] = value
             while len(self._values) > self._size:
                 self._values.popitem(last=False)
         return value
 
+    def get(self, key: Hashable, make: Callable[[], Value]) -> Value:
+        found = self.lookup(key)
+        # made outside the lock: reading the documents is the slow part
+        return found if found is not None else self.store(key, make())
 
-#: run summaries by (fit digest, reconstruction digest); reading and parsing the documents
-#: was most of ``/comparisons``' time
-_SUMMARIES: _ContentCache[compare.RunSummary] = _ContentCache(10_000)
 
-#: each track's ``{"passed", "reasons"}`` by the track document's digest: a track holds every
-#: frame, and only its verdict is wanted
-_QUALITIES: _ContentCache[dict[str, Any]] = _ContentCache(10_000)
+#: run summaries by (fit digest, reconstruction digest): the documents are content-addressed,
+#: so a summary never goes stale; reading and parsing them was most of ``/comparisons``' time
+_SUMMARIES: _Cache[compare.RunSummary] = _Cache(10_000)
+
+#: each run's track verdict, (passed, reasons), by job id: a run's stage outputs never change
+#: once made, and reading its track (every frame) for the verdict alone is the slow part
+_VERDICTS: _Cache[tuple[bool, tuple[str, ...]]] = _Cache(10_000)
 
 
 def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
@@ -445,38 +459,47 @@ def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
 # -- quality in the science (SPEC §5) -------------------------------------------------------
 
 
-def _verdict(session: Session, track_digest: str) -> dict[str, Any]:
-    quality = _document(session, track_digest)["quality"]
-    return {"passed": bool(quality["passed"]), "reasons": list(quality["reasons"])}
-
-
 def run_qualities(session: Session, job_ids: list[str]) -> dict[str, dict[str, Any]]:
     """Each run's track verdict, ``{"passed": bool, "reasons": [str]}``, by job id.
 
-    A run whose triangulate stage made no track (none yet) is not in the answer.
+    A run whose triangulate stage has made no track (yet) is not in the answer.
     """
-    if not job_ids:
-        return {}
-    outputs = session.execute(
-        select(StageRun.job_id, StageRun.outputs).where(
-            StageRun.job_id.in_(job_ids),
-            StageRun.name == TRIANGULATE.name,
-            StageRun.status == "succeeded",
+    verdicts = {j: v for j in job_ids if (v := _VERDICTS.lookup(j)) is not None}
+    unknown = [j for j in job_ids if j not in verdicts]
+    for chunk in _chunks(unknown):
+        outputs = session.execute(
+            select(StageRun.job_id, StageRun.outputs).where(
+                StageRun.job_id.in_(chunk),
+                StageRun.name == TRIANGULATE.name,
+                StageRun.status == "succeeded",
+            )
         )
-    )
+        for job_id, made in outputs:
+            if "track.json" in made:
+                quality = _document(session, made["track.json"])["quality"]
+                verdict = (bool(quality["passed"]), tuple(quality["reasons"]))
+                verdicts[job_id] = _VERDICTS.store(job_id, verdict)
     return {
-        job_id: _QUALITIES.get(
-            made["track.json"], lambda d=made["track.json"]: _verdict(session, d)
-        )
-        for job_id, made in outputs
-        if "track.json" in made
+        j: {"passed": passed, "reasons": list(reasons)} for j, (passed, reasons) in verdicts.items()
     }
 
 
-def experiment_quality(session: Session, experiment_id: str) -> dict[str, Any] | None:
-    """The verdict of the experiment's newest succeeded run; None before one succeeded."""
-    job = latest_job(session, experiment_id, succeeded=True)
-    return None if job is None else run_qualities(session, [job.id]).get(job.id)
+def experiment_qualities(
+    session: Session, experiment_ids: list[str]
+) -> dict[str, dict[str, Any] | None]:
+    """Each experiment's newest succeeded run's verdict (see :func:`run_qualities`), None
+    before a run succeeded; one query for the runs, whatever the number of experiments."""
+    newest: dict[str, str] = {}
+    for chunk in _chunks(experiment_ids):
+        jobs = session.execute(
+            select(Job.experiment_id, Job.id)
+            .where(Job.experiment_id.in_(chunk), Job.status == "succeeded", Job.kind == "run")
+            # as latest_job orders them, the newest last
+            .order_by(Job.created_at, Job.id.desc())
+        )
+        newest.update(jobs.all())
+    verdicts = run_qualities(session, list(newest.values()))
+    return {e: verdicts.get(newest[e]) if e in newest else None for e in experiment_ids}
 
 
 @dataclass(frozen=True)
@@ -528,13 +551,10 @@ def select_runs(
     )
     if not failed:
         return Selection(rows, [], quality)
-    labels = dict(
-        session.execute(
-            select(Experiment.id, Experiment.label).where(
-                Experiment.id.in_([r.experiment_id for r in failed])
-            )
-        ).all()
-    )
+    labels: dict[str, str] = {}
+    for chunk in _chunks([r.experiment_id for r in failed]):
+        query = select(Experiment.id, Experiment.label).where(Experiment.id.in_(chunk))
+        labels.update(session.execute(query).all())
     excluded = [
         {
             "experiment_id": r.experiment_id,
