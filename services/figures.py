@@ -24,9 +24,9 @@ def excluded_footnote(excluded: list[dict[str, Any]]) -> list[str]:
     """The figure's lines naming the runs left out for failing the quality gates, and why."""
     if not excluded:
         return []
-    lines = [
-        f"Left out, failed the quality gates ({len(excluded)}; include_failed=true draws them):"
-    ]
+    n = len(excluded)
+    runs = "1 run" if n == 1 else f"{n} runs"
+    lines = [f"Left out, failed the quality gates: {runs} (include_failed=true draws them)"]
     for run in excluded[:FOOTNOTE_RUNS]:
         where = f"{run['outer_diameter_mm']:g} mm, {run['voltage_v']:g} V"
         lines.append(_line(f"{run['label']} ({where}): {'; '.join(run['reasons'])}"))
