@@ -6,14 +6,14 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 from fastapi import APIRouter, Request, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
 from api.schemas import multipart_body
 from services import calibrations as cal
 from services.db import session_scope
-from services.metadata import CamerasModel
+from services.metadata import BaseFrameModel, CamerasModel
 from services.models import Calibration
 from services.uploads import read_multipart
 
@@ -22,15 +22,35 @@ V1 = "/api/v1"
 router = APIRouter(prefix=V1, tags=["calibrations"])
 
 
+BASE_FRAME = (
+    "where the actuator stands in the calibration's world (SPEC §5): X_world = R·X_base + "
+    "t_mm; runs on the calibration inherit it unless their metadata gives base_frame or "
+    "base_points_px; without it the calibration's world must be the base frame"
+)
+#: why a calibration takes no clicked points (services.calibrations' docstring)
+NO_POINTS = (
+    "base_points_px: give it in the experiment's metadata, with the run's videos; a "
+    "calibration has no frame of the actuator at rest to click on (it takes base_frame)"
+)
+
+
 class AniposeImport(BaseModel):
     model_config = ConfigDict(extra="forbid")
     anipose_toml: str = Field(
         max_length=1_000_000,
-        description="an aniposelib calibration.toml, translations in mm, its world frame the "
-        "base frame",
+        description="an aniposelib calibration.toml, translations in mm, in its own world "
+        "(anipose's is the first camera's frame)",
     )
     side: str = Field("cam_0", max_length=200, description="the side camera's table or name")
     iso: str = Field("cam_1", max_length=200, description="the iso camera's table or name")
+    base_frame: BaseFrameModel | None = Field(None, description=BASE_FRAME)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_points(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "base_points_px" in data:
+            raise ValueError(NO_POINTS)
+        return data
 
 
 class CalibrationOut(BaseModel):
@@ -40,7 +60,10 @@ class CalibrationOut(BaseModel):
         description="RMS reprojection error of the side and iso cameras and of the stereo "
         "fit, px; null when imported"
     )
-    cameras: CamerasModel = Field(description="SPEC §5's cameras object")
+    cameras: CamerasModel = Field(
+        description="SPEC §5's cameras object, in the calibration's own world"
+    )
+    base_frame: BaseFrameModel | None = Field(description=BASE_FRAME)
     report: dict[str, Any] = Field(
         description="how it was made: per-image RMS, pairs used, boards not found, the board, "
         "the image names in pair order; or what was imported"
@@ -58,6 +81,7 @@ def calibration_out(calibration: Calibration) -> dict[str, Any]:
         source=calibration.report["source"],
         rms_px=calibration.report.get("rms_px"),
         cameras=calibration.cameras,
+        base_frame=calibration.base_frame,
         report=calibration.report,
         created_at=created,
         links={"self": f"{V1}/calibrations/{calibration.id}"},
@@ -67,6 +91,10 @@ def calibration_out(calibration: Calibration) -> dict[str, Any]:
 _MULTIPART = multipart_body(
     ["board", "images"],
     {
+        "base_frame": {
+            "type": "string",
+            "description": "JSON, optional: {R: 3×3, t_mm: [x, y, z]}, " + BASE_FRAME,
+        },
         "board": {
             "type": "string",
             "description": "JSON: "
@@ -90,20 +118,26 @@ _MULTIPART = multipart_body(
 async def post_calibration(
     request: Request, response: Response, services: ServicesDep, _token: WriteToken
 ) -> dict[str, Any]:
-    """Calibrate both cameras from checkerboard image pairs (multipart ``board``, ``images``)."""
+    """Calibrate both cameras from checkerboard image pairs (multipart ``board``, ``images``,
+    optional ``base_frame``)."""
     upload = await read_multipart(
         request,
         services.blobs,
         file_fields={"images"},
-        json_fields={"board"},
+        json_fields={"board", "base_frame"},
         max_file_bytes=services.settings.max_upload_bytes,
         max_json_bytes=services.settings.max_metadata_bytes,
+        optional_fields={"base_frame"},
     )
 
     def create() -> dict[str, Any]:
         with session_scope(services.sessions) as session:
             calibration = cal.create_calibration(
-                session, services.blobs, upload.fields["board"], upload.files["images"]
+                session,
+                services.blobs,
+                upload.fields["board"],
+                upload.files["images"],
+                upload.fields.get("base_frame"),
             )
             return calibration_out(calibration)
 
@@ -116,9 +150,14 @@ async def post_calibration(
 def post_anipose(
     body: AniposeImport, response: Response, services: ServicesDep, _token: WriteToken
 ) -> dict[str, Any]:
-    """Import the side and iso cameras of an anipose ``calibration.toml``."""
+    """Import the side and iso cameras of an anipose ``calibration.toml``, and where the
+    actuator stands among them (``base_frame``)."""
+    base_frame = None if body.base_frame is None else body.base_frame.model_dump()
     with session_scope(services.sessions) as session:
-        out = calibration_out(cal.import_anipose(session, body.anipose_toml, body.side, body.iso))
+        calibration = cal.import_anipose(
+            session, body.anipose_toml, body.side, body.iso, base_frame
+        )
+        out = calibration_out(calibration)
     response.headers["Location"] = out["links"]["self"]
     return out
 

@@ -126,6 +126,11 @@ class ExperimentOut(BaseModel):
     outer_diameter_mm: float
     voltage_v: float
     metadata: dict[str, Any]
+    base_frame: dict[str, Any] | None = Field(
+        description="the base frame the cameras were moved by at upload (SPEC §5): source "
+        "(base_points_px, base_frame or calibration), R and t_mm, with X_world = R·X_base + "
+        "t_mm; null when the cameras were in the base frame already"
+    )
     created_at: UtcDatetime
     latest_job_id: str | None
     links: dict[str, str]
@@ -183,6 +188,7 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
         outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
         voltage_v=experiment.voltage_v,
         metadata=experiment.metadata_doc,
+        base_frame=experiment.base_frame,
         created_at=experiment.created_at,
         latest_job_id=latest.id if latest else None,
         links=links,
@@ -335,7 +341,8 @@ EXPERIMENT_UPLOAD = multipart_body(
         "metadata": {
             "type": "string",
             "description": "JSON: the experiment's metadata (SPEC §5): label, actuator, "
-            "voltage_v, onset_s, cameras or calibration_id, tracking, reconstruct, recording",
+            "voltage_v, onset_s, cameras or calibration_id, base_frame or base_points_px, "
+            "tracking, reconstruct, recording",
         },
     },
     description="side and iso, or recording, with metadata",

@@ -5,17 +5,31 @@ says where the tip should appear in each view before the voltage step. Tracking 
 search there, and the track's first frames are checked against it, so a rig placed wrongly
 (cameras in another world frame, a base frame off by centimetres) is caught before it
 reaches the science.
+
+Cameras from anipose, a checkerboard or a lab's own calibration live in *their* world. A
+:class:`BaseFrame` says where the actuator's base frame (SPEC §2) stands in it, given as it
+is (``base_frame``) or found by :func:`base_frame_from_points` from the clamp centre and the
+rest tip clicked in both views (``base_points_px``); :meth:`BaseFrame.place` moves the
+cameras into the base frame, where every stage works.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
 from pipeline.actuator import Actuator
-from pipeline.camera import Camera
+from pipeline.calibration import rebase_cameras
+from pipeline.camera import ROTATION_ATOL, Camera
 from pipeline.kinematics import Helix, backbone
+from pipeline.tolerances import TOL
+from pipeline.triangulate import triangulate
+
+VIEWS = ("side", "iso")
 
 
 def rest_helix(actuator: Actuator) -> Helix:
@@ -41,3 +55,205 @@ def rest_tip_px(actuator: Actuator, cameras: Mapping[str, Camera]) -> dict[str, 
     """Where each camera sees the tip at rest, ``{name: (2,) px}`` (NaN when behind it)."""
     tip = rest_tip_mm(actuator)[None, :]
     return {name: camera.project(tip)[0] for name, camera in cameras.items()}
+
+
+@dataclass(frozen=True, eq=False)
+class BaseFrame:
+    """The pose of the base frame (SPEC §2) in the cameras' world: X_world = R·X_base + t_mm.
+
+    Parameters
+    ----------
+    R : (3, 3) float
+        The base frame's axes (columns x, y, z) in the cameras' world; a rotation.
+    t_mm : (3,) float, mm
+        The base frame's origin, the clamp centre, in the cameras' world.
+
+    Examples
+    --------
+    >>> from pipeline.camera import look_at
+    >>> side = look_at([0, -150, 0], [0, 0, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> frame = BaseFrame(R=np.eye(3), t_mm=[0.0, 0.0, 10.0])  # the clamp 10 mm up
+    >>> frame.place({"side": side})["side"].project(np.zeros((1, 3))).round(6)
+    array([[320., 180.]])
+    """
+
+    R: np.ndarray
+    t_mm: np.ndarray
+
+    def __post_init__(self) -> None:
+        R = np.array(self.R, dtype=np.float64)
+        t = np.array(self.t_mm, dtype=np.float64)
+        if R.shape != (3, 3) or t.shape != (3,):
+            raise ValueError(f"R must have shape (3, 3) and t_mm (3,), got {R.shape} and {t.shape}")
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            raise ValueError("R and t_mm must be finite")
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL or np.linalg.det(R) < 0:
+            raise ValueError("R must be a rotation: orthonormal (RᵀR = I) with det +1")
+        for name, value in (("R", R), ("t_mm", t)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    def place(self, cameras: Mapping[str, Camera]) -> dict[str, Camera]:
+        """The cameras moved from their world into the base frame (the same pixels)."""
+        return rebase_cameras(cameras, self.R, self.t_mm)
+
+    def to_dict(self) -> dict[str, Any]:
+        """SPEC §5's ``base_frame`` object: ``{"R": 3×3, "t_mm": [x, y, z]}``."""
+        return {"R": self.R.tolist(), "t_mm": self.t_mm.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> BaseFrame:
+        return cls(R=data["R"], t_mm=data["t_mm"])
+
+
+def _clicks(
+    cameras: Mapping[str, Camera], points: Mapping[str, Mapping[str, Any]], names, where: str
+) -> dict[str, np.ndarray]:
+    """Each view's clicked pixels ``(len(names), 2)``, each checked to lie in its image."""
+    out = {}
+    for view in VIEWS:
+        w, h = cameras[view].image_size
+        rows = []
+        for name in names:
+            field = f"{where}.{view}.{name}"
+            value = points.get(view, {}).get(name)
+            if value is None:
+                raise ValueError(f"{field} is missing")
+            px = np.asarray(value, dtype=np.float64)
+            if px.shape != (2,) or not np.all(np.isfinite(px)):
+                raise ValueError(f"{field} must be two finite numbers [u, v] px")
+            if not (0 <= px[0] <= w and 0 <= px[1] <= h):
+                raise ValueError(
+                    f"{field}: [{px[0]:g}, {px[1]:g}] px is outside the {view} image ({w} × {h} px)"
+                )
+            rows.append(px)
+        out[view] = np.array(rows)
+    return out
+
+
+def base_frame_from_points(
+    cameras: Mapping[str, Camera],
+    points: Mapping[str, Mapping[str, Any]],
+    rest_tip: Any,
+    up: Literal["side", "plane"] = "side",
+    where: str = "base_points_px",
+) -> BaseFrame:
+    """The base frame from the clamp centre and the rest tip clicked in both views.
+
+    The clicked points are triangulated with the cameras in their world
+    (:func:`pipeline.triangulate.triangulate`). The origin is the clamp centre C. z is the side
+    camera's image-up (−R[1] of the side camera: the direction that moves a point up in its
+    image) made orthogonal to the clamp–tip direction, or with ``up="plane"`` the normal of the
+    plane through C, the tip T and the clicked plane point P, turned to agree with that
+    image-up. x is then where the tip rests in the base frame: towards T when the actuator's
+    coils are whole (its tip rests on +x, SPEC §2), turned about z by the rest tip's azimuth
+    otherwise. y = z × x.
+
+    Parameters
+    ----------
+    cameras : mapping of str to Camera
+        ``side`` and ``iso`` in their world frame, mm.
+    points : mapping
+        ``{"side": {"clamp": [u, v], "tip": [u, v], "plane": [u, v]}, "iso": {...}}``, px;
+        ``plane`` only with ``up="plane"``.
+    rest_tip : (3,) float, mm
+        The tip at rest in the base frame (:func:`rest_tip_mm`): its distance from the clamp
+        centre checks the clicks, its azimuth turns x.
+    up : {"side", "plane"}
+    where : str
+        The points' name in messages (``base_points_px.iso.tip: …``).
+
+    Returns
+    -------
+    BaseFrame
+        X_world = R·X_base + t_mm.
+
+    Raises
+    ------
+    ValueError
+        Naming the point: a click outside its image; rays that meet behind a camera, not at
+        all, or miss each other by more than ``TOL.base_points_max_reprojection_px``; clamp
+        and tip at one point; their distance more than ``TOL.base_points_max_radius_error``
+        off the actuator's rest (both distances given); a tip direction (or plane) within
+        ``TOL.base_points_min_up_angle_rad`` of parallel to (or of containing) the side
+        camera's image-up; a plane point on the clamp–tip line.
+    """
+    if up not in ("side", "plane"):
+        raise ValueError(f"{where}.up must be 'side' or 'plane', got {up!r}")
+    rest = np.asarray(rest_tip, dtype=np.float64)
+    if rest.shape != (3,) or not np.all(np.isfinite(rest)):
+        raise ValueError(f"rest_tip must be three finite numbers, mm; got {rest}")
+    rest_distance = float(np.hypot(rest[0], rest[1]))
+    names = ("clamp", "tip", "plane") if up == "plane" else ("clamp", "tip")
+    clicks = _clicks(cameras, points, names, where)
+    found = triangulate(cameras["side"], cameras["iso"], clicks["side"], clicks["iso"])
+    for i, name in enumerate(names):
+        both = f"{where}.side.{name} and {where}.iso.{name}"
+        if found.behind_camera[i]:
+            raise ValueError(
+                f"{both}: the two cameras' rays through them meet behind a camera or not at "
+                "all; are they clicks of one point, each in its own view?"
+            )
+        error = found.reprojection_error_px[i]
+        if error.max() > TOL.base_points_max_reprojection_px:
+            raise ValueError(
+                f"{both} are not clicks of one point: the point nearest both rays is "
+                f"{error[0]:.3g} px (side) and {error[1]:.3g} px (iso) from them, more than "
+                f"{TOL.base_points_max_reprojection_px:g} px"
+            )
+    clamp, tip = found.tip_mm[0], found.tip_mm[1]
+    span = tip - clamp
+    distance = float(np.linalg.norm(span))
+    pair = f"{where}: the clamp and the tip"
+    if distance <= TOL.base_points_min_span * rest_distance:
+        raise ValueError(
+            f"{pair} triangulate to one point ({distance:.3g} mm apart; the actuator's tip "
+            f"rests {rest_distance:.3g} mm from the clamp centre): click each of them"
+        )
+    if abs(distance - rest_distance) > TOL.base_points_max_radius_error * rest_distance:
+        raise ValueError(
+            f"{pair} are {distance:.4g} mm apart, but the actuator's geometry rests its tip "
+            f"{rest_distance:.4g} mm from the clamp centre (more than "
+            f"{100 * TOL.base_points_max_radius_error:g} % off): other points clicked, or "
+            "cameras calibrated in another unit than mm?"
+        )
+    toward = span / distance
+    image_up = -cameras["side"].R[1]
+    min_sine = math.sin(TOL.base_points_min_up_angle_rad)
+    limit = f"{math.degrees(TOL.base_points_min_up_angle_rad):g}°"
+    if up == "side":
+        along = float(toward @ image_up)
+        if math.sqrt(max(0.0, 1.0 - along**2)) < min_sine:
+            angle = math.degrees(math.acos(min(1.0, abs(along))))
+            raise ValueError(
+                f"{pair} lie along the side camera's image-up ({angle:.3g}° from it, less "
+                f"than {limit}): the spiral's plane cannot be told from it; click a plane "
+                "point and give up = plane"
+            )
+        z = image_up - along * toward
+    else:
+        normal = np.cross(span, found.tip_mm[2] - clamp)
+        offset = float(np.linalg.norm(normal)) / distance
+        if offset < TOL.base_points_min_plane_offset * distance:
+            raise ValueError(
+                f"{where}.side.plane and {where}.iso.plane: the plane point is {offset:.3g} mm "
+                f"from the line through the clamp and the tip, less than "
+                f"{100 * TOL.base_points_min_plane_offset:g} % of their distance: click a "
+                "point of the spiral away from that line"
+            )
+        z = normal
+        along = float(z @ image_up) / float(np.linalg.norm(z))
+        if abs(along) < min_sine:
+            raise ValueError(
+                f"{where}.side.plane and {where}.iso.plane: the plane of the clamp, the tip "
+                f"and the plane point contains the side camera's image-up (its normal is "
+                f"within {limit} of perpendicular to it), so which side is up cannot be told"
+            )
+        z = z if along > 0 else -z
+    z = z / np.linalg.norm(z)
+    across = np.cross(z, toward)
+    # the tip rests at azimuth φ in the base frame: toward = cos φ·x + sin φ·y
+    phi = math.atan2(rest[1], rest[0])
+    x = math.cos(phi) * toward - math.sin(phi) * across
+    y = np.cross(z, x)
+    return BaseFrame(R=np.column_stack([x, y, z]), t_mm=clamp)

@@ -148,5 +148,25 @@ class Tolerances:
     template_min_score: float = 0.7
     template_window_px: int = 32
 
+    # -- placing the rig (SPEC §5 base_points_px) ------------------------------------------
+    # a point clicked in both views by hand is good to a pixel or two, a calibration to about
+    # one; when the 3D point nearest both rays reprojects further than this from either
+    # click, the two clicks are of different points (or in swapped views)
+    base_points_max_reprojection_px: float = 5.0
+    # clamp and tip nearer each other than this share of the actuator's rest-tip distance
+    # are one point clicked twice
+    base_points_min_span: float = 0.02
+    # the clicked clamp and tip may be this share nearer or further apart than the actuator's
+    # geometry puts them (a strip sags and curls at rest by a few per cent, a click misses by
+    # a pixel or two; a calibration in cm or inches is off by 10× or 25×)
+    base_points_max_radius_error: float = 0.25
+    # the smallest angle between the clamp–tip direction and the side camera's image-up (and
+    # between the clicked plane and it): below it the up made orthogonal to x turns by
+    # degrees for a pixel of click error
+    base_points_min_up_angle_rad: float = math.radians(10.0)
+    # a plane point nearer the clamp–tip line than this share of their distance leaves the
+    # plane's normal to the clicks' noise
+    base_points_min_plane_offset: float = 0.1
+
 
 TOL = Tolerances()

@@ -5,6 +5,15 @@ description and calibrated by :func:`pipeline.calibration.calibrate_stereo`; or 
 ``calibration.toml`` imported as it is. Either stores SPEC §5's ``cameras`` object, which an
 experiment's metadata then names by ``calibration_id``.
 
+**Placing the rig.** The cameras stay in the calibration's own world: the one the board
+defines (see :mod:`pipeline.calibration`), or anipose's (its first camera's frame). An
+optional ``base_frame`` (SPEC §5: ``{"R", "t_mm"}``, X_world = R·X_base + t_mm) says where the
+actuator stands in it; it is stored with the calibration, and every run on it moves the
+cameras by it into the base frame unless the run's metadata gives its own ``base_frame`` or
+``base_points_px``. A calibration takes no ``base_points_px``: clicks need a frame of the
+actuator at rest in both views, which checkerboard images and a calibration file lack; a run's
+metadata has its videos' first frames, and takes them there.
+
 **The ZIP.** Its top level holds two folders, ``side/`` and ``iso/``, of PNG or JPEG images;
 the two folders' images pair by sorted name (``side/03.png`` with the third of ``iso/``, so
 name them alike). Directory entries and macOS's metadata (``__MACOSX/``, ``._*``,
@@ -34,9 +43,10 @@ from sqlalchemy.orm import Session
 
 from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera
+from pipeline.rig import BaseFrame
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
-from services.metadata import check_in_front
+from services.metadata import ANOTHER_WORLD, BaseFrameModel, check_in_front
 from services.models import Calibration
 from services.runner import utcnow
 from services.uploads import UploadedFile
@@ -96,16 +106,21 @@ class Board(BaseModel):
         return value
 
 
+def _fields(error: ValidationError, root: str) -> Invalid:
+    """A refusal naming each bad field under ``root`` (``board.square_mm: …``)."""
+    parts = []
+    for item in error.errors():
+        where = ".".join([root, *(str(p) for p in item["loc"])])
+        parts.append(f"{where}: {item['msg'].removeprefix('Value error, ')}")
+    return Invalid("; ".join(parts))
+
+
 def parse_board(text: str) -> Board:
     """The ``board`` JSON, validated; :class:`Invalid` naming each bad field (``board.…``)."""
     try:
         return Board.model_validate_json(text)
     except ValidationError as e:
-        parts = []
-        for item in e.errors():
-            where = ".".join(["board", *(str(p) for p in item["loc"])])
-            parts.append(f"{where}: {item['msg'].removeprefix('Value error, ')}")
-        raise Invalid("; ".join(parts)) from None
+        raise _fields(e, "board") from None
 
 
 # -- the ZIP --------------------------------------------------------------------------------
@@ -273,11 +288,39 @@ def _named(message: str, names: Mapping[str, list[str]]) -> str:
     return _IMAGE_LIST.sub(members, message)
 
 
-def _store(session: Session, cameras: Mapping[str, Camera], report: dict[str, Any]) -> Calibration:
+def parse_base_frame(text: str | None) -> BaseFrame | None:
+    """The optional ``base_frame`` JSON, validated; :class:`Invalid` naming each bad field."""
+    if text is None:
+        return None
+    try:
+        model = BaseFrameModel.model_validate_json(text)
+    except ValidationError as e:
+        raise _fields(e, "base_frame") from None
+    return BaseFrame.from_dict(model.model_dump())
+
+
+def _in_front(cameras: Mapping[str, Camera], base_frame: BaseFrame | None, field: str) -> None:
+    """Refuse a calibration whose base frame (its world's origin without one) is not in front
+    of both cameras; ``field`` names what made the cameras."""
+    try:
+        check_in_front(cameras if base_frame is None else base_frame.place(cameras))
+    except CalibrationError as e:
+        if base_frame is None:
+            raise Invalid(f"{field}: {e}; {ANOTHER_WORLD}") from None
+        raise Invalid(f"base_frame: placed by it, {e}") from None
+
+
+def _store(
+    session: Session,
+    cameras: Mapping[str, Camera],
+    report: dict[str, Any],
+    base_frame: BaseFrame | None,
+) -> Calibration:
     calibration = Calibration(
         id=str(uuid.uuid4()),
         cameras={name: cameras[name].to_dict() for name in CAMERAS},
         report=report,
+        base_frame=None if base_frame is None else base_frame.to_dict(),
         created_at=utcnow(),
     )
     session.add(calibration)
@@ -286,7 +329,11 @@ def _store(session: Session, cameras: Mapping[str, Camera], report: dict[str, An
 
 
 def create_calibration(
-    session: Session, blobs: BlobStore, board_text: str, images_zip: UploadedFile
+    session: Session,
+    blobs: BlobStore,
+    board_text: str,
+    images_zip: UploadedFile,
+    base_frame_text: str | None = None,
 ) -> Calibration:
     """A stereo calibration from a ZIP of checkerboard image pairs (module docstring).
 
@@ -300,6 +347,9 @@ def create_calibration(
         The ``board`` JSON (:class:`Board`).
     images_zip : UploadedFile
         The ``images`` ZIP in the store.
+    base_frame_text : str, optional
+        The ``base_frame`` JSON: where the actuator stands in the board's world (module
+        docstring).
 
     Returns
     -------
@@ -315,11 +365,13 @@ def create_calibration(
         A bad board field (named), a refused ZIP or image (named), a base pair that is not a
         pair, or a calibration that cannot be made (too few boards found, RMS over 1 px, …:
         the pipeline's reason, with image names), or one that puts the base frame's origin
-        behind a camera (named).
+        behind a camera (named); a bad ``base_frame`` (named), or one that puts the clamp
+        behind a camera.
     ServiceError
         415 when ``images`` is not a ZIP.
     """
     board = parse_board(board_text)
+    base_frame = parse_base_frame(base_frame_text)
     images = read_images(blobs, images_zip)
     names = {camera: images[camera][1] for camera in CAMERAS}
     pairs = len(names["side"])
@@ -337,10 +389,8 @@ def create_calibration(
         )
     except CalibrationError as e:
         raise Invalid(f"calibration: {_named(str(e), names)}") from None
-    try:  # the board's origin may put the base frame anywhere
-        check_in_front(result.cameras)
-    except CalibrationError as e:
-        raise Invalid(f"calibration: {e}") from None
+    # the board's origin, or the base frame given, may put the actuator anywhere
+    _in_front(result.cameras, base_frame, "calibration")
     report = {key: value for key, value in result.to_dict().items() if key != "cameras"}
     report = {
         "source": "checkerboard",
@@ -348,28 +398,38 @@ def create_calibration(
         "images": names,
         "images_digest": images_zip.blob.digest,
     }
-    return _store(session, result.cameras, report)
+    return _store(session, result.cameras, report, base_frame)
 
 
-def import_anipose(session: Session, toml_text: str, side: str, iso: str) -> Calibration:
+def import_anipose(
+    session: Session,
+    toml_text: str,
+    side: str,
+    iso: str,
+    base_frame: Mapping[str, Any] | None = None,
+) -> Calibration:
     """A calibration from an anipose ``calibration.toml``, its cameras as they are.
 
-    The file's translations are read as mm and its world frame as the base frame
-    (:func:`pipeline.calibration.cameras_from_anipose_toml`); ``report`` says it was
-    imported (``source: "anipose"``) and which tables were the side and iso cameras.
+    The file's translations are read as mm and its cameras kept in its world frame
+    (:func:`pipeline.calibration.cameras_from_anipose_toml`): anipose's is its first camera's.
+    ``base_frame`` (SPEC §5, validated) says where the actuator stands in that world; without
+    it the file's world must be the base frame. ``report`` says it was imported
+    (``source: "anipose"``) and which tables were the side and iso cameras.
 
     Raises
     ------
     Invalid
         ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field, a
-        camera with the world origin behind it).
+        camera with the world origin behind it and no base frame); ``base_frame: …`` when the
+        base frame puts the clamp behind a camera.
     """
+    frame = None if base_frame is None else BaseFrame.from_dict(base_frame)
     try:
         cameras = cameras_from_anipose_toml(toml_text, side=side, iso=iso)
-        check_in_front(cameras)
     except CalibrationError as e:
         raise Invalid(f"anipose_toml: {e}") from None
-    return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso})
+    _in_front(cameras, frame, "anipose_toml")
+    return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso}, frame)
 
 
 def get_calibration(session: Session, calibration_id: str) -> Calibration:

@@ -21,7 +21,7 @@ from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
 from services import service_cli, synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
-from services.metadata import parse_metadata, stage_defaults
+from services.metadata import parse_metadata, cameras_in_base_frame, stage_defaults
 from services.stages import stage_params, track_camera
 
 EXIT_BAD_INPUT = 2
@@ -96,7 +96,10 @@ def run_track(args: argparse.Namespace) -> None:
             f"metadata {args.metadata}: calibration_id names a calibration of the service; "
             "give the cameras themselves to track from the command line"
         )
-    cameras = metadata.cameras.model_dump()
+    try:
+        cameras, _placement = cameras_in_base_frame(metadata, metadata.cameras.model_dump())
+    except ValueError as e:
+        raise InputError(f"metadata {args.metadata}: {e}") from None
     params = stage_params(stage_defaults(metadata, cameras))
     documents = {
         camera: track_camera(Path(path), camera, params["track"], lambda fraction: None)

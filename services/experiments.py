@@ -20,7 +20,7 @@ from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.serialize import canonical_json
 from pipeline.stages import ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
-from services.metadata import ExperimentMetadata, parse_metadata, stage_defaults
+from services.metadata import ExperimentMetadata, parse_metadata, cameras_in_base_frame, stage_defaults
 from services.models import (
     Actuator,
     Artifact,
@@ -78,13 +78,26 @@ def _get_or_create(session: Session, model: type, keys: Mapping[str, Any], value
 # -- experiments ----------------------------------------------------------------------------
 
 
-def _cameras(session: Session, metadata: ExperimentMetadata) -> dict[str, Any]:
+def _cameras(
+    session: Session, metadata: ExperimentMetadata
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The run's cameras in the base frame, and the base frame applied (``cameras_in_base_frame``)."""
     if metadata.cameras is not None:
-        return metadata.cameras.model_dump()
-    calibration = session.get(Calibration, metadata.calibration_id)
-    if calibration is None:
-        raise Invalid(f"calibration_id: no calibration {metadata.calibration_id}")
-    return calibration.cameras
+        cameras, inherited = metadata.cameras.model_dump(), None
+    else:
+        calibration = session.get(Calibration, metadata.calibration_id)
+        if calibration is None:
+            raise Invalid(f"calibration_id: no calibration {metadata.calibration_id}")
+        cameras, inherited = calibration.cameras, calibration.base_frame
+    try:
+        return cameras_in_base_frame(metadata, cameras, inherited)
+    except ValueError as e:
+        message = str(e)
+        if message.startswith("calibration_id"):
+            raise Invalid(message) from None
+        if message.startswith("cameras.") and metadata.cameras is None:
+            raise Invalid(f"calibration_id: its {message}") from None
+        raise Invalid(f"metadata: {message}") from None
 
 
 def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int]) -> None:
@@ -163,7 +176,7 @@ def create_experiment(
             )
             return existing, first, False
 
-    cameras = _cameras(session, metadata)
+    cameras, placement = _cameras(session, metadata)
     if recording is not None:
         side, iso = _split(blobs, recording, metadata)
     _probe(blobs, side, "side", cameras["side"]["image_size"])
@@ -198,6 +211,7 @@ def create_experiment(
         side_upload_id=uploads[0].id,
         iso_upload_id=uploads[1].id,
         calibration_id=metadata.calibration_id,
+        base_frame=placement,
         idempotency_key=idempotency_key,
         request_digest=request_digest,
         created_at=utcnow(),

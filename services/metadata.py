@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
 from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
+from pipeline.rig import BaseFrame, base_frame_from_points, rest_tip_mm
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Channel = Annotated[int, Field(ge=0, le=255)]
@@ -71,8 +72,10 @@ class CamerasModel(Strict):
 
     @model_validator(mode="after")
     def _valid(self) -> CamerasModel:
+        # whether the clamp is in front of them is asked in the base frame, once it is
+        # placed (:func:`cameras_in_base_frame`): in their own world it may be anywhere
         try:
-            check_in_front(cameras_from_metadata(self.model_dump()))
+            cameras_from_metadata(self.model_dump())
         except CalibrationError as e:
             raise ValueError(str(e)) from None
         return self
@@ -294,10 +297,89 @@ def parse_metadata(raw: str | bytes) -> ExperimentMetadata:
         raise ValueError(validation_message(e)) from None
 
 
+#: what a run's cameras are told when the clamp is not in front of them, and no base frame moved
+#: them: the likeliest cause
+ANOTHER_WORLD = (
+    "cameras in a world of their own (anipose's is camera 1's frame) need base_frame or "
+    "base_points_px to say where the actuator stands in it"
+)
+
+
+def cameras_in_base_frame(
+    metadata: ExperimentMetadata,
+    cameras: Mapping[str, Any],
+    calibration_base_frame: Mapping[str, Any] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """A run's cameras moved into the base frame, and the base frame that moved them.
+
+    The base frame is the metadata's ``base_points_px`` (triangulated with ``cameras``) or
+    ``base_frame``, else the calibration's ``base_frame``, else none: the cameras are in the
+    base frame already (SPEC §5). Then the clamp, the base frame's origin, must be in front of
+    both cameras (:func:`check_in_front`).
+
+    Parameters
+    ----------
+    metadata : ExperimentMetadata
+    cameras : mapping
+        SPEC §5's ``cameras`` object, in the cameras' world: the metadata's or its
+        calibration's.
+    calibration_base_frame : mapping, optional
+        The calibration's ``base_frame`` (``{"R", "t_mm"}``), which the metadata's own
+        overrides.
+
+    Returns
+    -------
+    cameras : dict
+        SPEC §5's ``cameras`` in the base frame (only R and t differ from the input's); the
+        input itself when no base frame applies.
+    placement : dict or None
+        ``{"source": "base_points_px" | "base_frame" | "calibration", "R", "t_mm"}``: which
+        base frame was applied, for the record; None when none was.
+
+    Raises
+    ------
+    ValueError
+        Naming the field: a clicked point that cannot be (``base_points_px.iso.tip: …``,
+        :func:`pipeline.rig.base_frame_from_points`), or a base frame that puts the clamp
+        behind a camera (``base_frame: …``, ``calibration_id: …``); cameras without a base
+        frame with the clamp behind them (``cameras.side: …``).
+    """
+    world = cameras_from_metadata(cameras)
+    if metadata.base_points_px is not None:
+        source, field = "base_points_px", "base_points_px"
+        clicks = metadata.base_points_px.model_dump()
+        frame = base_frame_from_points(
+            world, clicks, rest_tip_mm(metadata.actuator.actuator()), up=clicks["up"]
+        )
+    elif metadata.base_frame is not None:
+        source, field = "base_frame", "base_frame"
+        frame = BaseFrame.from_dict(metadata.base_frame.model_dump())
+    elif calibration_base_frame is not None:
+        source, field = "calibration", "calibration_id"
+        frame = BaseFrame.from_dict(calibration_base_frame)
+    else:
+        try:
+            check_in_front(world)
+        except CalibrationError as e:
+            raise ValueError(f"{e}; {ANOTHER_WORLD}") from None
+        return dict(cameras), None
+    placed = frame.place(world)
+    try:
+        check_in_front(placed)
+    except CalibrationError as e:
+        raise ValueError(f"{field}: placed by it, {e}") from None
+    moved = {
+        name: {**cameras[name], "R": placed[name].R.tolist(), "t": placed[name].t.tolist()}
+        for name in ("side", "iso")
+    }
+    return moved, {"source": source, **frame.to_dict()}
+
+
 def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dict[str, dict]:
     """Each stage's params as the metadata sets them (a run's overrides go on top).
 
-    ``cameras`` are the SPEC §5 cameras, from the metadata or from its calibration.
+    ``cameras`` are the SPEC §5 cameras, from the metadata or from its calibration, in the
+    base frame (:func:`cameras_in_base_frame`).
     """
     actuator = metadata.actuator.model_dump()
     tracking = metadata.tracking

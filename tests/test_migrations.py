@@ -4,6 +4,7 @@ its naming convention gives."""
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -151,3 +152,27 @@ def test_every_constraint_name_fits_postgresql() -> None:
     assert all(name not in ("", "None") for _, _, name in names), sorted(names)
     too_long = sorted(n for n in names if len(n[2]) > POSTGRES_MAX_NAME)
     assert too_long == [], f"longer than {POSTGRES_MAX_NAME} characters: {too_long}"
+
+
+def test_calibrations_made_before_0003_keep_their_cameras_with_no_base_frame(
+    fresh_url: str,
+) -> None:
+    from alembic import command
+
+    command.upgrade(alembic_config(fresh_url), "0002")
+    with connected(fresh_url) as connection:
+        connection.execute(
+            sql(
+                "INSERT INTO calibrations (id, cameras, report, created_at) "
+                "VALUES ('old', '{\"side\": {}}', '{\"source\": \"anipose\"}', '2026-12-01')"
+            )
+        )
+        connection.commit()
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        row = connection.execute(
+            sql("SELECT cameras, base_frame FROM calibrations WHERE id = 'old'")
+        ).one()
+        assert "base_frame" in {c["name"] for c in inspect(connection).get_columns("experiments")}
+    cameras = row[0] if isinstance(row[0], dict) else json.loads(row[0])
+    assert cameras == {"side": {}} and row[1] is None
