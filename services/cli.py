@@ -21,7 +21,7 @@ from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
 from services import service_cli, synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
-from services.metadata import parse_metadata, cameras_in_base_frame, stage_defaults
+from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
 
 EXIT_BAD_INPUT = 2

@@ -20,7 +20,12 @@ from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.serialize import canonical_json
 from pipeline.stages import ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
-from services.metadata import ExperimentMetadata, parse_metadata, cameras_in_base_frame, stage_defaults
+from services.metadata import (
+    ExperimentMetadata,
+    cameras_in_base_frame,
+    parse_metadata,
+    stage_defaults,
+)
 from services.models import (
     Actuator,
     Artifact,
@@ -81,7 +86,7 @@ def _get_or_create(session: Session, model: type, keys: Mapping[str, Any], value
 def _cameras(
     session: Session, metadata: ExperimentMetadata
 ) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """The run's cameras in the base frame, and the base frame applied (``cameras_in_base_frame``)."""
+    """The run's cameras in the base frame, and the base frame applied to them."""
     if metadata.cameras is not None:
         cameras, inherited = metadata.cameras.model_dump(), None
     else:

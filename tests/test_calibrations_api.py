@@ -70,24 +70,33 @@ def rig(service):
     return cameras, square_mm, images
 
 
-def post(client: httpx.Client, board, archive: bytes) -> httpx.Response:
+def post(
+    client: httpx.Client, board, archive: bytes, base_frame: str | None = None
+) -> httpx.Response:
     text = board if isinstance(board, str) else json.dumps(board)
-    return client.post(
-        "/calibrations",
-        files={"board": (None, text), "images": ("boards.zip", archive, "application/zip")},
-    )
+    files = {"board": (None, text), "images": ("boards.zip", archive, "application/zip")}
+    if base_frame is not None:
+        files["base_frame"] = (None, base_frame)
+    return client.post("/calibrations", files=files)
 
 
 @pytest.fixture(scope="module")
-def calibration(service, rig):
-    server, _ = service
-    _, square_mm, images = rig
+def archive(rig) -> bytes:
+    _, _, images = rig
     # side PNG, iso JPEG: both decoders; pairs by name, whatever the extension
     members = {f"side/{i:02d}.png": png(image) for i, image in enumerate(images["side"])}
     members |= {f"iso/{i:02d}.jpg": jpeg(image) for i, image in enumerate(images["iso"])}
     members["__MACOSX/side/._00.png"] = b"resource fork"
-    response = post(server.client, BOARD | {"square_mm": square_mm}, zip_of(members))
+    return zip_of(members)
+
+
+@pytest.fixture(scope="module")
+def calibration(service, rig, archive):
+    server, _ = service
+    _, square_mm, _ = rig
+    response = post(server.client, BOARD | {"square_mm": square_mm}, archive)
     assert response.status_code == 201, response.text
+    assert response.json()["base_frame"] is None
     return response
 
 
@@ -135,6 +144,45 @@ def test_a_run_on_the_calibration_alone_matches_the_truth(service, calibration):
     metadata["calibration_id"] = "no-such-calibration"
     unknown = server.post_experiment(folder, metadata=json.dumps(metadata))
     assert unknown.status_code == 422 and "calibration_id" in unknown.json()["detail"]
+
+
+def test_a_checkerboard_calibration_carries_its_base_frame_to_its_runs(
+    service, rig, archive, calibration
+):
+    """The same boards, their origin declared at (−2, 0, −3) mm: a world in which the clamp
+    stands there, as the calibration's base_frame says; its runs track as the first's."""
+    server, folder = service
+    _, square_mm, _ = rig
+    board = BOARD | {"square_mm": square_mm, "board_origin_mm": [-2.0, 0.0, -3.0]}
+    base_frame = {"R": np.eye(3).tolist(), "t_mm": [-2.0, 0.0, -3.0]}
+    for bad, field in (
+        ('{"R": [[1, 0, 0]], "t_mm": [0, 0, 0]}', "base_frame.R"),
+        ("{not json", "base_frame: Invalid JSON"),
+        # the clamp half a metre behind the side camera
+        (json.dumps(base_frame | {"t_mm": [-2.0, -500.0, -3.0]}), "base_frame: placed by it"),
+    ):
+        refused = post(server.client, board, archive, bad)
+        assert refused.status_code == 422 and field in refused.json()["detail"], refused.text
+    response = post(server.client, board, archive, json.dumps(base_frame))
+    assert response.status_code == 201, response.text
+    body = response.json()
+    assert body["base_frame"] == base_frame
+    assert server.client.get(server.url + response.headers["Location"]).json() == body
+
+    metadata = json.loads((folder / "metadata.json").read_text())
+    del metadata["cameras"]
+    tips, placed = [], []
+    for made in (response, calibration):
+        ids = {"calibration_id": made.json()["calibration_id"]}
+        posted = server.post_experiment(folder, metadata=json.dumps(metadata | ids))
+        assert posted.status_code == 202, posted.text
+        assert server.wait(posted.json()["job_id"])["status"] == "succeeded"
+        experiment = f"/experiments/{posted.json()['experiment_id']}"
+        track = server.client.get(f"{experiment}/track").json()
+        tips.append(np.array([f["tip_mm"] for f in track["frames"]]))
+        placed.append(server.client.get(experiment).json()["base_frame"])
+    assert placed == [{"source": "calibration", **base_frame}, None]
+    np.testing.assert_allclose(tips[0], tips[1], rtol=0, atol=1e-6)
 
 
 def test_too_few_boards_found_is_422_with_the_reason(service, rig):
