@@ -95,7 +95,10 @@ class BaseFrame:
 
     def place(self, cameras: Mapping[str, Camera]) -> dict[str, Camera]:
         """The cameras moved from their world into the base frame (the same pixels)."""
-        return rebase_cameras(cameras, self.R, self.t_mm)
+        # R is a rotation to ROTATION_ATOL, and so is each camera's; their product could
+        # drift past it, so the cameras are turned by the rotation nearest R
+        u, _, vt = np.linalg.svd(self.R)
+        return rebase_cameras(cameras, u @ vt, self.t_mm)
 
     def to_dict(self) -> dict[str, Any]:
         """SPEC §5's ``base_frame`` object: ``{"R": 3×3, "t_mm": [x, y, z]}``."""

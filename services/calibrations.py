@@ -46,7 +46,7 @@ from pipeline.camera import CalibrationError, Camera
 from pipeline.rig import BaseFrame
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
-from services.metadata import ANOTHER_WORLD, BaseFrameModel, check_in_front
+from services.metadata import BaseFrameModel, another_world, check_in_front
 from services.models import Calibration
 from services.runner import utcnow
 from services.uploads import UploadedFile
@@ -306,7 +306,7 @@ def _in_front(cameras: Mapping[str, Camera], base_frame: BaseFrame | None, field
         check_in_front(cameras if base_frame is None else base_frame.place(cameras))
     except CalibrationError as e:
         if base_frame is None:
-            raise Invalid(f"{field}: {e}; {ANOTHER_WORLD}") from None
+            raise Invalid(f"{field}: {e}; {another_world('base_frame')}") from None
         raise Invalid(f"base_frame: placed by it, {e}") from None
 
 

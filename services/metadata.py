@@ -297,12 +297,13 @@ def parse_metadata(raw: str | bytes) -> ExperimentMetadata:
         raise ValueError(validation_message(e)) from None
 
 
-#: what a run's cameras are told when the clamp is not in front of them, and no base frame moved
-#: them: the likeliest cause
-ANOTHER_WORLD = (
-    "cameras in a world of their own (anipose's is camera 1's frame) need base_frame or "
-    "base_points_px to say where the actuator stands in it"
-)
+def another_world(fields: str) -> str:
+    """The likeliest cause of cameras without the clamp in front of them, when no base frame
+    moved them; ``fields`` says what would have."""
+    return (
+        f"cameras in a world of their own (anipose's is camera 1's frame) need {fields} to say "
+        "where the actuator stands in it"
+    )
 
 
 def cameras_in_base_frame(
@@ -361,7 +362,7 @@ def cameras_in_base_frame(
         try:
             check_in_front(world)
         except CalibrationError as e:
-            raise ValueError(f"{e}; {ANOTHER_WORLD}") from None
+            raise ValueError(f"{e}; {another_world('base_frame or base_points_px')}") from None
         return dict(cameras), None
     placed = frame.place(world)
     try:

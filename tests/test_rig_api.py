@@ -105,7 +105,7 @@ def test_an_anipose_calibration_in_the_side_cameras_frame_with_its_base_frame(
     assert refused.status_code == 422
     detail = refused.json()["detail"]
     assert detail.startswith("anipose_toml: cameras.side: the base frame's origin is at depth 0")
-    assert "need base_frame or base_points_px" in detail
+    assert "need base_frame to say where the actuator stands" in detail
 
     imported = server.client.post(
         "/calibrations/anipose",

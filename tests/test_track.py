@@ -182,8 +182,18 @@ def test_track_csv_has_the_spec_columns_and_empty_cells_for_lost_frames(tmp_path
             ),
             "actuator.width_mm",
         ),
+        (
+            # the clamp half a metre behind the side camera
+            lambda f: (f / "metadata.json").write_text(
+                json.dumps(
+                    json.loads((f / "metadata.json").read_text())
+                    | {"base_frame": {"R": np.eye(3).tolist(), "t_mm": [0, -500, 0]}}
+                )
+            ),
+            "base_frame: placed by it, cameras.side: the base frame's origin is at depth",
+        ),
     ],
-    ids=["not-a-video", "empty-metadata", "bad-width"],
+    ids=["not-a-video", "empty-metadata", "bad-width", "base-frame-behind"],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, setup, message):
     import re
