@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline.actuator import Actuator
 from pipeline.calibration import rebase_cameras
-from pipeline.camera import ROTATION_ATOL, Camera
+from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
 from pipeline.kinematics import Helix, backbone
 from pipeline.tolerances import TOL
 from pipeline.triangulate import triangulate
@@ -107,6 +107,51 @@ class BaseFrame:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> BaseFrame:
         return cls(R=data["R"], t_mm=data["t_mm"])
+
+
+def check_common_view(side: Camera, iso: Camera) -> None:
+    """Refuse two cameras that see nothing in common, in whatever world they are given.
+
+    Where the actuator stands is not known yet (no base frame), but a stereo pair sees it in
+    front of both cameras and inside both images. The side camera's view is sampled (a grid of
+    its pixels, each at depths from ``TOL.common_view_depths_mm``); one sample that the iso
+    camera sees in front of it and inside its image is enough.
+
+    Raises
+    ------
+    CalibrationError
+        When no sample is seen by the iso camera.
+
+    Examples
+    --------
+    >>> from pipeline.camera import look_at
+    >>> side = look_at([0, -150, 0], [0, 0, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> iso = look_at([100, -100, 50], [0, 0, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> check_common_view(side, iso)
+    >>> away = look_at([0, -150, 0], [0, -300, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> check_common_view(side, away)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    pipeline.camera.CalibrationError: cameras.iso: what cameras.side sees is behind it or ...
+    """
+    w, h = side.image_size
+    n = TOL.common_view_grid
+    u, v = np.meshgrid(np.linspace(0, w, n), np.linspace(0, h, n))
+    xy = side.undistort(np.column_stack([u.ravel(), v.ravel()]))
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    low, high, count = TOL.common_view_depths_mm
+    depths = np.geomspace(low, high, count)
+    # camera coordinates at each depth, then the world: X = Rᵀ(x − t)
+    seen = (depths[:, None, None] * rays[None]).reshape(-1, 3)
+    points = (seen - side.t) @ side.R
+    px = iso.project(points)
+    iw, ih = iso.image_size
+    inside = (px[:, 0] >= 0) & (px[:, 0] <= iw) & (px[:, 1] >= 0) & (px[:, 1] <= ih)
+    if not inside.any():
+        raise CalibrationError(
+            "cameras.iso: what cameras.side sees is behind it or outside its image, from "
+            f"{low:g} mm to {high:g} mm away: the two cameras see nothing in common"
+        )
 
 
 def _clicks(

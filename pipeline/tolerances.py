@@ -167,6 +167,12 @@ class Tolerances:
     # a plane point nearer the clamp–tip line than this share of their distance leaves the
     # plane's normal to the clicks' noise
     base_points_min_plane_offset: float = 0.1
+    # two cameras see something in common when one of these samples of the side camera's
+    # view (a grid of n × n of its pixels, at depths geometric from 1 mm to 100 m, mm) falls
+    # in front of the iso camera and inside its image: spaced finely enough to catch any
+    # overlap a stereo rig that sees one actuator has
+    common_view_grid: int = 17
+    common_view_depths_mm: tuple[float, float, int] = (1.0, 1e5, 61)
 
 
 TOL = Tolerances()

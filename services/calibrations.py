@@ -10,9 +10,13 @@ defines (see :mod:`pipeline.calibration`), or anipose's (its first camera's fram
 optional ``base_frame`` (SPEC §5: ``{"R", "t_mm"}``, X_world = R·X_base + t_mm) says where the
 actuator stands in it; it is stored with the calibration, and every run on it moves the
 cameras by it into the base frame unless the run's metadata gives its own ``base_frame`` or
-``base_points_px``. A calibration takes no ``base_points_px``: clicks need a frame of the
-actuator at rest in both views, which checkerboard images and a calibration file lack; a run's
-metadata has its videos' first frames, and takes them there.
+``base_points_px``. Without one, a checkerboard's world is the base frame (the board's
+``base_pair`` stood at the clamp), checked to have the clamp in front of both cameras; an
+anipose file's is its first camera's, so it is only checked to have its two cameras see
+something in common, and each run on it says where the actuator stands (or is refused). A
+calibration takes no ``base_points_px``: clicks need a frame of the actuator at rest in both
+views, which checkerboard images and a calibration file lack; a run's metadata has its
+videos' first frames, and takes them there.
 
 **The ZIP.** Its top level holds two folders, ``side/`` and ``iso/``, of PNG or JPEG images;
 the two folders' images pair by sorted name (``side/03.png`` with the third of ``iso/``, so
@@ -43,7 +47,7 @@ from sqlalchemy.orm import Session
 
 from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera
-from pipeline.rig import BaseFrame
+from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
 from services.metadata import BaseFrameModel, another_world, check_in_front
@@ -299,9 +303,9 @@ def parse_base_frame(text: str | None) -> BaseFrame | None:
     return BaseFrame.from_dict(model.model_dump())
 
 
-def _in_front(cameras: Mapping[str, Camera], base_frame: BaseFrame | None, field: str) -> None:
-    """Refuse a calibration whose base frame (its world's origin without one) is not in front
-    of both cameras; ``field`` names what made the cameras."""
+def _check_placed(cameras: Mapping[str, Camera], base_frame: BaseFrame | None, field: str) -> None:
+    """Refuse a calibration that puts the clamp, its base frame's origin, behind a camera;
+    ``field`` names what made the cameras (their world is the base frame without one)."""
     try:
         check_in_front(cameras if base_frame is None else base_frame.place(cameras))
     except CalibrationError as e:
@@ -390,7 +394,7 @@ def create_calibration(
     except CalibrationError as e:
         raise Invalid(f"calibration: {_named(str(e), names)}") from None
     # the board's origin, or the base frame given, may put the actuator anywhere
-    _in_front(result.cameras, base_frame, "calibration")
+    _check_placed(result.cameras, base_frame, "calibration")
     report = {key: value for key, value in result.to_dict().items() if key != "cameras"}
     report = {
         "source": "checkerboard",
@@ -413,22 +417,32 @@ def import_anipose(
     The file's translations are read as mm and its cameras kept in its world frame
     (:func:`pipeline.calibration.cameras_from_anipose_toml`): anipose's is its first camera's.
     ``base_frame`` (SPEC §5, validated) says where the actuator stands in that world; without
-    it the file's world must be the base frame. ``report`` says it was imported
-    (``source: "anipose"``) and which tables were the side and iso cameras.
+    it, each run on the calibration says so (its metadata's ``base_frame`` or
+    ``base_points_px``), or its cameras must have the base frame as their world (checked
+    then). ``report`` says it was imported (``source: "anipose"``) and which tables were the
+    side and iso cameras.
 
     Raises
     ------
     Invalid
-        ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field, a
-        camera with the world origin behind it and no base frame); ``base_frame: …`` when the
-        base frame puts the clamp behind a camera.
+        ``anipose_toml: …`` with the file's fault (not TOML, no such camera, bad field, two
+        cameras that see nothing in common); ``base_frame: …`` when the base frame puts the
+        clamp behind a camera.
     """
     frame = None if base_frame is None else BaseFrame.from_dict(base_frame)
     try:
         cameras = cameras_from_anipose_toml(toml_text, side=side, iso=iso)
     except CalibrationError as e:
         raise Invalid(f"anipose_toml: {e}") from None
-    _in_front(cameras, frame, "anipose_toml")
+    if frame is None:
+        # the file's world is anipose's, its first camera's: where the actuator stands in it is
+        # for the runs to say (base_frame or base_points_px), and checked then
+        try:
+            check_common_view(cameras["side"], cameras["iso"])
+        except CalibrationError as e:
+            raise Invalid(f"anipose_toml: {e}") from None
+    else:
+        _check_placed(cameras, frame, "anipose_toml")
     return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso}, frame)
 
 

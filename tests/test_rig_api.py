@@ -6,6 +6,7 @@ frames and points are refused, naming the field, and store nothing."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 
@@ -91,53 +92,88 @@ def counts(database) -> tuple[int, int]:
         )
 
 
-def test_an_anipose_calibration_in_the_side_cameras_frame_with_its_base_frame(
-    service, metadata, in_base
-):
-    server, folder, _ = service
+@pytest.fixture(scope="module")
+def anipose(metadata) -> tuple[str, BaseFrame]:
+    """The run's true cameras as an anipose calibration.toml, in anipose's world (its first
+    camera's, the side camera's frame), and the base frame's pose in that world."""
     cameras = cameras_from_metadata(metadata["cameras"])
-    # anipose's world is its first camera's: the base frame stands at that camera's pose
     side = cameras["side"]
     base_frame = BaseFrame(R=side.R, t_mm=side.t)
-    toml = anipose_toml(in_world(base_frame, cameras))
+    return anipose_toml(in_world(base_frame, cameras)), base_frame
 
-    refused = server.client.post("/calibrations/anipose", json={"anipose_toml": toml})
-    assert refused.status_code == 422
-    detail = refused.json()["detail"]
-    assert detail.startswith("anipose_toml: cameras.side: the base frame's origin is at depth 0")
-    assert "need base_frame to say where the actuator stands" in detail
 
+def on(calibration: dict, metadata: dict) -> dict:
+    """The metadata with the calibration in place of its cameras (and their offset kept)."""
+    return {k: v for k, v in metadata.items() if k != "cameras"} | {
+        "calibration_id": calibration["calibration_id"],
+        "iso_offset_s": metadata["cameras"]["iso"]["offset_s"],
+    }
+
+
+def test_an_anipose_calibration_in_the_side_cameras_frame_with_its_base_frame(
+    service, metadata, in_base, anipose
+):
+    server, folder, _ = service
+    toml, base_frame = anipose
     imported = server.client.post(
         "/calibrations/anipose",
         json={"anipose_toml": toml, "base_frame": base_frame.to_dict()},
     )
     assert imported.status_code == 201, imported.text
     body = imported.json()
-    np.testing.assert_allclose(body["base_frame"]["R"], side.R, atol=1e-12)
+    np.testing.assert_allclose(body["base_frame"]["R"], base_frame.R, atol=1e-12)
     np.testing.assert_allclose(body["cameras"]["side"]["t"], [0, 0, 0], atol=1e-12)
     assert server.client.get(imported.headers["Location"].removeprefix("/api/v1")).json() == body
 
-    on_calibration = {k: v for k, v in metadata.items() if k != "cameras"}
-    on_calibration |= {
-        "calibration_id": body["calibration_id"],
-        "iso_offset_s": metadata["cameras"]["iso"]["offset_s"],
-    }
-    tips, experiment = run(server, folder, on_calibration)
+    tips, experiment = run(server, folder, on(body, metadata))
     assert experiment["base_frame"]["source"] == "calibration"
     np.testing.assert_allclose(tips, in_base, rtol=0, atol=SAME_MM)
 
     # the run's own base frame wins over the calibration's: here the calibration's is wrong
-    wrong = BaseFrame(R=side.R, t_mm=side.t + np.array([0.0, 0.0, 5.0]))
+    wrong = BaseFrame(R=base_frame.R, t_mm=base_frame.t_mm + np.array([0.0, 0.0, 5.0]))
     misplaced = server.client.post(
         "/calibrations/anipose", json={"anipose_toml": toml, "base_frame": wrong.to_dict()}
     ).json()
-    overridden = on_calibration | {
-        "calibration_id": misplaced["calibration_id"],
-        "base_frame": base_frame.to_dict(),
-    }
-    tips, experiment = run(server, folder, overridden)
+    tips, experiment = run(
+        server, folder, on(misplaced, metadata) | {"base_frame": base_frame.to_dict()}
+    )
     assert experiment["base_frame"]["source"] == "base_frame"
     np.testing.assert_allclose(tips, in_base, rtol=0, atol=SAME_MM)
+
+
+def test_an_anipose_calibration_and_the_clamp_and_rest_tip_clicked_in_both_views(
+    service, metadata, in_base, anipose
+):
+    server, folder, database = service
+    toml, _ = anipose
+    # without a base frame the file is taken as it is: its runs say where the actuator is
+    imported = server.client.post("/calibrations/anipose", json={"anipose_toml": toml})
+    assert imported.status_code == 201, imported.text
+    assert imported.json()["base_frame"] is None
+    unplaced = on(imported.json(), metadata)
+    before = counts(database)
+    refused = server.post_experiment(folder, metadata=json.dumps(unplaced))
+    assert refused.status_code == 422
+    detail = refused.json()["detail"]
+    assert detail.startswith("calibration_id: its cameras.side: the base frame's origin is at")
+    assert "need base_frame or base_points_px" in detail
+    assert counts(database) == before
+
+    cameras = cameras_from_metadata(metadata["cameras"])
+    actuator = Actuator.from_dict(metadata["actuator"])
+    rng = np.random.default_rng(10)
+    points = np.array([np.zeros(3), rest_tip_mm(actuator)])
+    clicks = {}
+    for view, camera in cameras.items():
+        clamp, tip = camera.project(points) + rng.uniform(-0.5, 0.5, (2, 2))
+        clicks[view] = {"clamp": clamp.tolist(), "tip": tip.tolist()}
+    tips, experiment = run(server, folder, unplaced | {"base_points_px": clicks | {"up": "side"}})
+    placed = experiment["base_frame"]
+    assert placed["source"] == "base_points_px"
+    side = cameras["side"]
+    assert np.linalg.norm(np.subtract(placed["t_mm"], side.t)) < 0.005 * DIAMETER_MM
+    rms = np.sqrt(np.mean(np.sum((tips - in_base) ** 2, axis=1)))
+    assert rms <= CLICKED_SHARE_OF_OD * DIAMETER_MM, rms
 
 
 def test_cameras_in_any_world_with_the_metadatas_base_frame(service, metadata, in_base):
@@ -150,28 +186,6 @@ def test_cameras_in_any_world_with_the_metadatas_base_frame(service, metadata, i
     tips, experiment = run(server, folder, moved)
     assert experiment["base_frame"] == {"source": "base_frame", **SOMEWHERE.to_dict()}
     np.testing.assert_allclose(tips, in_base, rtol=0, atol=SAME_MM)
-
-
-def test_the_clamp_and_rest_tip_clicked_in_both_views(service, metadata, in_base):
-    server, folder, _ = service
-    cameras = cameras_from_metadata(metadata["cameras"])
-    actuator = Actuator.from_dict(metadata["actuator"])
-    rng = np.random.default_rng(10)
-    points = np.array([np.zeros(3), rest_tip_mm(actuator)])
-    clicks = {}
-    for view, camera in cameras.items():
-        clamp, tip = camera.project(points) + rng.uniform(-0.5, 0.5, (2, 2))
-        clicks[view] = {"clamp": clamp.tolist(), "tip": tip.tolist()}
-    clicked = metadata | {
-        "cameras": as_metadata(in_world(SOMEWHERE, cameras), metadata["cameras"]),
-        "base_points_px": clicks | {"up": "side"},
-    }
-    tips, experiment = run(server, folder, clicked)
-    placed = experiment["base_frame"]
-    assert placed["source"] == "base_points_px"
-    assert np.linalg.norm(np.subtract(placed["t_mm"], SOMEWHERE.t_mm)) < 0.005 * DIAMETER_MM
-    rms = np.sqrt(np.mean(np.sum((tips - in_base) ** 2, axis=1)))
-    assert rms <= CLICKED_SHARE_OF_OD * DIAMETER_MM, rms
 
 
 def test_bad_base_frames_and_points_are_422_naming_the_field_and_store_nothing(service, metadata):
@@ -212,6 +226,21 @@ def test_bad_base_frames_and_points_are_422_naming_the_field_and_store_nothing(s
         assert message in response.json()["detail"], response.json()["detail"]
 
     toml = anipose_toml(in_world(SOMEWHERE, cameras))
+    facing_away = {
+        "side": cameras["side"],
+        "iso": dataclasses.replace(
+            cameras["iso"],
+            R=np.diag([-1.0, 1.0, -1.0]) @ cameras["iso"].R,
+            t=np.diag([-1.0, 1.0, -1.0]) @ cameras["iso"].t,
+        ),
+    }
+    response = server.client.post(
+        "/calibrations/anipose", json={"anipose_toml": anipose_toml(facing_away)}
+    )
+    assert response.status_code == 422
+    assert response.json()["detail"].startswith(
+        "anipose_toml: cameras.iso: what cameras.side sees is behind it"
+    )
     imports = [
         ({"base_frame": reflection}, "base_frame: Value error, R must be a rotation"),
         ({"base_frame": {"R": [[1, 0, 0]], "t_mm": [0, 0, 0]}}, "base_frame.R"),

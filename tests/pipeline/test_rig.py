@@ -14,7 +14,13 @@ from pipeline.actuator import Actuator
 from pipeline.calibration import rebase_cameras
 from pipeline.kinematics import backbone
 from pipeline.render import place_cameras
-from pipeline.rig import BaseFrame, base_frame_from_points, rest_helix, rest_tip_mm
+from pipeline.rig import (
+    BaseFrame,
+    base_frame_from_points,
+    check_common_view,
+    rest_helix,
+    rest_tip_mm,
+)
 
 ACTUATOR = Actuator(outer_diameter_mm=17.0, width_mm=1.0)
 #: the synthetic rig's cameras, in the base frame
@@ -167,3 +173,19 @@ def test_a_base_frame_must_be_a_rotation():
         BaseFrame(R=np.diag([1.0, 1.0, -1.0]), t_mm=[0, 0, 0])
     with pytest.raises(ValueError, match="shape"):
         BaseFrame(R=np.eye(3), t_mm=[0, 0])
+
+
+def test_two_cameras_see_something_in_common_in_any_world_or_are_refused():
+    from pipeline.camera import CalibrationError, look_at
+
+    def camera(eye, target):
+        return look_at(eye, target, [0, 0, 1], focal_px=900, image_size=(640, 480))
+
+    # side by side, their lines of sight diverging by 2°: closest behind both, views overlap
+    left = camera([-30, -150, 0], [-30 - 150 * np.tan(np.radians(1)), 0, 0])
+    right = camera([30, -150, 0], [30 + 150 * np.tan(np.radians(1)), 0, 0])
+    check_common_view(left, right)
+    check_common_view(camera([0, -150, 0], [0, 0, 0]), camera([0, 150, 0], [0, 0, 0]))
+    check_common_view(*(in_world(SOMEWHERE)[name] for name in ("side", "iso")))
+    with pytest.raises(CalibrationError, match="see nothing in common"):
+        check_common_view(camera([0, -150, 0], [0, 0, 0]), camera([0, -160, 0], [0, -300, 0]))
