@@ -19,9 +19,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
     EXPERIMENT_UPLOAD,
+    PREVIEW_UPLOAD,
     ExperimentCreated,
     ExperimentOut,
     FitOut,
@@ -45,6 +47,7 @@ from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
 from services.figures import comparison_figure_bytes
+from services.previews import first_frame_png
 from services.uploads import UploadError, read_multipart
 
 V1 = "/api/v1"
@@ -144,6 +147,26 @@ async def post_experiment(
         status_code=202,
         headers={"Location": f"{V1}/jobs/{job_id}"},
     )
+
+
+@router.post(
+    "/previews",
+    tags=["experiments"],
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"image/png": {}},
+            "description": "The video's first frame as the pipeline decodes it, at the "
+            "video's own size (u = column, v = row: SPEC §5's pixels)",
+        },
+        **errors(400, 401, 403, 413, 415, 422, 429, 503, 507),
+    },
+    openapi_extra=PREVIEW_UPLOAD,
+)
+async def post_preview(request: Request, services: ServicesDep, _token: WriteToken) -> Response:
+    """A video's first frame (multipart ``video``) as PNG, as the pipeline decodes it."""
+    data = await first_frame_png(request, services.settings.max_upload_bytes)
+    return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
 @router.get(
@@ -469,6 +492,7 @@ def create_app(services: Services) -> FastAPI:
     app.include_router(
         calibrations_router, responses=errors(400, 401, 403, 404, 413, 415, 422, 429, 503, 507)
     )
+    app.include_router(foxglove_router, responses=errors(401, 429, 503))
     app.include_router(web_router)
 
     @app.exception_handler(ex.ServiceError)

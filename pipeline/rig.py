@@ -25,21 +25,12 @@ import numpy as np
 from pipeline.actuator import Actuator
 from pipeline.calibration import rebase_cameras
 from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
-from pipeline.kinematics import Helix, backbone
+from pipeline.kinematics import backbone
+from pipeline.model import rest_helix
 from pipeline.tolerances import TOL
 from pipeline.triangulate import triangulate
 
 VIEWS = ("side", "iso")
-
-
-def rest_helix(actuator: Actuator) -> Helix:
-    """The actuator's backbone at rest: flat (v = 0), unrotated, as cut."""
-    return Helix(
-        inner_radius_mm=actuator.inner_radius_mm,
-        outer_radius_mm=actuator.outer_radius_mm,
-        coils=actuator.coils,
-        q=actuator.q,
-    )
 
 
 def rest_tip_mm(actuator: Actuator) -> np.ndarray:

@@ -13,12 +13,12 @@ from scipy.spatial.transform import Rotation
 from pipeline.actuator import Actuator
 from pipeline.calibration import rebase_cameras
 from pipeline.kinematics import backbone
+from pipeline.model import rest_helix
 from pipeline.render import place_cameras
 from pipeline.rig import (
     BaseFrame,
     base_frame_from_points,
     check_common_view,
-    rest_helix,
     rest_tip_mm,
 )
 
