@@ -87,6 +87,59 @@ class Tolerances:
     quality_max_rms_px: float = 2.0
     quality_max_lost_fraction: float = 0.10
 
+    # -- calibration refinement (pipeline.refine) --------------------------------------------
+    # σ of a tracked tip pixel, px: the marker tracker's 0.2–0.3 px, the markerless one's
+    # 0.5–1 px; every residual is divided by its σ so that pixels, millimetres and priors
+    # weigh alike
+    refine_pixel_sigma_px: float = 0.5
+    # robust loss on the residuals (in σ): soft_l1 is quadratic within f_scale σ and linear
+    # beyond, so a frame the tracker got wrong pulls the cameras as little as its distance
+    refine_loss: str = "soft_l1"
+    refine_loss_scale: float = 3.0
+    # the tip at rest triangulates to the rest geometry within this, mm: x and y are the cut
+    # spiral's and the clamp's (a tenth of a millimetre); z is loose, since a real strip sags
+    # under its own weight at rest (the paper's Fig. 13: a millimetre or so)
+    refine_rest_sigma_xy_mm: float = 0.1
+    refine_rest_sigma_z_mm: float = 1.0
+    # clicked clamp pixels (SPEC §5 base_points_px) are good to a couple of pixels, and the
+    # clamp centre is the origin to a couple of tenths of a millimetre
+    refine_click_sigma_px: float = 2.0
+    refine_clamp_sigma_mm: float = 0.2
+    # the weak prior on each camera parameter: a few times what a decent checkerboard
+    # calibration gets wrong (0.3°, 0.15 mm, 0.4 %), so the run, not the prior, decides
+    # wherever it can; the prior only fixes what reprojection cannot see (the whole rig
+    # turned, shifted or scaled)
+    refine_prior_rotation_deg: float = 1.0
+    refine_prior_translation_mm: float = 1.0
+    refine_prior_focal: float = 0.02
+    # bounds on the changes: past these the calibration is not slightly wrong but wrong, and
+    # the rig wants calibrating again (or base_frame / base_points_px), not refining
+    refine_max_rotation_deg: float = 3.0
+    refine_max_translation_mm: float = 3.0
+    refine_max_focal: float = 0.05
+    # a focal length is refined only when the run determines it to this (1σ, relative) with
+    # the poses marginalised: otherwise it trades against the camera's distance and the
+    # fit moves it along noise
+    refine_focal_max_sigma: float = 0.002
+    # a direction of the cameras' parameters is determined by the run when its information
+    # is this many times the prior's (its σ a third of the prior's or better); the
+    # refinement is applied only when the relative pose's 5 directions (and each freed
+    # focal's) are
+    refine_min_information: float = 9.0
+    # the prior on the directions the run does not determine is this many times the weak
+    # prior's information: they stay where the given cameras put them
+    refine_hold_weight: float = 1e4
+    # applied only when the reprojection RMS improves by this much, px, and this fraction:
+    # on a right calibration the fit of the noise takes off a few hundredths of a pixel
+    refine_min_gain_px: float = 0.2
+    refine_min_gain: float = 0.2
+    # frames needed, at rest and in all; frames used at most (evenly spaced over the motion;
+    # more add nothing but time)
+    refine_min_frames: int = 20
+    refine_min_rest_frames: int = 5
+    refine_max_frames: int = 400
+    refine_max_evaluations: int = 200
+
     # -- tracking --------------------------------------------------------------------------
     # marker: half-size of the search window around the predicted position once locked on,
     # px, to which the last frame's motion is added: a 5–8 px dot and a frame's change of
