@@ -6,7 +6,7 @@
    synthetic run of the 17 mm actuator at 1.5 V (``helixlab synth … --noise 2``). Timed: what
    ``helixlab track`` does between reading the metadata and writing its files —
    ``services.stages.track_camera`` for the side and then the iso video, then
-   ``pipeline.stereo.track_document`` — against the baseline of ``services.video.read_frames``
+   ``pipeline.stages.triangulate_document`` — against the baseline of ``services.video.read_frames``
    over the same two files, consumed and nothing else, in the same run; best of 3 each, the
    two interleaved. The figure is baseline time / tracking time, so 1 would mean tracking
    costs nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone over the
@@ -26,8 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.calibration import cameras_from_metadata
-from pipeline.stereo import track_document
+from pipeline.stages import triangulate_document
 from services.metadata import parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
 from services.video import probe_video, read_frames
@@ -71,15 +70,7 @@ def track(folder: Path) -> dict:
         camera: track_camera(folder / f"{camera}.mp4", camera, params["track"], lambda f: None)
         for camera in ("side", "iso")
     }
-    triangulate = params["triangulate"]
-    return track_document(
-        documents["side"],
-        documents["iso"],
-        cameras_from_metadata(cameras),
-        iso_offset_s=triangulate.iso_offset_s,
-        max_rms_px=triangulate.max_rms_px,
-        max_lost_fraction=triangulate.max_lost_fraction,
-    )
+    return triangulate_document(documents["side"], documents["iso"], params["triangulate"])
 
 
 def timed(function, *args) -> tuple[float, object]:

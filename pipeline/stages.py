@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -222,25 +223,74 @@ class TrackParams:
 @dataclass(frozen=True)
 class TriangulateParams:
     cameras: dict[str, Any]
+    #: the actuator's rest geometry places the tip: it anchors the refinement, scales the
+    #: quality gates to the image and checks the rig
+    actuator: dict[str, Any]
+    #: the tracking method, whose reprojection gate it is (``params.track.method``)
+    method: typing.Literal["marker", "markerless"] = "marker"
     iso_offset_s: float | None = None
-    max_rms_px: float = TOL.quality_max_rms_px
+    #: refine the cameras from the run itself (pipeline.refine) where that improves the fit
+    refine: bool = True
+    #: SPEC §5's clicked points; the clamp's hold the refinement's origin
+    base_points_px: dict[str, Any] | None = None
+    #: a fixed reprojection gate, px; None scales it to the image (TOL, per method)
+    max_rms_px: float | None = None
     max_lost_fraction: float = TOL.quality_max_lost_fraction
 
     def __post_init__(self) -> None:
         cameras_from_metadata(self.cameras)
+        Actuator.from_dict(self.actuator)
+        if self.base_points_px is not None:
+            for view in ("side", "iso"):
+                clamp = self.base_points_px.get(view, {}).get("clamp")
+                if clamp is not None and not (
+                    isinstance(clamp, list | tuple)
+                    and len(clamp) == 2
+                    and all(isinstance(v, int | float) and math.isfinite(v) for v in clamp)
+                ):
+                    raise ValueError(
+                        f"params.triangulate.base_points_px.{view}.clamp must be [u, v] px"
+                    )
+        if self.max_rms_px is not None and not self.max_rms_px > 0:
+            raise ValueError("params.triangulate.max_rms_px must be positive")
+        if not 0 <= self.max_lost_fraction <= 1:
+            raise ValueError("params.triangulate.max_lost_fraction must be 0 to 1")
+
+
+def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
+    """The clicked clamp of both views, or None when either is missing."""
+    if base_points_px is None:
+        return None
+    views = [base_points_px.get(view) for view in ("side", "iso")]
+    if not all(isinstance(v, Mapping) and v.get("clamp") is not None for v in views):
+        return None
+    return base_points_px
+
+
+def triangulate_document(
+    side_track: Mapping[str, Any], iso_track: Mapping[str, Any], params: TriangulateParams
+) -> dict[str, Any]:
+    """SPEC §6's track document of the two cameras' pixel tracks, as the stage makes it."""
+    return track_document(
+        side_track,
+        iso_track,
+        cameras_from_metadata(params.cameras),
+        iso_offset_s=params.iso_offset_s,
+        actuator=Actuator.from_dict(params.actuator),
+        method=params.method,
+        refine=params.refine,
+        base_points_px=_clamp_points(params.base_points_px),
+        max_rms_px=params.max_rms_px,
+        max_lost_fraction=params.max_lost_fraction,
+    )
 
 
 def run_triangulate(
     inputs: Mapping[str, Any], params: TriangulateParams, progress: Progress
 ) -> dict[str, bytes]:
     try:
-        document = track_document(
-            json.loads(inputs["side_track.json"]),
-            json.loads(inputs["iso_track.json"]),
-            cameras_from_metadata(params.cameras),
-            iso_offset_s=params.iso_offset_s,
-            max_rms_px=params.max_rms_px,
-            max_lost_fraction=params.max_lost_fraction,
+        document = triangulate_document(
+            json.loads(inputs["side_track.json"]), json.loads(inputs["iso_track.json"]), params
         )
     except ValueError as e:  # no onset to estimate the offset from, in one view or both
         raise StageFailed(str(e)) from None
@@ -248,9 +298,10 @@ def run_triangulate(
     return {"track.json": canonical_json(document), "track.csv": track_csv(document)}
 
 
+# 2: the calibration refinement, and gates per method and scaled to the image
 TRIANGULATE = Stage(
     "triangulate",
-    1,
+    2,
     TriangulateParams,
     ("side_track.json", "iso_track.json"),
     ("track.json", "track.csv"),

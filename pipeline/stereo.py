@@ -15,12 +15,19 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.actuator import Actuator
 from pipeline.camera import Camera
+from pipeline.refine import refine_cameras
+from pipeline.rig import rest_gates, rest_scale_px_per_mm
+from pipeline.tolerances import TOL
 from pipeline.tracking import Track
 from pipeline.triangulate import (
+    Quality,
+    Triangulation,
     align_to_reference,
     assess,
     estimate_offset,
+    rms_threshold_px,
     side_only,
     triangulate,
 )
@@ -83,14 +90,24 @@ def track_document(
     cameras: Mapping[str, Camera],
     *,
     iso_offset_s: float | None = None,
-    max_rms_px: float,
-    max_lost_fraction: float,
+    actuator: Actuator | None = None,
+    method: str = "marker",
+    refine: bool = False,
+    base_points_px: Mapping[str, Any] | None = None,
+    max_rms_px: float | None = None,
+    max_lost_fraction: float = TOL.quality_max_lost_fraction,
 ) -> dict[str, Any]:
     """SPEC §6's track document from the two cameras' pixel tracks.
 
     ``iso_offset_s`` None estimates the offset from the motion onsets (``iso_offset_estimated``
     says so). Frames are the side camera's; ``lost`` is a frame with no 3D tip at all;
     ``side_only`` a frame whose tip is the side-only reading (``tip_mm`` y is null).
+
+    With the ``actuator``, its rest geometry sets the quality gates' image scale (the
+    reprojection gate is :func:`pipeline.triangulate.rms_threshold_px` of ``method`` unless
+    ``max_rms_px`` fixes it), checks the rig (:func:`pipeline.rig.rest_gates`), and, with
+    ``refine``, anchors :func:`pipeline.refine.refine_cameras`, whose report is the
+    document's ``calibration_refinement`` and whose cameras, when it applied, triangulate.
     """
     side, iso = cameras["side"], cameras["iso"]
     t_side, side_px, side_conf, side_interp = _columns(side_track)
@@ -104,13 +121,34 @@ def track_document(
     conf_on_side = _nearest(t_side, t_iso + offset, iso_conf)
     interp_on_side = _nearest(t_side, t_iso + offset, iso_interp)
 
+    refinement = None
+    if actuator is not None and refine:
+        refinement = refine_cameras(
+            {"side": side, "iso": iso},
+            t_side,
+            side_px,
+            iso_on_side,
+            actuator,
+            base_points_px=base_points_px,
+        )
+        side, iso = refinement.cameras["side"], refinement.cameras["iso"]
     tri = triangulate(side, iso, side_px, iso_on_side)
     valid = tri.valid
     fallback = ~valid & np.isfinite(side_px).all(axis=1) & ~np.isfinite(iso_on_side).all(axis=1)
     plane = side_only(side, side_px[fallback]) if fallback.any() else np.zeros((0, 3))
     lost = ~valid & ~fallback
     lost_fraction = float(np.mean(~valid)) if len(valid) else 1.0
-    quality = assess(tri, lost_fraction, max_rms_px, max_lost_fraction)
+    quality = _quality(
+        tri,
+        lost_fraction,
+        cameras,
+        {"side": side, "iso": iso},
+        actuator,
+        method,
+        max_rms_px,
+        max_lost_fraction,
+        {"side": _first_found(side_track), "iso": _first_found(iso_track)},
+    )
 
     frames = []
     fallback_rows = iter(plane)
@@ -138,7 +176,7 @@ def track_document(
                 "side_only": bool(fallback[k] and tip is not None),
             }
         )
-    return {
+    document = {
         "frames": frames,
         "iso_offset_s": offset,
         "iso_offset_estimated": estimated,
@@ -148,6 +186,46 @@ def track_document(
             "iso": iso_track.get("timestamps_source"),
         },
     }
+    if actuator is not None:
+        document["calibration_refinement"] = (
+            refinement.to_dict()
+            if refinement is not None
+            else {"applied": False, "reason": "switched off (params.triangulate.refine: false)"}
+        )
+    return document
+
+
+def _first_found(track: Mapping[str, Any]) -> np.ndarray | None:
+    """The tip in the first frame of a camera's track in which it was found."""
+    return next((np.asarray(p, dtype=np.float64) for p in track["px"] if p is not None), None)
+
+
+def _quality(
+    tri: Triangulation,
+    lost_fraction: float,
+    given: Mapping[str, Camera],
+    used: Mapping[str, Camera],
+    actuator: Actuator | None,
+    method: str,
+    max_rms_px: float | None,
+    max_lost_fraction: float,
+    first_px: Mapping[str, np.ndarray | None],
+) -> Quality:
+    """The quality gates: scaled to the image by the actuator's rest geometry when it is
+    known, with the rig's sanity check on the cameras as given."""
+    if actuator is None:
+        threshold = TOL.quality_max_rms_px if max_rms_px is None else max_rms_px
+        return assess(tri, lost_fraction, threshold, max_lost_fraction)
+    if max_rms_px is None:
+        scale = rest_scale_px_per_mm(actuator, {"side": used["side"], "iso": used["iso"]})
+        strip_px = actuator.width_mm * float(np.mean(list(scale.values())))
+        threshold = rms_threshold_px(method, strip_px)
+        fraction = threshold / strip_px if math.isfinite(strip_px) and strip_px > 0 else math.nan
+        basis = f"{fraction:.2g} of the strip's {strip_px:.3g} px width, {method} tracking"
+    else:
+        threshold, basis = max_rms_px, "set by params.triangulate.max_rms_px"
+    more = rest_gates(actuator, {"side": given["side"], "iso": given["iso"]}, first_px)
+    return assess(tri, lost_fraction, threshold, max_lost_fraction, rms_basis=basis, more=more)
 
 
 def track_csv(document: Mapping[str, Any]) -> bytes:

@@ -83,9 +83,28 @@ class Tolerances:
     # a DLT solution whose homogeneous weight is below this (relative) is at infinity:
     # parallel rays, nothing to triangulate
     triangulation_min_weight: float = 1e-12
-    # quality gates of a triangulated track (SPEC §6 `quality`)
+    # quality gates of a triangulated track (SPEC §6 `quality`), which decide what enters
+    # the science. The reprojection gate scales with the image: a fraction of the strip's
+    # width at the tip's rest in pixels (25–30 px at 640×480 for the paper's spirals, twice
+    # that at 1280×720), per method. Marker: a centroid is good to 0.1–0.3 px, a third of a
+    # pixel through a codec, so 0.08 of the width (2 px at 640×480) leaves several times the
+    # noise and still fails a marker captured by a same-coloured lead (rays tens of px
+    # apart). Markerless: surfaces tracked within 1 % of the diameter reproject at 2.1–2.4 px
+    # on blurred, flickering or shiny footage at 640×480 (issue 10); 0.16 of the width
+    # (4 px) passes them, while a 2 % error (the target's limit) is 8–9 px of disagreement
+    quality_rms_strip_fraction_marker: float = 0.08
+    quality_rms_strip_fraction_markerless: float = 0.16
+    # never below this, px: under a pixel the gate would measure the codec, not the tracker
+    quality_rms_floor_px: float = 1.0
+    # the fixed gate, px, where the image scale is not known (no actuator given)
     quality_max_rms_px: float = 2.0
-    quality_max_lost_fraction: float = 0.10
+    # issue 10's target for lost frames
+    quality_max_lost_fraction: float = 0.05
+    # the rig's sanity check: the track's first found tip may be this fraction of the outer
+    # diameter (in pixels, at the rest tip) from where the rig puts the tip at rest. A strip
+    # sagging a millimetre or two under its own weight stays well inside (6–12 % of 17 mm);
+    # cameras in another world frame, or a base frame off by several millimetres, do not
+    quality_rest_max_fraction_of_diameter: float = 0.25
 
     # -- calibration refinement (pipeline.refine) --------------------------------------------
     # σ of a tracked tip pixel, px: the marker tracker's 0.2–0.3 px, the markerless one's

@@ -14,6 +14,7 @@ Pixel tracks are ``(N, 2)`` arrays with NaN rows for frames where the tip was lo
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -357,6 +358,39 @@ def side_only(side: Camera, side_px: Any, plane_y_mm: float = 0.0) -> np.ndarray
 
 
 @dataclass(frozen=True)
+class Gate:
+    """One quality gate's verdict: its measured value against its threshold.
+
+    Attributes
+    ----------
+    name : str
+        ``reprojection_rms_px``, ``lost_fraction``, ``rest_tip_side_px``, ``rest_tip_iso_px``.
+    value, threshold : float
+        In the gate's unit (px, or a fraction); the gate passes when value ≤ threshold.
+        A value of NaN (nothing to measure) fails.
+    reason : str
+        One sentence saying why it failed; empty when it passed.
+    """
+
+    name: str
+    value: float
+    threshold: float
+    reason: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return not self.reason
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "value": self.value if math.isfinite(self.value) else None,
+            "threshold": self.threshold,
+            "passed": self.passed,
+        }
+
+
+@dataclass(frozen=True)
 class Quality:
     """SPEC §6's ``quality`` object of a track.
 
@@ -369,12 +403,15 @@ class Quality:
     passed : bool
     reasons : list of str
         Why it did not pass, one sentence per gate failed; empty when it passed.
+    gates : tuple of Gate
+        Every gate applied, passed or not.
     """
 
     reprojection_rms_px: float
     lost_fraction: float
     passed: bool
     reasons: list[str]
+    gates: tuple[Gate, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form; NaN is written as ``None``."""
@@ -384,6 +421,7 @@ class Quality:
             "lost_fraction": self.lost_fraction,
             "passed": self.passed,
             "reasons": list(self.reasons),
+            "gates": [gate.to_dict() for gate in self.gates],
         }
 
 
@@ -392,6 +430,9 @@ def assess(
     lost_fraction: float,
     rms_threshold_px: float = TOL.quality_max_rms_px,
     max_lost_fraction: float = TOL.quality_max_lost_fraction,
+    *,
+    rms_basis: str = "",
+    more: Sequence[Gate] = (),
 ) -> Quality:
     """Apply the quality gates to a triangulated track.
 
@@ -401,9 +442,15 @@ def assess(
     lost_fraction : float
         Fraction of frames lost in tracking, 0–1.
     rms_threshold_px : float, px
-        The largest reprojection RMS that passes.
+        The largest reprojection RMS that passes (:func:`rms_threshold_px` gives it from the
+        image scale).
     max_lost_fraction : float
         The largest fraction of lost frames that passes.
+    rms_basis : str
+        What ``rms_threshold_px`` stands for, for the reason (e.g. ``"0.08 of the strip's
+        25.6 px width, marker tracking"``).
+    more : sequence of Gate
+        Gates measured elsewhere (the rig's sanity check: :func:`pipeline.rig.rest_gates`).
 
     Returns
     -------
@@ -415,19 +462,62 @@ def assess(
     ...     [x, 0, 150], (640, 480)) for x in (0, 50)], np.full((7, 2), np.nan),
     ...     np.full((7, 2), np.nan))
     >>> assess(nothing, 1.0).reasons
-    ['no frame was triangulated', '100 % of frames lost, more than 10 %']
+    ['no frame was triangulated', '100 % of frames lost, more than 5 %']
     """
     lost = float(lost_fraction)
     if not 0.0 <= lost <= 1.0:
         raise ValueError(f"lost_fraction must be in [0, 1], got {lost_fraction}")
     rms = triangulation.reprojection_rms_px
-    reasons = []
+    basis = f" ({rms_basis})" if rms_basis else ""
     if math.isnan(rms):
-        reasons.append("no frame was triangulated")
+        rms_reason = "no frame was triangulated"
     elif rms > rms_threshold_px:
-        reasons.append(f"reprojection RMS {rms:.3g} px is over {rms_threshold_px:g} px")
-    if lost > max_lost_fraction:
-        reasons.append(
-            f"{100 * lost:.3g} % of frames lost, more than {100 * max_lost_fraction:.3g} %"
-        )
-    return Quality(reprojection_rms_px=rms, lost_fraction=lost, passed=not reasons, reasons=reasons)
+        rms_reason = f"reprojection RMS {rms:.3g} px is over {rms_threshold_px:.3g} px{basis}"
+    else:
+        rms_reason = ""
+    lost_reason = (
+        f"{100 * lost:.3g} % of frames lost, more than {100 * max_lost_fraction:.3g} %"
+        if lost > max_lost_fraction
+        else ""
+    )
+    gates = (
+        Gate("reprojection_rms_px", rms, float(rms_threshold_px), rms_reason),
+        Gate("lost_fraction", lost, float(max_lost_fraction), lost_reason),
+        *more,
+    )
+    reasons = [gate.reason for gate in gates if gate.reason]
+    return Quality(
+        reprojection_rms_px=rms,
+        lost_fraction=lost,
+        passed=not reasons,
+        reasons=reasons,
+        gates=gates,
+    )
+
+
+def rms_threshold_px(method: str, strip_px: float) -> float:
+    """The reprojection gate of a track, px: a fraction of the strip's width in the image.
+
+    Parameters
+    ----------
+    method : {"marker", "markerless"}
+    strip_px : float, px
+        The strip's width at the tip's rest, in the image (``width_mm`` times
+        :func:`pipeline.rig.rest_scale_px_per_mm`, the mean of both views).
+
+    Returns
+    -------
+    float, px
+        ``TOL.quality_rms_strip_fraction_<method>`` of ``strip_px``, at least
+        ``TOL.quality_rms_floor_px``; ``TOL.quality_max_rms_px`` when the scale is unknown.
+
+    >>> rms_threshold_px("marker", 25.0), rms_threshold_px("markerless", 25.0)
+    (2.0, 4.0)
+    """
+    fraction = {
+        "marker": TOL.quality_rms_strip_fraction_marker,
+        "markerless": TOL.quality_rms_strip_fraction_markerless,
+    }[method]
+    if not (math.isfinite(strip_px) and strip_px > 0):
+        return TOL.quality_max_rms_px
+    return max(TOL.quality_rms_floor_px, fraction * strip_px)

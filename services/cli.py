@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import NoReturn
 
 from pipeline.actuator import Actuator
-from pipeline.calibration import cameras_from_metadata
 from pipeline.fit import FailedFit, check_track, fit_trajectory
 from pipeline.kinematics import MODELS
 from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
-from pipeline.stereo import track_csv, track_document
+from pipeline.stages import triangulate_document
+from pipeline.stereo import track_csv
 from services import service_cli, synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
 from services.metadata import parse_metadata, stage_defaults
@@ -102,15 +102,7 @@ def run_track(args: argparse.Namespace) -> None:
         camera: track_camera(Path(path), camera, params["track"], lambda fraction: None)
         for camera, path in (("side", args.side), ("iso", args.iso))
     }
-    triangulate = params["triangulate"]
-    document = track_document(
-        documents["side"],
-        documents["iso"],
-        cameras_from_metadata(cameras),
-        iso_offset_s=triangulate.iso_offset_s,
-        max_rms_px=triangulate.max_rms_px,
-        max_lost_fraction=triangulate.max_lost_fraction,
-    )
+    document = triangulate_document(documents["side"], documents["iso"], params["triangulate"])
     write_folder(
         args.out, {"track.csv": track_csv(document), "track.json": canonical_json(document)}
     )

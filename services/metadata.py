@@ -240,6 +240,8 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
         },
         "triangulate": {
             "cameras": cameras,
+            "actuator": actuator,
+            "method": tracking.method,
             "iso_offset_s": None if iso_offset is None else float(iso_offset),
         },
         "fit": {"voltage_v": metadata.voltage_v, "onset_s": metadata.onset_s},
