@@ -428,7 +428,13 @@ def refine_cameras(
     )
     deltas = deltas_of(solution.x)
     refined = {view: _moved(given[view], deltas[k]) for k, view in enumerate(VIEWS)}
-    after = triangulate(refined["side"], refined["iso"], side_px, iso_px).reprojection_rms_px
+    tri_after = triangulate(refined["side"], refined["iso"], side_px, iso_px)
+    after = tri_after.reprojection_rms_px
+    # a calibration error moves every frame's rays; frames the refined cameras still do not
+    # explain are frames the tracker got wrong (a same-coloured lead, a far blob), and a
+    # refinement fitted around them must not make the track look good
+    errors = tri_after.combined_error_px[tri_after.valid]
+    outliers = float(np.mean(errors > TOL.refine_outlier_px)) if errors.size else 1.0
     changes = {
         view: _change(given[view], refined[view], bool(freed_focal[k]), focal_sigma[k])
         for k, view in enumerate(VIEWS)
@@ -443,6 +449,12 @@ def refine_cameras(
         reason = (
             "a camera parameter reached the refinement's bound: the calibration is off by "
             "more than a refinement may change"
+        )
+    elif outliers > TOL.refine_max_outlier_fraction:
+        reason = (
+            f"{100 * outliers:.3g} % of the frames stay over {TOL.refine_outlier_px:g} px "
+            "with the refined cameras: the track disagrees with itself, not with the "
+            "calibration"
         )
     elif not (
         before - after >= TOL.refine_min_gain_px and after <= (1 - TOL.refine_min_gain) * before

@@ -108,6 +108,9 @@ def track_document(
     ``max_rms_px`` fixes it), checks the rig (:func:`pipeline.rig.rest_gates`), and, with
     ``refine``, anchors :func:`pipeline.refine.refine_cameras`, whose report is the
     document's ``calibration_refinement`` and whose cameras, when it applied, triangulate.
+    Markerless tracks are not refined from: each view's tip is the end of the strip as that
+    view sees it, up to a strip's width from the other's (1–2 px of disagreement on a right
+    calibration), which a refinement would take for a calibration error.
     """
     side, iso = cameras["side"], cameras["iso"]
     t_side, side_px, side_conf, side_interp = _columns(side_track)
@@ -121,9 +124,17 @@ def track_document(
     conf_on_side = _nearest(t_side, t_iso + offset, iso_conf)
     interp_on_side = _nearest(t_side, t_iso + offset, iso_interp)
 
-    refinement = None
-    if actuator is not None and refine:
-        refinement = refine_cameras(
+    refinement: dict[str, Any] = {
+        "applied": False,
+        "reason": "switched off (params.triangulate.refine: false)",
+    }
+    if actuator is not None and refine and method == "markerless":
+        refinement["reason"] = (
+            "markerless tips are where each view sees the strip's end, not one point seen "
+            "twice, so they cannot tell a calibration error from the views' disagreement"
+        )
+    elif actuator is not None and refine:
+        refined = refine_cameras(
             {"side": side, "iso": iso},
             t_side,
             side_px,
@@ -131,7 +142,8 @@ def track_document(
             actuator,
             base_points_px=base_points_px,
         )
-        side, iso = refinement.cameras["side"], refinement.cameras["iso"]
+        side, iso = refined.cameras["side"], refined.cameras["iso"]
+        refinement = refined.to_dict()
     tri = triangulate(side, iso, side_px, iso_on_side)
     valid = tri.valid
     fallback = ~valid & np.isfinite(side_px).all(axis=1) & ~np.isfinite(iso_on_side).all(axis=1)
@@ -187,11 +199,7 @@ def track_document(
         },
     }
     if actuator is not None:
-        document["calibration_refinement"] = (
-            refinement.to_dict()
-            if refinement is not None
-            else {"applied": False, "reason": "switched off (params.triangulate.refine: false)"}
-        )
+        document["calibration_refinement"] = refinement
     return document
 
 

@@ -152,6 +152,11 @@ class Tolerances:
     # on a right calibration the fit of the noise takes off a few hundredths of a pixel
     refine_min_gain_px: float = 0.2
     refine_min_gain: float = 0.2
+    # a frame whose reprojection error stays over this with the refined cameras (6 σ of a
+    # tracked pixel) is one the tracker got wrong; past this share of such frames the
+    # refinement is not applied, so that the reprojection gate still sees them
+    refine_outlier_px: float = 3.0
+    refine_max_outlier_fraction: float = 0.02
     # frames needed, at rest and in all; frames used at most (evenly spaced over the motion;
     # more add nothing but time)
     refine_min_frames: int = 20

@@ -292,6 +292,9 @@ def test_a_jump_to_a_far_blob_fails_the_reprojection_gate(run):
     document = broken.stage()
     assert not gates(document)["reprojection_rms_px"]["passed"]
     assert any(r.startswith("reprojection RMS") for r in document["quality"]["reasons"])
+    # the refinement does not fit the cameras around the frames the tracker got wrong
+    report = document["calibration_refinement"]
+    assert not report["applied"], report["reason"]
 
 
 def test_markerless_has_a_wider_reprojection_gate_than_marker(run):
@@ -325,3 +328,16 @@ def test_the_verdicts_do_not_depend_on_the_image_size(tmp_path):
     assert all(verdicts["small"][0].values())
     assert not verdicts["small"][1]["reprojection_rms_px"]
     assert verdicts["large thresholds"] == pytest.approx(ratio * verdicts["small thresholds"])
+
+
+def test_markerless_tracks_are_not_refined_from(tmp_path):
+    """A markerless tip is the strip's end as each view sees it: on a right calibration the
+    views disagree by a pixel or two, which a refinement would take for a calibration error
+    (it moved the cameras 0.6 mm and the tips 0.25 mm on this run)."""
+    run = render(tmp_path, 8.5, "--method", "markerless", "--noise", "2")
+    document = run.stage()
+    report = document["calibration_refinement"]
+    assert not report["applied"] and report["reason"].startswith("markerless tips are")
+    tips = np.array([f["tip_mm"] or [math.nan] * 3 for f in document["frames"]], dtype=float)
+    assert run.error_percent(tips) <= 2.0
+    assert document["quality"]["passed"], document["quality"]

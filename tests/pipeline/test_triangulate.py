@@ -16,11 +16,13 @@ from pipeline.fit import OnsetNotFoundError
 from pipeline.kinematics import backbone
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 from pipeline.triangulate import (
+    Gate,
     Quality,
     Triangulation,
     align_to_reference,
     assess,
     estimate_offset,
+    rms_threshold_px,
     side_only,
     triangulate,
 )
@@ -307,11 +309,16 @@ def made(errors_px: list[float]) -> Triangulation:
 
 def test_quality_passes_a_good_track():
     quality = assess(made([0.3, 0.4, 0.5]), lost_fraction=0.02)
+    rms = math.sqrt((0.09 + 0.16 + 0.25) / 3)
     assert quality == Quality(
-        reprojection_rms_px=pytest.approx(math.sqrt((0.09 + 0.16 + 0.25) / 3)),
+        reprojection_rms_px=pytest.approx(rms),
         lost_fraction=0.02,
         passed=True,
         reasons=[],
+        gates=(
+            Gate("reprojection_rms_px", pytest.approx(rms), 2.0),
+            Gate("lost_fraction", 0.02, 0.05),
+        ),
     )
 
 
@@ -320,21 +327,32 @@ def test_quality_gates_give_their_reasons():
     assert not quality.passed
     assert quality.reasons == [
         "reprojection RMS 3.1 px is over 2 px",
-        "14 % of frames lost, more than 10 %",
+        "14 % of frames lost, more than 5 %",
     ]
     assert quality.to_dict() == {
         "reprojection_rms_px": pytest.approx(3.1),
         "lost_fraction": 0.14,
         "passed": False,
         "reasons": quality.reasons,
+        "gates": [
+            {
+                "name": "reprojection_rms_px",
+                "value": pytest.approx(3.1),
+                "threshold": 2.0,
+                "passed": False,
+            },
+            {"name": "lost_fraction", "value": 0.14, "threshold": 0.05, "passed": False},
+        ],
     }
 
 
 def test_quality_thresholds_are_parameters_and_strict():
-    assert assess(made([2.0]), lost_fraction=0.10).passed
-    quality = assess(made([1.2]), 0.05, rms_threshold_px=1.0, max_lost_fraction=0.025)
+    assert assess(made([2.0]), lost_fraction=0.05).passed
+    quality = assess(
+        made([1.2]), 0.05, rms_threshold_px=1.0, max_lost_fraction=0.025, rms_basis="fixed"
+    )
     assert quality.reasons == [
-        "reprojection RMS 1.2 px is over 1 px",
+        "reprojection RMS 1.2 px is over 1 px (fixed)",
         "5 % of frames lost, more than 2.5 %",
     ]
     nothing = assess(made([np.nan, np.nan]), lost_fraction=1.0)
@@ -342,3 +360,23 @@ def test_quality_thresholds_are_parameters_and_strict():
     assert nothing.reasons[0] == "no frame was triangulated"
     with pytest.raises(ValueError, match=r"lost_fraction must be in \[0, 1\]"):
         assess(made([1.0]), lost_fraction=1.5)
+
+
+def test_more_gates_join_the_verdict():
+    sanity = Gate("rest_tip_side_px", 80.0, 40.0, "side: the rig is off")
+    quality = assess(made([0.3]), 0.0, more=[sanity])
+    assert not quality.passed and quality.reasons == ["side: the rig is off"]
+    assert quality.to_dict()["gates"][-1] == {
+        "name": "rest_tip_side_px",
+        "value": 80.0,
+        "threshold": 40.0,
+        "passed": False,
+    }
+
+
+@pytest.mark.parametrize(("method", "fraction"), [("marker", 0.08), ("markerless", 0.16)])
+def test_the_reprojection_gate_is_a_share_of_the_strip_in_the_image(method, fraction):
+    for strip_px in (25.0, 50.0, 100.0):
+        assert rms_threshold_px(method, strip_px) == pytest.approx(fraction * strip_px)
+    assert rms_threshold_px(method, 3.0) == 1.0  # the floor
+    assert rms_threshold_px(method, math.nan) == 2.0  # no scale: the fixed gate
