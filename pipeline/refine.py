@@ -184,6 +184,27 @@ def _change(given: Camera, refined: Camera, freed: bool, sigma: float) -> Camera
     )
 
 
+def _robust(residual: np.ndarray, jacobian: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel residuals (in σ) through the robust loss, and their Jacobian.
+
+    The loss is on the pixels alone, not on the priors (scipy's ``loss`` would flatten a
+    prior pulled far too, and let the cameras run to their bounds around a tracker's bad
+    stretch): each residual r becomes sign(r)·√ρ(r²), whose square is the loss, with
+    ρ(z) = c²·ln(1 + z/c²) (Cauchy) or 2c²·(√(1 + z/c²) − 1) (soft L1), c =
+    ``TOL.refine_loss_scale``; its derivative is ρ'(r²)·r/√ρ(r²).
+    """
+    c2 = TOL.refine_loss_scale**2
+    z = residual**2 / c2
+    if TOL.refine_loss == "cauchy":
+        rho, slope = c2 * np.log1p(z), 1.0 / (1.0 + z)
+    else:
+        rho, slope = 2 * c2 * (np.sqrt(1.0 + z) - 1.0), 1.0 / np.sqrt(1.0 + z)
+    root = np.sqrt(rho)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(root > 0, slope * np.abs(residual) / root, 1.0)
+    return np.sign(residual) * root, jacobian * scale[:, :, None]
+
+
 def _rest_sigma() -> np.ndarray:
     xy, z = TOL.refine_rest_sigma_xy_mm, TOL.refine_rest_sigma_z_mm
     return np.array([xy, xy, z])
@@ -220,7 +241,9 @@ class _Problem:
     #: the parameter prior's square root, in units of the prior σ (2·PER_CAMERA, 2·PER_CAMERA)
     prior_root: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(2 * PER_CAMERA))
 
-    def evaluate(self, deltas: np.ndarray, *, prior: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(
+        self, deltas: np.ndarray, *, prior: bool = True, robust: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (K,) and their Jacobian (K, 2·PER_CAMERA) at the increments (2, PER_CAMERA)."""
         moved = [_moved(c, d) for c, d in zip(self.cameras, deltas, strict=True)]
         X = triangulate(moved[0], moved[1], self.observed[:, 0], self.observed[:, 1]).tip_mm
@@ -243,6 +266,8 @@ class _Problem:
         normal = np.einsum("mri,mrj->mij", d_point, d_point)
         dX = -np.linalg.solve(normal, np.einsum("mri,mrj->mij", d_point, d_theta))
         J = d_theta + d_point @ dX
+        if robust:
+            residual, J = _robust(residual, J)
         residuals, jacobian = [residual.ravel()], [J.reshape(-1, 2 * PER_CAMERA)]
         sigma = _rest_sigma()[:, None]
         residuals.append((X[self.rest].mean(axis=0) - self.rest_tip) / sigma[:, 0])
@@ -372,7 +397,7 @@ def refine_cameras(
 
     # what the run determines: the information the data and the rest geometry give on the
     # cameras' parameters, in units of the prior's (whose own is the identity)
-    J = problem.evaluate(zero, prior=False)[1] * np.tile(_prior_sigma(), 2)
+    J = problem.evaluate(zero, prior=False, robust=False)[1] * np.tile(_prior_sigma(), 2)
     information = J.T @ J
     # each focal length's, the poses marginalised with their prior
     with_pose_prior = information + np.diag(np.tile([1.0] * POSE + [0.0], 2))
@@ -420,8 +445,6 @@ def refine_cameras(
         np.zeros(int(free.sum())),
         jac=lambda z: evaluate(z)[1][:, free],
         bounds=(-bound, bound),
-        loss=TOL.refine_loss,
-        f_scale=TOL.refine_loss_scale,
         x_scale=np.tile(_prior_sigma(), 2)[free],
         method="trf",
         max_nfev=TOL.refine_max_evaluations,

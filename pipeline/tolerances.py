@@ -111,9 +111,11 @@ class Tolerances:
     # 0.5–1 px; every residual is divided by its σ so that pixels, millimetres and priors
     # weigh alike
     refine_pixel_sigma_px: float = 0.5
-    # robust loss on the residuals (in σ): soft_l1 is quadratic within f_scale σ and linear
-    # beyond, so a frame the tracker got wrong pulls the cameras as little as its distance
-    refine_loss: str = "soft_l1"
+    # robust loss on the pixel residuals (in σ), not on the priors: Cauchy is quadratic
+    # within f_scale σ and its pull fades beyond, so a stretch of frames the tracker got
+    # wrong does not drag the cameras (soft L1, whose pull stays, took a correct calibration
+    # to its bounds around a quarter of the frames on a far blob)
+    refine_loss: str = "cauchy"
     refine_loss_scale: float = 3.0
     # the tip at rest triangulates to the rest geometry within this, mm: x and y are the cut
     # spiral's and the clamp's (a tenth of a millimetre); z is loose, since a real strip sags
