@@ -245,11 +245,44 @@ class TrackFrame(BaseModel):
     side_only: bool
 
 
+class Gate(BaseModel):
+    name: str = Field(description="reprojection_rms_px, lost_fraction, rest_tip_side_px, …")
+    value: float | None = Field(description="null when there was nothing to measure")
+    threshold: float
+    passed: bool
+
+
 class Quality(BaseModel):
     reprojection_rms_px: float | None
     lost_fraction: float
     passed: bool
     reasons: list[str]
+    gates: list[Gate] = Field(default=[], description="every gate applied, passed or not")
+
+
+class CameraChange(BaseModel):
+    rotation_deg: float
+    translation_mm: tuple[float, float, float]
+    translation_norm_mm: float
+    focal_percent: float
+    focal_freed: bool
+    focal_sigma_percent: float | None
+
+
+class CalibrationRefinement(BaseModel):
+    """What the triangulate stage's calibration refinement did (pipeline.refine)."""
+
+    applied: bool
+    reason: str
+    rms_before_px: float | None = None
+    rms_after_px: float | None = None
+    changes: dict[str, CameraChange] = {}
+    determined_directions: int | None = None
+    rest_frames: int | None = None
+    frames: int | None = None
+    cameras: dict[str, dict[str, Any]] | None = Field(
+        default=None, description="the refined cameras (SPEC §5), when applied"
+    )
 
 
 class TrackOut(BaseModel):
@@ -260,6 +293,7 @@ class TrackOut(BaseModel):
     iso_offset_estimated: bool
     quality: Quality
     timestamps_source: dict[str, str | None]
+    calibration_refinement: CalibrationRefinement | None = None
 
 
 class ReconstructionFrame(BaseModel):

@@ -22,6 +22,7 @@ from pipeline.camera import Camera
 from pipeline.refine import refine_cameras
 from pipeline.rig import rest_scale_px_per_mm, rest_tip_mm
 from pipeline.stages import TRIANGULATE, params_from_dict, run_triangulate
+from pipeline.tolerances import TOL
 from pipeline.triangulate import triangulate
 from services import cli
 from services.metadata import parse_metadata, stage_defaults
@@ -150,6 +151,10 @@ def test_a_slightly_wrong_calibration_is_refined_to_half_a_percent(run, seed):
     for view in ("side", "iso"):
         change = refinement.changes[view]
         assert 0 < change.rotation_deg < 1.0 and np.linalg.norm(change.translation_mm) < 1.0
+        # a narrow view of a small motion does not tell a focal length from the camera's
+        # distance: the focal lengths are held, and the report says how poorly determined
+        assert not change.focal_freed and change.focal_percent == 0.0
+        assert change.focal_sigma_percent > 100 * TOL.refine_focal_max_sigma
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -341,3 +346,16 @@ def test_markerless_tracks_are_not_refined_from(tmp_path):
     tips = np.array([f["tip_mm"] or [math.nan] * 3 for f in document["frames"]], dtype=float)
     assert run.error_percent(tips) <= 2.0
     assert document["quality"]["passed"], document["quality"]
+
+
+def test_the_track_response_model_carries_the_gates_and_the_refinement(run):
+    """``GET .../track`` documents what the stage writes (api.schemas.TrackOut)."""
+    from api.schemas import TrackOut
+
+    for document in (run.stage(perturbed(run.cameras, 2)), run.stage(refine=False)):
+        out = TrackOut.model_validate(document).model_dump(mode="json")
+        assert out["quality"]["gates"] == document["quality"]["gates"]
+        assert (
+            out["calibration_refinement"]["applied"]
+            == (document["calibration_refinement"]["applied"])
+        )
