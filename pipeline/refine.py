@@ -8,24 +8,30 @@ ten pixels. The run itself says how to fix most of it: every frame's two tip pix
 
 :func:`refine_cameras` is a small bundle adjustment. Its unknowns are each camera's pose
 (a Rodrigues increment, a translation increment) and, where the run determines it, its focal
-length (fx and fy scaled together), and every frame's 3D tip. Its residuals, each divided by
-its σ so that they are alike:
+length (fx and fy scaled together); every frame's 3D tip is triangulated inside the residual
+with the cameras of the moment (variable projection), so the Jacobian is a dozen columns,
+exact, from OpenCV's projection derivatives, all frames at once. Its residuals, each divided
+by its σ so that they are alike:
 
-- every frame's reprojection error in both views, px (robust loss: a frame the tracker got
-  wrong does not pull the cameras);
+- every frame's reprojection error in both views, px, through a robust loss (a frame the
+  tracker got wrong does not pull the cameras);
 - the tip at rest (the frames before the motion's onset), whose mean should triangulate to
   :func:`pipeline.rig.rest_tip_mm` — tight in x and y, loose in z, since a real strip sags
   under its own weight at rest, mostly in z;
 - where clicked clamp pixels are given (SPEC §5 ``base_points_px``), the clamp, seen in both
   views, at the origin;
-- a weak prior holding each camera parameter near its given value: reprojection alone cannot
-  see a rotation, translation or scaling of the whole rig, and the prior picks the nearest
-  of those cameras to the given ones.
+- a weak prior holding each camera parameter near its given value. Reprojection cannot see
+  the whole rig turned, shifted or scaled, and a narrow view of a small motion hardly tells
+  a turn of one camera from a shift of it: in the directions of the parameters that the run
+  and the rest geometry do not determine (information under ``TOL.refine_min_information``
+  times the prior's), the prior is made firm, so that the trackers' small biases cannot move
+  the cameras there. The rest tip alone leaves the rig's z and its turn about the tip to the
+  given cameras; the clicked clamp fixes them.
 
-It is solved by bounded least squares (``scipy.optimize.least_squares``, trust region, the
-sparse Jacobian in closed form from OpenCV's projection derivatives), and applied only when
-it improves the fit meaningfully and the run determines what it changes; otherwise the
-cameras stay exactly as given, and the report says why.
+It is solved by bounded least squares (``scipy.optimize.least_squares``, trust region
+reflective, bounds on the changes), and applied only when it improves the fit meaningfully,
+stays inside its bounds and explains the whole track; otherwise the cameras stay exactly as
+given, and the report says why.
 """
 
 from __future__ import annotations
