@@ -228,10 +228,12 @@ class Tolerances:
     template_window_px: int = 32
 
     # -- placing the rig (SPEC §5 base_points_px) ------------------------------------------
-    # a point clicked in both views by hand is good to a pixel or two, a calibration to about
-    # one; when the 3D point nearest both rays reprojects further than this from either
-    # click, the two clicks are of different points (or in swapped views)
-    base_points_max_reprojection_px: float = 5.0
+    # a point clicked in both views by hand is good to a pixel or two, but a slightly wrong
+    # calibration (0.3°, 0.15 mm, 0.4 % of focal: what the triangulate stage's refinement is
+    # for) makes the rays of one point miss each other by 5–15 px at 640×480; when the 3D
+    # point nearest both rays reprojects further than this from either click, the two clicks
+    # are of different points (or in swapped views), which are 100 px and more apart
+    base_points_max_reprojection_px: float = 25.0
     # clamp and tip nearer each other than this share of the actuator's rest-tip distance
     # are one point clicked twice
     base_points_min_span: float = 0.02

@@ -359,3 +359,55 @@ def test_the_track_response_model_carries_the_gates_and_the_refinement(run):
             out["calibration_refinement"]["applied"]
             == (document["calibration_refinement"]["applied"])
         )
+
+
+def test_a_lab_run_with_clicks_and_a_slightly_wrong_calibration_meets_the_target(tmp_path):
+    """End to end as a lab does it: `helixlab track` with a slightly wrong calibration and the
+    clamp and rest tip clicked in both views (SPEC §5 base_points_px, what the web page's form
+    fills in): the base frame placed from the clicks, the calibration refined from the run."""
+    run = render(tmp_path / "run", 17.0)
+    truth_cameras = run.cameras
+    wrong = perturbed(truth_cameras, 1)
+    rng = np.random.default_rng(7)
+    rest = rest_tip_mm(run.actuator)
+    clicks = {
+        view: {
+            # clicked on the real images, which the true cameras made
+            name: (truth_cameras[view].project(point[None])[0] + rng.normal(0, 0.5, 2)).tolist()
+            for name, point in (("clamp", np.zeros(3)), ("tip", rest))
+        }
+        for view in ("side", "iso")
+    }
+    metadata = json.loads((run.folder / "metadata.json").read_text())
+    docs = {view: camera.to_dict() for view, camera in wrong.items()}
+    del docs["side"]["offset_s"]
+    metadata["cameras"] = docs
+    metadata["base_points_px"] = {**clicks, "up": "side"}
+    (tmp_path / "metadata.json").write_text(json.dumps(metadata))
+    out = tmp_path / "out"
+    code = cli.main(
+        [
+            "track",
+            "--side",
+            str(run.folder / "side.mp4"),
+            "--iso",
+            str(run.folder / "iso.mp4"),
+            "--metadata",
+            str(tmp_path / "metadata.json"),
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    document = json.loads((out / "track.json").read_text())
+    assert document["calibration_refinement"]["applied"], document["calibration_refinement"]
+    assert document["quality"]["passed"], document["quality"]["reasons"]
+    assert document["quality"]["reprojection_rms_px"] < 2.0
+    tips = np.array(
+        [
+            f["tip_mm"] if f["tip_mm"] and None not in f["tip_mm"] else [np.nan] * 3
+            for f in document["frames"]
+        ],
+        dtype=np.float64,
+    )
+    assert run.error_percent(tips) <= 0.5

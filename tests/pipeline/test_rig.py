@@ -121,7 +121,7 @@ def test_clicks_of_two_different_points_are_refused_with_their_reprojection_erro
     assert message.startswith(
         "base_points_px.side.tip and base_points_px.iso.tip are not clicks of one point"
     )
-    assert "more than 5 px" in message
+    assert "more than 25 px" in message
 
 
 def test_rays_that_meet_behind_a_camera_are_refused():
