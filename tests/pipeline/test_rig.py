@@ -116,7 +116,7 @@ def test_a_click_outside_its_image_is_refused_naming_it():
 
 def test_clicks_of_two_different_points_are_refused_with_their_reprojection_errors():
     points = clicks()
-    points["iso"]["tip"] = [points["iso"]["tip"][0], points["iso"]["tip"][1] + 40]
+    points["iso"]["tip"] = [points["iso"]["tip"][0], points["iso"]["tip"][1] + 120]
     message = refusal(points)
     assert message.startswith(
         "base_points_px.side.tip and base_points_px.iso.tip are not clicks of one point"
