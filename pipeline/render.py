@@ -34,6 +34,19 @@ import numpy as np
 
 from pipeline.actuator import Actuator
 from pipeline.camera import Camera, look_at
+from pipeline.footage import (
+    SHADOW_DARKNESS,
+    SHININESS,
+    SPECULAR_LIGHT,
+    SPECULAR_PEAK,
+    Bench,
+    Conditions,
+    bench_view,
+    exposure_offsets,
+    flicker_gain,
+    shadow_on_bench,
+    shadow_sigma_px,
+)
 from pipeline.kinematics import Helix, backbone, cross_section, stations, turning_rate
 from pipeline.synthetic import StepResponse
 
@@ -260,11 +273,20 @@ def motion_cameras(
     cameras : dict
         ``{"side": Camera, "iso": Camera}``, as ``place_cameras``.
     """
-    extremes = response.helix(actuator, np.array([0.0, np.inf]))
-    envelope = np.concatenate(
-        [backbone(extremes, np.linspace(0.0, 1.0, 257)).reshape(-1, 3), clamp(actuator)[0]]
-    )
+    envelope = np.concatenate([motion_envelope(actuator, response), clamp(actuator)[0]])
     return place_cameras(envelope, rig, iso_offset_s=iso_offset_s)
+
+
+def motion_envelope(actuator: Actuator, response: StepResponse) -> np.ndarray:
+    """Backbone points (N, 3) mm of the strip at rest and settled: what the motion sweeps."""
+    extremes = response.helix(actuator, np.array([0.0, np.inf]))
+    return backbone(extremes, np.linspace(0.0, 1.0, 257)).reshape(-1, 3)
+
+
+def tip_path(actuator: Actuator, response: StepResponse, points: int = 64) -> np.ndarray:
+    """The tip (points, 3) mm from the onset to five time constants after, in time order."""
+    t = response.onset_s + response.time_constant_s * np.linspace(0.0, 5.0, points)
+    return backbone(response.helix(actuator, t), np.array([1.0]))[:, 0]
 
 
 def background(camera: Camera, seed: int) -> np.ndarray:
@@ -307,9 +329,25 @@ class ViewRenderer:
     """
 
     def __init__(
-        self, camera: Camera, actuator: Actuator, s: np.ndarray, style: Style, seed: int = 0
+        self,
+        camera: Camera,
+        actuator: Actuator,
+        s: np.ndarray,
+        style: Style,
+        seed: int = 0,
+        *,
+        conditions: Conditions = Conditions(),
+        bench: Bench | None = None,
+        fps: float = 30.0,
     ) -> None:
+        if conditions.on_bench and bench is None:
+            raise ValueError(f"conditions {', '.join(conditions.names)} need a bench (lay_bench)")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be positive, got {fps!r}")
         self.camera = camera
+        self.conditions = conditions
+        self.bench = bench
+        self.fps = float(fps)
         self.actuator = actuator
         self.s = np.asarray(s, dtype=np.float64)
         self.style = style
@@ -333,44 +371,61 @@ class ViewRenderer:
             rng = np.random.default_rng([self.seed, _stream(camera.name), 1])
             field = rng.standard_normal((2 * height, 2 * width, 3), dtype=np.float32)
             self._noise = field * np.float32(style.noise_sigma)
+        self._scene = None
+        if conditions != Conditions():
+            self._scene = self._lay_scene()
 
-    def frame(self, helix: Helix, index: int = 0, *, marker: bool = True) -> np.ndarray:
+    def _lay_scene(self) -> np.ndarray:
+        """The static scene in colour (H, W, 3) float32: the backdrop and the bench's decals,
+        lit by the backdrop's own illumination; with what the shadow needs."""
+        grey = self._background
+        scene = np.repeat(grey[..., None], 3, axis=2)
+        if self.bench is None:
+            return scene
+        colour, self._on_bench = bench_view(self.bench, self.camera)
+        alpha = colour[..., 3:]
+        light = (grey / BACKGROUND_LEVEL)[..., None]
+        scene = scene * (1.0 - alpha) + colour[..., :3] * light
+        centre = np.zeros(3)
+        self._shadow_sigma = shadow_sigma_px(self.camera, self.bench.z_mm, centre)
+        post = clamp(self.actuator)[0]
+        self._clamp_shadow = self.camera.project(shadow_on_bench(post, self.bench.z_mm, LIGHT))[
+            clamp(self.actuator)[1]
+        ]
+        return scene.astype(np.float32)
+
+    def frame(
+        self,
+        helix: Helix,
+        index: int = 0,
+        *,
+        marker: bool = True,
+        t_s: np.ndarray | float | None = None,
+    ) -> np.ndarray:
         """One image of the shape ``helix`` (one frame).
 
         Parameters
         ----------
         helix : Helix
-            The true shape, ``helix.frames == 1``.
+            The true shape, ``helix.frames == 1``; under motion blur (``conditions.shutter_s``)
+            the shapes at the exposure's sub-frame times, which the image averages.
         index : int
             The frame's number in its video; selects its noise.
         marker : bool
             False hides the marker in this frame (when the style draws one).
+        t_s : (helix.frames,) float, s, optional
+            The time of each shape, on the clock of the light's flicker (default
+            ``index / fps``); only flicker needs it.
 
         Returns
         -------
         image : (H, W, 3) uint8, BGR
         """
+        if self._scene is not None:
+            return self._finish(self._conditioned(helix, index, marker, t_s), index)
         if helix.frames != 1:
             raise ValueError(f"frame takes one shape, got {helix.frames}; index the helix")
-        corners = cross_section(helix, self.s, self.actuator.width_mm, self.actuator.thickness_mm)
-        vertices = corners[0].reshape(-1, 3)
-        # the strip's inner end is inside the clamp, where it would only fight the clamp's faces
-        # in the painter's order
-        radius, half_height = self._clamp_size
-        hidden = (np.hypot(vertices[:, 0], vertices[:, 1]) <= radius) & (
-            np.abs(vertices[:, 2]) <= half_height
-        )
-        drawn = ~np.all(hidden[self._quads], axis=1)
-        strip = _visible_faces(
-            vertices, self._quads, self._neighbours, self.camera, STRIP_SHADE, drawn
-        )
-        # The painter's order of small strip faces against the clamp's large ones goes wrong
-        # near the clamp, so the clamp is a layer of its own. It is convex: a ray that enters
-        # it has crossed every plane of its faces turned to the camera, so a point is in front
-        # of it exactly when it is outside one of those planes.
-        normal, offset = self._clamp_planes
-        front = np.any(strip.centre_mm @ normal.T > offset, axis=1)
-        layers = [_far_to_near(strip, ~front), self._clamp, _far_to_near(strip, front)]
+        layers, _ = self._strip_layers(helix)
         grey = self._background.copy()
         _fill_faces(
             grey,
@@ -382,6 +437,10 @@ class ViewRenderer:
         if self.style.marker and marker:
             tip = backbone(helix, np.array([1.0]))[0, 0]
             _draw_marker(image, self.camera, tip, self.style.marker_radius_mm)
+        return self._finish(image, index)
+
+    def _finish(self, image: np.ndarray, index: int) -> np.ndarray:
+        """The optics' blur and the sensor's noise on a frame's image (H, W, 3) uint8."""
         if self.style.blur_sigma_px > 0:
             image = cv2.GaussianBlur(image, (0, 0), self.style.blur_sigma_px)
         if self._noise is not None:
@@ -391,6 +450,131 @@ class ViewRenderer:
             # rounds and saturates in the one pass
             image = cv2.add(image, self._noise[dy : dy + height, dx : dx + width], dtype=cv2.CV_8U)
         return image
+
+    def _strip_layers(self, helix: Helix) -> tuple[list[_Faces], np.ndarray]:
+        """The faces of one shape (frames == 1) in the painter's order, and its vertices."""
+        corners = cross_section(helix, self.s, self.actuator.width_mm, self.actuator.thickness_mm)
+        vertices = corners[0].reshape(-1, 3)
+        # the strip's inner end is inside the clamp, where it would only fight the clamp's faces
+        # in the painter's order
+        radius, half_height = self._clamp_size
+        hidden = (np.hypot(vertices[:, 0], vertices[:, 1]) <= radius) & (
+            np.abs(vertices[:, 2]) <= half_height
+        )
+        drawn = ~np.all(hidden[self._quads], axis=1)
+        specular = SPECULAR_PEAK if self.conditions.specular else 0.0
+        strip = _visible_faces(
+            vertices, self._quads, self._neighbours, self.camera, STRIP_SHADE, drawn, specular
+        )
+        # The painter's order of small strip faces against the clamp's large ones goes wrong
+        # near the clamp, so the clamp is a layer of its own. It is convex: a ray that enters
+        # it has crossed every plane of its faces turned to the camera, so a point is in front
+        # of it exactly when it is outside one of those planes.
+        normal, offset = self._clamp_planes
+        front = np.any(strip.centre_mm @ normal.T > offset, axis=1)
+        return [_far_to_near(strip, ~front), self._clamp, _far_to_near(strip, front)], vertices
+
+    def _conditioned(
+        self, helix: Helix, index: int, marker: bool, t_s: np.ndarray | float | None
+    ) -> np.ndarray:
+        """A frame under ``conditions``: the mean of its sub-frames, each the scene with the
+        shadow, the strip, the marker and the flicker's gain, rounded once at the end."""
+        conditions = self.conditions
+        if helix.frames != 1 and conditions.shutter_s <= 0:
+            raise ValueError(f"frame takes one shape without a shutter, got {helix.frames}")
+        times = np.broadcast_to(
+            np.asarray(index / self.fps if t_s is None else t_s, dtype=np.float64), helix.frames
+        )
+        width, height = self.camera.image_size
+        total = np.zeros((height, width, 3), np.float32) if helix.frames > 1 else None
+        for j in range(helix.frames):
+            layers, vertices = self._strip_layers(helix[j])
+            image = self._scene.copy()
+            if conditions.shadow:
+                self._darken_shadow(image, vertices)
+            _fill_faces(
+                image,
+                np.concatenate([layer.pixels for layer in layers]),
+                np.concatenate([layer.shade for layer in layers]),
+                np.concatenate([layer.silhouette for layer in layers]),
+            )
+            if self.style.marker and marker:
+                tip = backbone(helix[j], np.array([1.0]))[0, 0]
+                _draw_marker(image, self.camera, tip, self.style.marker_radius_mm)
+            if conditions.flicker_hz > 0:
+                line_s = 1.0 / (self.fps * height)
+                gain = flicker_gain(times[j], height, line_s, conditions, self._flicker_phase)
+                image *= gain[:, None, None]
+            if helix.frames == 1:
+                return _to_uint8(image)
+            total += image
+        total /= np.float32(helix.frames)
+        return _to_uint8(total)
+
+    @property
+    def _flicker_phase(self) -> float:
+        # the light's phase when this camera's clock reads 0: each camera's own
+        rng = np.random.default_rng([self.seed, _stream(self.camera.name), 3])
+        return float(rng.uniform(0.0, 2 * np.pi))
+
+    def _darken_shadow(self, image: np.ndarray, vertices: np.ndarray) -> None:
+        """Darken the bench under the strip's and clamp's soft shadow, in place."""
+        cast = self.camera.project(shadow_on_bench(vertices, self.bench.z_mm, LIGHT))
+        # one of the strip's two broad faces casts its whole shadow: every station's quad
+        # across the cross-section's longest edge
+        across = np.linalg.norm(vertices[[1, 2, 3, 0]] - vertices[:4], axis=1)
+        broad = self._quads[: 4 * (len(self.s) - 1)][int(np.argmax(across)) :: 4]
+        quads = np.concatenate([cast[broad], self._clamp_shadow])
+        quads = quads[np.all(np.isfinite(quads), axis=(1, 2))]
+        if len(quads) == 0:
+            return
+        height, width = image.shape[:2]
+        pad = math.ceil(3 * self._shadow_sigma) + 2
+        x0, y0 = np.floor(quads.reshape(-1, 2).min(axis=0)).astype(int) - pad
+        x1, y1 = np.ceil(quads.reshape(-1, 2).max(axis=0)).astype(int) + pad
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+        if x1 <= x0 or y1 <= y0:
+            return
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        fixed = np.rint((quads - [x0, y0]) * 2**SHIFT_BITS).astype(np.int32)
+        for quad in fixed:
+            # the penumbra's blur (σ of pixels) makes anti-aliasing moot
+            cv2.fillConvexPoly(mask, quad, 255, cv2.LINE_8, SHIFT_BITS)
+        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), self._shadow_sigma)
+        soft *= SHADOW_DARKNESS * self._on_bench[y0:y1, x0:x1]
+        image[y0:y1, x0:x1] *= (1.0 - soft)[..., None]
+
+    def exposed_frames(
+        self, response: StepResponse, t_s: np.ndarray, hidden: Iterable[int] = ()
+    ) -> Iterator[np.ndarray]:
+        """The images of an actuation at the frame times ``t_s (F,)`` s (of ``response``'s
+        clock), each exposed for ``conditions.shutter_s`` around its time; lazily.
+
+        Without a shutter this is ``frames(response.helix(actuator, t_s), hidden)``.
+        """
+        t_s = np.asarray(t_s, dtype=np.float64)
+        hidden = frozenset(int(k) for k in hidden)
+        shutter = self.conditions.shutter_s
+        if shutter > 0:
+            half = np.array([-shutter / 2, 0.0, shutter / 2])
+            around = backbone(
+                response.helix(self.actuator, (t_s[:, None] + half).ravel()), np.array([1.0])
+            )
+            px = self.camera.project(around[:, 0]).reshape(len(t_s), 3, 2)
+            step = np.sum(np.linalg.norm(np.diff(px, axis=1), axis=2), axis=1)
+        else:
+            step = np.zeros(len(t_s))
+        offsets = exposure_offsets(shutter, step)
+        times = [t + o for t, o in zip(t_s, offsets, strict=True)]
+        helix = response.helix(self.actuator, np.concatenate(times))
+        start = 0
+        for k, exposure in enumerate(times):
+            shapes = helix[start : start + len(exposure)]
+            start += len(exposure)
+            if self._scene is None:
+                yield self.frame(shapes, k, marker=k not in hidden)
+            else:
+                yield self.frame(shapes, k, marker=k not in hidden, t_s=exposure)
 
     def frames(self, helix: Helix, hidden: Iterable[int] = ()) -> Iterator[np.ndarray]:
         """The images of every frame of ``helix``, one at a time (memory flat in its length).
@@ -404,6 +588,8 @@ class ViewRenderer:
 
 def _to_uint8(image: np.ndarray) -> np.ndarray:
     """Grey levels rounded (not truncated) and saturated to uint8."""
+    if image.ndim == 3:  # OpenCV's saturating cast rounds half to even, as np.rint: faster
+        return cv2.convertScaleAbs(image)
     return np.clip(np.rint(image), 0.0, 255.0).astype(np.uint8)
 
 
@@ -461,6 +647,7 @@ def _visible_faces(
     camera: Camera,
     shade: tuple[float, float],
     drawn: np.ndarray | None = None,
+    specular: float = 0.0,
 ) -> _Faces:
     """The faces turned towards a camera, in pixels, with their Lambert grey levels.
 
@@ -475,6 +662,9 @@ def _visible_faces(
     shade : (unlit, lit) grey levels
     drawn : (Q,) bool, optional
         The quads to draw at all (default every one).
+    specular : float, grey levels
+        Peak of a Blinn–Phong highlight from ``SPECULAR_LIGHT`` added to the shade (a shiny
+        surface); 0 for a matt one.
     """
     faces = vertices_mm[quads]
     a, b, c, d = (faces[:, k] for k in range(4))
@@ -487,10 +677,18 @@ def _visible_faces(
     shown = np.append(facing, False)  # neighbour −1, no face, is not shown
     normal, centre = normal[facing], centre[facing]
     lit = np.clip(normal @ LIGHT / np.linalg.norm(normal, axis=1), 0.0, 1.0)
+    grey = shade[0] + (shade[1] - shade[0]) * lit
+    if specular > 0:
+        unit = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+        view = camera.centre_mm - centre
+        half = view / np.linalg.norm(view, axis=1, keepdims=True) + SPECULAR_LIGHT
+        half /= np.linalg.norm(half, axis=1, keepdims=True)
+        gloss = np.clip(np.einsum("ij,ij->i", unit, half), 0.0, 1.0) ** SHININESS
+        grey = np.minimum(grey + specular * gloss, 255.0)
     return _Faces(
         pixels=camera.project(vertices_mm)[quads[facing]],
         silhouette=~shown[neighbours[facing]],
-        shade=shade[0] + (shade[1] - shade[0]) * lit,
+        shade=grey,
         depth=camera.to_camera(centre)[:, 2],
         centre_mm=centre,
         normal=normal,
@@ -506,7 +704,8 @@ def _far_to_near(faces: _Faces, subset: np.ndarray) -> _Faces:
 def _fill_faces(
     grey: np.ndarray, faces_px: np.ndarray, shades: np.ndarray, silhouette: np.ndarray
 ) -> None:
-    """Paint faces (in order) onto ``grey`` (H, W) in place, anti-aliased by supersampling.
+    """Paint grey faces (in order) onto ``grey`` (H, W) or (H, W, 3) in place, anti-aliased by
+    supersampling.
 
     Only the faces' bounding box is supersampled: the coverage and the premultiplied shade
     are filled at ``SUPERSAMPLE``× into two channels and area-averaged down, then composited
@@ -520,7 +719,7 @@ def _fill_faces(
     silhouette : (P, 4) bool
         Whether edge k of each face (vertex k to k + 1) is on the drawn surface's outline.
     """
-    height, width = grey.shape
+    height, width = grey.shape[:2]
     finite = np.all(np.isfinite(faces_px), axis=(1, 2))
     faces_px, shades, silhouette = faces_px[finite], shades[finite], silhouette[finite]
     if len(faces_px) == 0:
@@ -543,6 +742,10 @@ def _fill_faces(
     small = small.astype(np.float32)
     alpha = small[..., 0] / 255.0
     roi = grey[y0:y1, x0:x1]
+    if roi.ndim == 3:  # every channel alike: the faces are grey
+        roi *= (1.0 - alpha)[..., None]
+        roi += small[..., 1:2]
+        return
     roi *= 1.0 - alpha
     roi += small[..., 1]
 
@@ -609,7 +812,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _draw_marker(image: np.ndarray, camera: Camera, centre_mm: np.ndarray, radius_mm: float):
-    """Composite the image of the marker sphere onto ``image`` (H, W, 3) uint8 in place.
+    """Composite the image of the marker sphere onto ``image`` (H, W, 3) in place: uint8
+    (rounded) or float32.
 
     The disc's radius is the projected distance from the centre to a point ``radius_mm``
     beside it across the line of sight, so the lens's local magnification (distortion
@@ -631,7 +835,7 @@ def _draw_marker(image: np.ndarray, camera: Camera, centre_mm: np.ndarray, radiu
     patch = image[i0:i1, j0:j1].astype(np.float32)
     patch *= (1.0 - alpha)[..., None]
     patch += alpha[..., None] * np.array(MARKER_BGR, dtype=np.float32)
-    image[i0:i1, j0:j1] = np.rint(patch)
+    image[i0:i1, j0:j1] = patch if image.dtype == np.float32 else np.rint(patch)
 
 
 def brightness_drift(frames: Iterable[np.ndarray], per_frame: float) -> Iterator[np.ndarray]:

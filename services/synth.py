@@ -32,6 +32,14 @@ from typing import Any, NoReturn
 import numpy as np
 
 from pipeline.actuator import Actuator
+from pipeline.footage import (
+    DEFAULT_FLICKER_DEPTH,
+    DEFAULT_SHUTTER_S,
+    FLICKER_HZ,
+    NAMES,
+    Conditions,
+    lay_bench,
+)
 from pipeline.kinematics import Helix, backbone
 from pipeline.render import (
     MARKER_HSV,
@@ -39,7 +47,9 @@ from pipeline.render import (
     Style,
     ViewRenderer,
     motion_cameras,
+    motion_envelope,
     render_stations,
+    tip_path,
 )
 from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
@@ -53,6 +63,12 @@ METHODS = ("marker", "markerless")
 REST_S = 1.0
 #: longest run rendered; 10 minutes is far past any actuation and still a bounded job
 MAX_DURATION_S = 600.0
+#: the writers of ``services.video.write_video``, and H.264's default and largest CRF
+CODECS = ("mpeg4", "h264")
+DEFAULT_CRF = 28
+MAX_CRF = 51
+#: a deeper flicker than this is not a lamp's but a strobe's
+MAX_FLICKER_DEPTH = 0.5
 
 
 def _add_options(parser: argparse.ArgumentParser) -> None:
@@ -96,6 +112,50 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
         default="",
         help="frame numbers whose marker is not drawn, e.g. 100-109,150",
     )
+    footage = parser.add_argument_group(
+        "footage a real lab records",
+        "Conditions of a real bench and camera, alone or together (the truth stays the "
+        "projected tip): red-lead (an electrode lead of the marker's colour on the bench "
+        "behind the tip's path), clutter (a cutting mat with its grid, a ruler, cables, "
+        "screws), shadow (the strip's soft drop shadow on the bench), motion-blur (each "
+        "frame exposed for --shutter-s), flicker (--flicker-hz rolling-shutter bands), "
+        "specular (a shiny strip's highlights). E.g. --conditions all --codec h264.",
+    )
+    footage.add_argument(
+        "--conditions",
+        default="",
+        metavar="LIST",
+        help=f"comma list of {','.join(NAMES)}, or all",
+    )
+    footage.add_argument(
+        "--shutter-s",
+        type=float,
+        default=None,
+        help="exposure of each frame with motion-blur, s (default 1/60, at most 1/fps)",
+    )
+    footage.add_argument(
+        "--flicker-hz",
+        type=float,
+        choices=FLICKER_HZ,
+        default=None,
+        help="the light's flicker with flicker: 100 (50 Hz mains, the default) or 120",
+    )
+    footage.add_argument(
+        "--flicker-depth",
+        type=float,
+        default=None,
+        help=f"the flicker's amplitude, a fraction of the brightness (default "
+        f"{DEFAULT_FLICKER_DEPTH:g})",
+    )
+    footage.add_argument(
+        "--codec",
+        choices=CODECS,
+        default="mpeg4",
+        help="mpeg4 (MPEG-4 Part 2, the default) or h264 (libx264 with B-frames, --crf)",
+    )
+    footage.add_argument(
+        "--crf", type=int, default=None, help="H.264's constant rate factor (default 28)"
+    )
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -123,6 +183,9 @@ class _Plan:
     frame_count: int
     iso_offset_s: float
     hidden: tuple[int, ...]
+    conditions: Conditions
+    codec: str
+    crf: int | None
 
 
 def _finite(name: str, value: float) -> float:
@@ -212,6 +275,12 @@ def _plan(args: argparse.Namespace) -> _Plan:
     hidden = _frame_list(args.hide_marker_frames, frame_count)
     if hidden and args.method != "marker":
         raise InputError("--hide-marker-frames needs --method marker (there is no marker)")
+    conditions = _conditions(args, fps)
+    if args.crf is not None and args.codec != "h264":
+        raise InputError("--crf needs --codec h264")
+    crf = (DEFAULT_CRF if args.crf is None else args.crf) if args.codec == "h264" else None
+    if crf is not None and not 0 <= crf <= MAX_CRF:
+        raise InputError(f"--crf must be in 0-{MAX_CRF}, got {crf}")
     return _Plan(
         actuator=actuator,
         response=response,
@@ -223,6 +292,44 @@ def _plan(args: argparse.Namespace) -> _Plan:
         frame_count=frame_count,
         iso_offset_s=offset,
         hidden=hidden,
+        conditions=conditions,
+        codec=args.codec,
+        crf=crf,
+    )
+
+
+def _conditions(args: argparse.Namespace, fps: float) -> Conditions:
+    """The footage conditions ``--conditions`` names, with their parameters checked."""
+    names = [n.strip() for n in args.conditions.split(",") if n.strip()]
+    if names == ["all"]:
+        names = list(NAMES)
+    unknown = [n for n in names if n not in NAMES]
+    if unknown:
+        raise InputError(
+            f"--conditions: {unknown[0]!r} is not a condition; choose from "
+            f"{', '.join(NAMES)}, or all"
+        )
+    for option, value, needs in (
+        ("--shutter-s", args.shutter_s, "motion-blur"),
+        ("--flicker-hz", args.flicker_hz, "flicker"),
+        ("--flicker-depth", args.flicker_depth, "flicker"),
+    ):
+        if value is not None and needs not in names:
+            raise InputError(f"{option} needs --conditions {needs}")
+    shutter = DEFAULT_SHUTTER_S
+    if args.shutter_s is not None:
+        shutter = _finite("--shutter-s", args.shutter_s)
+    # a frame cannot be exposed for longer than it lasts (1 µs of slack for 1/60 at 60 fps)
+    if not 0 < shutter <= 1 / fps + 1e-6:
+        raise InputError(f"--shutter-s must be in (0, 1/fps = {1 / fps:.4g} s], got {shutter:g}")
+    depth = DEFAULT_FLICKER_DEPTH if args.flicker_depth is None else args.flicker_depth
+    if not (math.isfinite(depth) and 0 < depth <= MAX_FLICKER_DEPTH):
+        raise InputError(f"--flicker-depth must be in (0, {MAX_FLICKER_DEPTH:g}], got {depth:g}")
+    return Conditions.named(
+        names,
+        shutter_s=min(shutter, 1 / fps),
+        flicker_hz=FLICKER_HZ[0] if args.flicker_hz is None else args.flicker_hz,
+        flicker_depth=depth,
     )
 
 
@@ -287,6 +394,8 @@ def run(args: argparse.Namespace) -> None:
         "method": args.method,
         "seed": args.seed,
         "style": dataclasses.asdict(plan.style),
+        "conditions": plan.conditions.to_dict(),
+        "codec": {"name": plan.codec, "crf": plan.crf},
         "marker_hidden_frames": list(plan.hidden),
         "frames": [
             {
@@ -311,10 +420,25 @@ def run(args: argparse.Namespace) -> None:
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
     except OSError as e:
         raise InputError(f"cannot write to {parent}: {e.strerror}") from None
+    conditions = plan.conditions
+    bench = None
+    if conditions.on_bench:
+        envelope, path = motion_envelope(actuator, response), tip_path(actuator, response)
+        bench = lay_bench(conditions, actuator, envelope, path, cameras, args.seed)
     try:
-        for name, camera, helix in (("side", side, side_helix), ("iso", iso, iso_helix)):
-            renderer = ViewRenderer(camera, actuator, s, plan.style, seed=args.seed)
-            write_video(staging / f"{name}.mp4", renderer.frames(helix, plan.hidden), plan.fps)
+        for name, camera, t in (("side", side, side_t), ("iso", iso, iso_t)):
+            renderer = ViewRenderer(
+                camera,
+                actuator,
+                s,
+                plan.style,
+                seed=args.seed,
+                conditions=conditions,
+                bench=bench,
+                fps=plan.fps,
+            )
+            frames = renderer.exposed_frames(response, t, plan.hidden)
+            write_video(staging / f"{name}.mp4", frames, plan.fps, codec=plan.codec, crf=plan.crf)
         (staging / "metadata.json").write_bytes(canonical_json(metadata))
         (staging / "truth.json").write_bytes(canonical_json(truth))
         if not out.exists():

@@ -763,10 +763,21 @@ def _iso_sizes(path: Path) -> list[tuple[int, int]]:
     return sizes
 
 
-def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> int:
-    """Encode BGR ``uint8`` frames of one size as an MP4 (MPEG-4 Part 2, OpenCV's FFmpeg).
+def write_video(
+    path: Path,
+    frames: Iterable[np.ndarray],
+    fps: float,
+    *,
+    codec: Literal["mpeg4", "h264"] = "mpeg4",
+    crf: int | None = None,
+) -> int:
+    """Encode BGR ``uint8`` frames of one size as an MP4.
 
-    Frames are written as they come, so memory stays flat in the video's length.
+    ``mpeg4`` is MPEG-4 Part 2 through OpenCV's FFmpeg; ``h264`` is H.264 through libx264
+    (PyAV) at constant rate factor ``crf`` (default ``H264_CRF``) with ``H264_B_FRAMES``
+    B-frames, as cameras and phones write it: frames stored in decoding order, shown in
+    presentation order. Frames are written as they come, so memory stays flat in the video's
+    length.
 
     Returns
     -------
@@ -774,12 +785,17 @@ def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> int:
         Frames written.
     """
     path = Path(path)
+    if codec == "h264":
+        return _write_h264(path, frames, fps, H264_CRF if crf is None else crf)
+    if codec != "mpeg4":
+        raise ValueError(f"codec must be mpeg4 or h264, got {codec!r}")
+    if crf is not None:
+        raise ValueError("crf is H.264's; mpeg4 takes none")
     writer = None
     count = 0
     try:
         for frame in frames:
-            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-                raise ValueError(f"frames must be (H, W, 3) uint8, got {frame.shape} {frame.dtype}")
+            _check_frame(frame)
             if writer is None:
                 height, width = frame.shape[:2]
                 writer = cv2.VideoWriter(
@@ -793,5 +809,61 @@ def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> int:
         if writer is not None:
             writer.release()
     if count == 0:
+        raise ValueError("no frames to write")
+    return count
+
+
+#: H.264's defaults: the constant rate factor, the B-frames between references, and x264's
+#: speed preset (veryfast keeps its 3 B-frames and encodes 1080p at several times real time)
+H264_CRF = 28
+H264_B_FRAMES = 3
+H264_PRESET = "veryfast"
+
+
+def _check_frame(frame: np.ndarray) -> None:
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"frames must be (H, W, 3) uint8, got {frame.shape} {frame.dtype}")
+
+
+def _write_h264(path: Path, frames: Iterable[np.ndarray], fps: float, crf: int) -> int:
+    """H.264 (libx264) in MP4 through PyAV; frame k's presentation time is k/fps."""
+    import fractions
+
+    import av  # here, not at the top: ``helixlab --help`` need not load FFmpeg's libraries
+
+    if not 0 <= crf <= 51:
+        raise ValueError(f"crf must be in 0-51, got {crf}")
+    rate = fractions.Fraction(fps).limit_denominator(1001)
+    count = 0
+    container = None
+    try:
+        container = av.open(str(path), "w", format="mp4")
+        stream = None
+        for frame in frames:
+            _check_frame(frame)
+            if stream is None:
+                height, width = frame.shape[:2]
+                stream = container.add_stream(
+                    "libx264",
+                    rate=rate,
+                    options={"crf": str(crf), "preset": H264_PRESET, "bf": str(H264_B_FRAMES)},
+                )
+                stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+                stream.codec_context.time_base = 1 / rate
+            picture = av.VideoFrame.from_ndarray(frame, format="bgr24")
+            picture.pts, picture.time_base = count, 1 / rate
+            for packet in stream.encode(picture):
+                container.mux(packet)
+            count += 1
+        if stream is not None:
+            for packet in stream.encode():
+                container.mux(packet)
+    except av.FFmpegError as e:
+        raise OSError(f"cannot write {path} as H.264: {e}") from None
+    finally:
+        if container is not None:
+            container.close()
+    if count == 0:
+        path.unlink(missing_ok=True)
         raise ValueError("no frames to write")
     return count

@@ -197,11 +197,11 @@ def test_output_that_is_a_file_is_refused(tmp_path, capsys):
 def test_a_failure_while_rendering_leaves_nothing(tmp_path, monkeypatch, capsys):
     calls = []
 
-    def failing_write(path, frames, fps):
+    def failing_write(path, frames, fps, **options):
         calls.append(path.name)
         if len(calls) == 2:
             raise OSError(28, "No space left on device")
-        return real_write(path, frames, fps)
+        return real_write(path, frames, fps, **options)
 
     real_write = synth.write_video
     monkeypatch.setattr(synth, "write_video", failing_write)
