@@ -13,8 +13,10 @@ import pytest
 
 from pipeline.actuator import Actuator
 from pipeline.camera import Camera
+from pipeline.footage import NAMES
 from pipeline.synthetic import PAPER_ACTUATORS
 from services import cli, synth
+from services.video import read_frames
 from tests.pipeline.test_render import marker_centroid
 
 FPS = 30
@@ -174,6 +176,17 @@ def test_iso_offset_and_hidden_markers(tmp_path):
         (["--method", "markerless", "--hide-marker-frames", "3"], "needs --method marker"),
         (["--method", "laser"], "invalid choice: 'laser'"),
         (["--voltage-v"], "expected one argument"),
+        (["--conditions", "clutter,smoke"], "'smoke' is not a condition; choose from red-lead"),
+        (["--conditions", "all,shadow"], "'all' is not a condition"),
+        (["--shutter-s", "0.01"], "--shutter-s needs --conditions motion-blur"),
+        (["--conditions", "motion-blur", "--shutter-s", "0.05"], r"in \(0, 1/fps = 0.03333 s\]"),
+        (["--conditions", "motion-blur", "--shutter-s", "inf"], "--shutter-s must be a finite"),
+        (["--conditions", "flicker", "--flicker-hz", "50"], "invalid choice: 50.0"),
+        (["--flicker-hz", "120"], "--flicker-hz needs --conditions flicker"),
+        (["--conditions", "flicker", "--flicker-depth", "0.9"], r"--flicker-depth must be in"),
+        (["--crf", "23"], "--crf needs --codec h264"),
+        (["--codec", "h264", "--crf", "60"], "--crf must be in 0-51"),
+        (["--codec", "vp9"], "invalid choice: 'vp9'"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_folder(tmp_path, capsys, extra, message):
@@ -184,6 +197,56 @@ def test_bad_input_is_one_line_exit_2_and_no_folder(tmp_path, capsys, extra, mes
     assert err.count("\n") == 1 and err.startswith("helixlab synth: error: ")
     assert re.search(message, err), err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_every_footage_condition_in_h264_is_recorded_and_read_at_its_frame_times(tmp_path):
+    av = pytest.importorskip("av")
+    out = tmp_path / "lab"
+    options = ["--conditions", "all", "--codec", "h264", "--size", "320x240", "--seed", "2"]
+    assert run_synth(out, *options, "--fps", "60", "--flicker-hz", "120", duration="1.1") == 0
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["conditions"] == {
+        "names": list(NAMES),
+        "red_lead": True,
+        "clutter": True,
+        "shadow": True,
+        "shutter_s": pytest.approx(1 / 60, abs=1e-12),
+        "flicker_hz": 120.0,
+        "flicker_depth": 0.06,
+        "specular": True,
+    }
+    assert truth["codec"] == {"name": "h264", "crf": 28}
+    for view, records in (("side", truth["frames"]), ("iso", truth["iso_frames"])):
+        with av.open(str(out / f"{view}.mp4")) as container:
+            assert container.streams.video[0].codec_context.name == "h264"
+        read = list(read_frames(out / f"{view}.mp4"))
+        assert len(read) == truth["frame_count"] == 66
+        np.testing.assert_allclose([f.t_s for f in read], np.arange(66) / 60, atol=1e-9)
+        # the marker is drawn over everything, where the truth says
+        for k in (0, 40, 65):
+            u, v = np.rint(records[k][f"{view}_px"]).astype(int)
+            _, g, r = read[k].image[v, u].astype(int)
+            assert r > 150 and r - g > 100, (view, k)
+    # deterministic for a seed, codec included
+    assert (
+        run_synth(
+            tmp_path / "again", *options, "--fps", "60", "--flicker-hz", "120", duration="1.1"
+        )
+        == 0
+    )
+    for name in synth.OUTPUTS:
+        assert (tmp_path / "again" / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_without_conditions_truth_says_so(marker_run):
+    truth = json.loads((marker_run / "truth.json").read_text())
+    assert truth["conditions"]["names"] == [] and truth["codec"] == {"name": "mpeg4", "crf": None}
+
+
+def test_the_help_lists_every_condition(capsys):
+    assert cli.main(["synth", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(name in text for name in NAMES) and "--conditions all --codec h264" in text
 
 
 def test_output_that_is_a_file_is_refused(tmp_path, capsys):

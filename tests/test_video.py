@@ -223,6 +223,48 @@ def test_a_variable_frame_rate_h264_with_b_frames_comes_out_in_presentation_orde
     assert np.all(np.diff(columns) > 0)
 
 
+@pytest.mark.parametrize(("width", "height"), [(1280, 720), (1920, 1080)])
+def test_h264_with_b_frames_at_60_fps_is_read_at_its_frame_times(tmp_path, width, height):
+    # helixlab synth --codec h264 writes this: frames stored in decoding order (B-frames
+    # after the frames they refer to) must come out in presentation order at k/fps
+    av = pytest.importorskip("av")
+    path = tmp_path / "camera.mp4"
+    count = 20
+    assert write_video(path, frames(count, width, height), 60.0, codec="h264") == count
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264"
+        assert (stream.width, stream.height) == (width, height)
+        packets = [p for p in container.demux(stream) if p.pts is not None]
+    pts = [p.pts for p in packets]
+    assert pts != sorted(pts), "no B-frames: decoding order is presentation order"
+    info = probe_video(path)
+    assert info.frame_count == count and info.fps == pytest.approx(60.0)
+    assert info.timestamps_source == "container" and info.untimed_frames == 0
+    read = list(read_frames(path))
+    np.testing.assert_allclose([f.t_s for f in read], np.arange(count) / 60.0, atol=1e-9)
+    # in presentation order: the square moves right one step a frame
+    columns = [np.flatnonzero(f.image[35, :, 0] > 130)[0] for f in read]
+    np.testing.assert_array_equal(columns, 10 + 4 * np.arange(count))
+
+
+def test_h264_takes_its_crf_and_mpeg4_none(tmp_path):
+    pytest.importorskip("av")
+    sizes = {}
+    for crf in (18, 40):
+        path = tmp_path / f"crf{crf}.mp4"
+        write_video(path, frames(12), 30.0, codec="h264", crf=crf)
+        sizes[crf] = path.stat().st_size
+    assert sizes[40] < sizes[18]
+    with pytest.raises(ValueError, match=r"crf is H\.264's"):
+        write_video(tmp_path / "x.mp4", frames(2), 30.0, crf=28)
+    with pytest.raises(ValueError, match="codec must be"):
+        write_video(tmp_path / "x.mp4", frames(2), 30.0, codec="vp9")
+    with pytest.raises(ValueError, match="no frames"):
+        write_video(tmp_path / "none.mp4", [], 30.0, codec="h264")
+    assert not (tmp_path / "none.mp4").exists()
+
+
 # -- refusals --------------------------------------------------------------------------------
 
 
