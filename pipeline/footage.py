@@ -11,7 +11,10 @@ the projected tip, and rolling-shutter rows differ in their light only, not in w
 geometry is seen (a global shutter for the shape). Motion blur is the exception that cannot
 be avoided: the blurred marker's intensity centroid is the tip's mean pixel over the
 exposure, centred on the frame's time, which differs from the projected tip by the curvature
-of its path over the exposure (largest at the onset, where the velocity jumps).
+of its path over the exposure: under 0.01 px but at the onset, where the velocity jumps from 0
+and the frame at the onset's instant, half of whose exposure sees the motion, is ahead of its
+truth by an eighth of the tip's travel over an exposure (0.3 px side, 0.6 px iso for the 17 mm
+spiral at 3 V, 640×480, 1/60 s).
 
 Everything is pure and deterministic for a seed.
 
@@ -91,9 +94,10 @@ SPECULAR_PEAK = 150.0
 SHININESS = 12.0
 SPECULAR_LIGHT = np.array([0.2, -1.0, 0.1]) / np.linalg.norm([0.2, -1.0, 0.1])
 
-#: motion blur: sub-frames are added until the tip moves at most this far between two, px,
+#: motion blur: sub-frames are added until the tip moves at most this far between two, px
+#: (the marker's anti-aliased rim is a pixel wide, so steps of a pixel blend into a smear),
 #: and at most this many a frame
-BLUR_STEP_PX = 0.5
+BLUR_STEP_PX = 1.0
 MAX_SUBFRAMES = 32
 
 
@@ -274,9 +278,10 @@ def lay_bench(
         points = _lead_path(z, np.asarray(tip_path_mm, dtype=np.float64), cameras, centre, half)
         for colour, share in zip(LEAD_BGR, (1.0, 0.7, 0.25), strict=True):
             paint.polyline(points, LEAD_DIAMETER_MM * share, colour)
-    *bgr, alpha = cv2.split(texture)
-    premultiplied = cv2.multiply(cv2.merge(bgr), cv2.merge([alpha] * 3), scale=1 / 255)
-    texture = cv2.merge([*cv2.split(premultiplied), alpha])
+    # premultiplied, so that looking the texture up between texels blends colours rightly
+    weight = np.repeat(texture[..., 3:], 4, axis=2)
+    weight[..., 3] = 255
+    texture = cv2.multiply(texture, weight, scale=1 / 255)
     return Bench(z_mm=z, origin_mm=origin, texel_mm=texel, texture=texture)
 
 
@@ -535,7 +540,7 @@ def exposure_offsets(shutter_s: float, step_px: np.ndarray) -> list[np.ndarray]:
         that the tip moves at most ``BLUR_STEP_PX`` between two (at most ``MAX_SUBFRAMES``);
         ``[0.0]`` for a still frame (or no shutter).
 
-    >>> [np.round(o, 4).tolist() for o in exposure_offsets(0.02, np.array([0.0, 1.2]))]
+    >>> [np.round(o, 4).tolist() for o in exposure_offsets(0.02, np.array([0.0, 2.4]))]
     [[0.0], [-0.0067, 0.0, 0.0067]]
     """
     if shutter_s <= 0:

@@ -5,7 +5,9 @@ cross-sections of Eq. 17), dark on a light, faintly textured background, with a 
 post at the base frame's origin and, optionally, a red marker on the tip (the backbone point
 s = 1), drawn last so that it is never hidden. Faces are drawn far to near with back faces
 culled and a Lambert shade, so the strip's two sides and its edges differ slightly.
-Everything is pure: arrays in, arrays out.
+Everything is pure: arrays in, arrays out. A real lab's footage (a cluttered bench, a
+same-coloured lead, the drop shadow, motion blur, flicker, a shiny strip) is added by
+``ViewRenderer``'s ``conditions`` (``pipeline.footage``).
 
 Sub-pixel fidelity is the point, since trackers are held to a few tenths of a pixel against
 these images. Faces are filled 4× supersampled (vertices with fixed-point ``shift`` bits) in
@@ -326,6 +328,15 @@ class ViewRenderer:
     seed : int
         Seeds the background texture and every frame's noise; frame ``k``'s noise depends
         only on ``seed``, the camera's name and ``k``, never on the order frames are drawn.
+    conditions : Conditions
+        A real lab's footage (``pipeline.footage``); none by default, and then every frame is
+        exactly the clean render. With any, frames are composed in colour and rounded once.
+    bench : Bench, optional
+        The bench both views share (``pipeline.footage.lay_bench``); needed by the red lead,
+        the clutter and the shadow.
+    fps : float, 1/s
+        The frame rate: the rolling shutter reads the rows out over 1/fps (flicker), and
+        ``frames`` times frame k at k/fps.
     """
 
     def __init__(
@@ -535,14 +546,22 @@ class ViewRenderer:
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
         if x1 <= x0 or y1 <= y0:
             return
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        fixed = np.rint((quads - [x0, y0]) * 2**SHIFT_BITS).astype(np.int32)
-        for quad in fixed:
-            # the penumbra's blur (σ of pixels) makes anti-aliasing moot
+        # A penumbra σ pixels wide needs no finer raster than σ/2: the shadow is filled and
+        # blurred at 1/f of the image's resolution and scaled back up (pixel centres map as
+        # cv2.resize maps them), which at 1080p is 50 times cheaper than blurring in full.
+        f = max(1, int(self._shadow_sigma // 2))
+        small = -(-(y1 - y0) // f), -(-(x1 - x0) // f)
+        mask = np.zeros(small, np.uint8)
+        at = (quads - [x0, y0] - (f - 1) / 2) / f
+        for quad in np.rint(at * 2**SHIFT_BITS).astype(np.int32):
+            # the penumbra's blur makes anti-aliasing moot
             cv2.fillConvexPoly(mask, quad, 255, cv2.LINE_8, SHIFT_BITS)
-        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), self._shadow_sigma)
+        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), self._shadow_sigma / f)
+        if f > 1:
+            soft = cv2.resize(soft, (small[1] * f, small[0] * f), interpolation=cv2.INTER_LINEAR)
+            soft = soft[: y1 - y0, : x1 - x0]
         soft *= SHADOW_DARKNESS * self._on_bench[y0:y1, x0:x1]
-        image[y0:y1, x0:x1] *= (1.0 - soft)[..., None]
+        image[y0:y1, x0:x1] *= np.repeat((1.0 - soft)[..., None], 3, axis=2)
 
     def exposed_frames(
         self, response: StepResponse, t_s: np.ndarray, hidden: Iterable[int] = ()
@@ -743,8 +762,9 @@ def _fill_faces(
     alpha = small[..., 0] / 255.0
     roi = grey[y0:y1, x0:x1]
     if roi.ndim == 3:  # every channel alike: the faces are grey
-        roi *= (1.0 - alpha)[..., None]
-        roi += small[..., 1:2]
+        # repeated, not broadcast: numpy's inner loop over 3 channels is slow
+        roi *= np.repeat((1.0 - alpha)[..., None], 3, axis=2)
+        roi += np.repeat(small[..., 1:2], 3, axis=2)
         return
     roi *= 1.0 - alpha
     roi += small[..., 1]

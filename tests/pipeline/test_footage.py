@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from pipeline.footage import (
+    BLUR_STEP_PX,
     MAX_SUBFRAMES,
     NAMES,
     Conditions,
@@ -257,7 +258,7 @@ def test_motion_blur_smears_the_marker_along_its_motion_and_keeps_its_centre(rig
 
 
 def test_a_still_frame_has_one_sub_frame_and_looks_as_without_a_shutter(rig):
-    offsets = exposure_offsets(1 / 60, np.array([0.0, 0.4, 5.0, 1e6]))
+    offsets = exposure_offsets(1 / 60, np.array([0.0, 0.4, 9.5, 1e6]) * BLUR_STEP_PX)
     assert [len(o) for o in offsets] == [1, 1, 10, MAX_SUBFRAMES]
     np.testing.assert_allclose(offsets[2], (np.arange(10) + 0.5) / 600 - 1 / 120)
     blurred = renderers(rig, Conditions(shutter_s=1 / 60))
