@@ -30,6 +30,7 @@ from pipeline.render import (
     tip_path,
 )
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
+from tests.pipeline.test_render import marker_centroid
 
 ACTUATOR = PAPER_ACTUATORS[17.0]
 RESPONSE = StepResponse(voltage_v=3.0)
@@ -155,6 +156,12 @@ def test_the_cluttered_bench_is_one_object_seen_by_both_cameras(rig):
     assert seen.sum() > 300
     agree = labels["side"][seen] == labels["iso"][seen]
     assert agree.mean() > 0.97
+    # and what they agree on is what lies there: the texel under each point
+    texel = np.floor((points[:, :2] - bench.origin_mm) / bench.texel_mm).astype(int)
+    alpha = bench.texture[texel[:, 1], texel[:, 0], 3:].astype(float) / 255
+    colour = bench.texture[texel[:, 1], texel[:, 0], :3] / np.maximum(alpha, 1e-3)
+    under = colour_class(np.where(alpha > 0.5, colour, 210.0))
+    assert np.mean(under[seen] == labels["iso"][seen]) > 0.95
     found = set(labels["iso"][seen].tolist())
     assert {0, 4} <= found and len(found) >= 3  # the mat, its lines, and cables
 
@@ -320,6 +327,18 @@ def test_a_shiny_strip_has_highlights_that_move_as_it_turns(rig):
 
 
 # -- all of them -----------------------------------------------------------------------------
+
+
+def test_without_the_lead_the_marker_is_the_only_thing_of_its_colour_and_stays_at_the_truth(rig):
+    # the rest do not move the truth: a whole-frame search finds the tip as on clean footage,
+    # to what its anti-aliased rim over a coloured bench (not grey) and flicker's gradient
+    # across it leave (about 0.1 px)
+    conditions = Conditions(clutter=True, shadow=True, flicker_hz=100.0, specular=True)
+    times = np.array([REST, MOVING, 1.6, 2.5, LATE])
+    for name, renderer in renderers(rig, conditions).items():
+        found = np.array([marker_centroid(f) for f in renderer.exposed_frames(RESPONSE, times)])
+        error = np.linalg.norm(found - tip_px(renderer.camera, times), axis=1)
+        assert error.max() < 0.2, name
 
 
 def test_all_conditions_together_are_deterministic_for_a_seed(rig):
