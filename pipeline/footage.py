@@ -121,9 +121,13 @@ class Conditions:
     flicker_hz : float, Hz
         Frequency of the light's flicker (twice the mains: 100 or 120); 0 for steady light.
     flicker_depth : float
-        Amplitude of the flicker as a fraction of the brightness: each row's gain is
-        ``1 + depth·sin(2π f (t + (row − H/2)·line_s) + φ)``, ``line_s = 1/(fps·H)`` (the rows
-        are read out over one frame period), φ a phase per camera from the seed.
+        Amplitude of the light's flicker as a fraction of its brightness: an instant's
+        exposure of each row sees the gain ``1 + depth·sin(2π f (t + (row − H/2)·line_s) +
+        φ)``, ``line_s = 1/(fps·H)`` (the rows are read out over one frame period), φ a phase
+        per camera from the seed. A shutter (``shutter_s``) averages the light over each
+        row's exposure, as a camera does: the bands keep ``|sinc(f·shutter)|`` of the depth,
+        17 % at 100 Hz and 1/60 s, none at 120 Hz and 1/60 s (why 60 Hz countries film at
+        1/60 s).
     specular : bool
         A shiny strip: Blinn–Phong highlights (``SPECULAR_PEAK``, ``SHININESS``) from
         ``SPECULAR_LIGHT``, which move along the strip as it turns.
@@ -550,15 +554,29 @@ def exposure_offsets(shutter_s: float, step_px: np.ndarray) -> list[np.ndarray]:
 
 
 def flicker_gain(
-    t_s: float, rows: int, line_s: float, conditions: Conditions, phase_rad: float
+    t_s: float,
+    rows: int,
+    line_s: float,
+    conditions: Conditions,
+    phase_rad: float,
+    exposure_s: float = 0.0,
 ) -> np.ndarray:
-    """Each row's gain under the flickering light at time ``t_s`` (rolling shutter).
+    """Each row's gain under the flickering light, exposed for ``exposure_s`` around ``t_s``
+    (rolling shutter: row r's exposure is centred ``(r − rows/2)·line_s`` later).
 
     Returns
     -------
     gain : (rows,) float32
-        ``1 + depth·sin(2π f (t + (row − rows/2)·line_s) + phase)``.
+        The light's mean over each row's exposure: ``1 + depth·sinc(f·exposure)·sin(2π f
+        (t + (row − rows/2)·line_s) + phase)``, sinc(x) = sin(πx)/(πx).
+
+    >>> c = Conditions(flicker_hz=100.0, flicker_depth=0.1)
+    >>> round(float(np.ptp(flicker_gain(0.0, 300, 1e-4, c, 0.0))) / 2, 3)
+    0.1
+    >>> float(np.ptp(flicker_gain(0.0, 300, 1e-4, c, 0.0, exposure_s=0.01)))  # a period
+    0.0
     """
     row_t = t_s + (np.arange(rows) - rows / 2) * line_s
     wave = np.sin(2 * np.pi * conditions.flicker_hz * row_t + phase_rad)
-    return (1.0 + conditions.flicker_depth * wave).astype(np.float32)
+    depth = conditions.flicker_depth * np.sinc(conditions.flicker_hz * exposure_s)
+    return (1.0 + depth * wave).astype(np.float32)

@@ -513,8 +513,13 @@ class ViewRenderer:
                 tip = backbone(helix[j], np.array([1.0]))[0, 0]
                 _draw_marker(image, self.camera, tip, self.style.marker_radius_mm)
             if conditions.flicker_hz > 0:
+                # each sub-frame stands for its slice of the exposure, and sees the light's
+                # mean over it: the mean of the slices' means is the whole exposure's
                 line_s = 1.0 / (self.fps * height)
-                gain = flicker_gain(times[j], height, line_s, conditions, self._flicker_phase)
+                exposure = conditions.shutter_s / helix.frames
+                gain = flicker_gain(
+                    times[j], height, line_s, conditions, self._flicker_phase, exposure
+                )
                 image *= gain[:, None, None]
             if helix.frames == 1:
                 return _to_uint8(image)

@@ -138,13 +138,15 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
         type=float,
         choices=FLICKER_HZ,
         default=None,
-        help="the light's flicker with flicker: 100 (50 Hz mains, the default) or 120",
+        help="the light's flicker with flicker: 100 (50 Hz mains, the default) or 120; a "
+        "motion-blur shutter averages the bands as a camera does (1/60 s keeps 17 %% of "
+        "100 Hz bands and none of 120 Hz)",
     )
     footage.add_argument(
         "--flicker-depth",
         type=float,
         default=None,
-        help=f"the flicker's amplitude, a fraction of the brightness (default "
+        help=f"the light's flicker amplitude, a fraction of its brightness (default "
         f"{DEFAULT_FLICKER_DEPTH:g})",
     )
     footage.add_argument(

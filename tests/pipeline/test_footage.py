@@ -301,6 +301,21 @@ def test_flicker_bands_vary_across_rows_and_frames_and_average_out(rig):
     np.testing.assert_allclose(gains.mean(axis=0), 1.0, atol=0.01)
 
 
+@pytest.mark.parametrize(("hz", "kept"), [(100.0, abs(np.sinc(100 / 60))), (120.0, 0.0)])
+def test_a_shutter_averages_the_flicker_as_a_camera_does_still_or_moving(rig, hz, kept):
+    conditions = Conditions(shutter_s=1 / 60, flicker_hz=hz, flicker_depth=0.3)
+    lit = renderers(rig, conditions, marker=False)["iso"]
+    steady = renderers(rig, Conditions(shutter_s=1 / 60), marker=False)["iso"]
+    for t in (REST, MOVING):  # one sub-frame at rest, several while the strip moves
+        ratio = [
+            np.mean(grey(shot(lit, t + k / FPS))[:, :40], axis=1)
+            / np.mean(grey(shot(steady, t + k / FPS))[:, :40], axis=1)
+            for k in range(4)
+        ]
+        amplitude = max(np.ptp(r) / 2 for r in ratio)
+        assert amplitude == pytest.approx(0.3 * kept, abs=0.004), t
+
+
 # -- the shiny strip -------------------------------------------------------------------------
 
 
