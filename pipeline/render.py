@@ -497,35 +497,81 @@ class ViewRenderer:
             np.asarray(index / self.fps if t_s is None else t_s, dtype=np.float64), helix.frames
         )
         width, height = self.camera.image_size
-        total = np.zeros((height, width, 3), np.float32) if helix.frames > 1 else None
-        for j in range(helix.frames):
+        n = helix.frames
+        subframes = []
+        for j in range(n):
             layers, vertices = self._strip_layers(helix[j])
-            image = self._scene.copy()
-            if conditions.shadow:
-                self._darken_shadow(image, vertices)
+            shadow = self._shadow_quads(vertices) if conditions.shadow else None
+            tip = (
+                backbone(helix[j], np.array([1.0]))[0, 0] if self.style.marker and marker else None
+            )
+            subframes.append((layers, shadow, tip))
+        gains = np.ones((n, height), np.float32)
+        if conditions.flicker_hz > 0:
+            # each sub-frame stands for its slice of the exposure, and sees the light's mean
+            # over it: the mean of the slices' means is the whole exposure's
+            line_s = 1.0 / (self.fps * height)
+            for j in range(n):
+                gains[j] = flicker_gain(
+                    times[j],
+                    height,
+                    line_s,
+                    conditions,
+                    self._flicker_phase,
+                    conditions.shutter_s / n,
+                )
+        # Under motion blur only what moves differs between sub-frames: they are drawn in the
+        # box around everything they draw, and the static scene outside it takes the mean gain.
+        x0, y0, x1, y1 = (0, 0, width, height) if n == 1 else self._moving_box(subframes)
+        total = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
+        for j, (layers, shadow, tip) in enumerate(subframes):
+            image = self._scene[y0:y1, x0:x1].copy()
+            if shadow is not None:
+                self._darken_shadow(image, shadow, (x0, y0))
             _fill_faces(
                 image,
-                np.concatenate([layer.pixels for layer in layers]),
+                np.concatenate([layer.pixels for layer in layers]) - [x0, y0],
                 np.concatenate([layer.shade for layer in layers]),
                 np.concatenate([layer.silhouette for layer in layers]),
             )
-            if self.style.marker and marker:
-                tip = backbone(helix[j], np.array([1.0]))[0, 0]
-                _draw_marker(image, self.camera, tip, self.style.marker_radius_mm)
+            if tip is not None:
+                _draw_marker(image, self.camera, tip, self.style.marker_radius_mm, (x0, y0))
             if conditions.flicker_hz > 0:
-                # each sub-frame stands for its slice of the exposure, and sees the light's
-                # mean over it: the mean of the slices' means is the whole exposure's
-                line_s = 1.0 / (self.fps * height)
-                exposure = conditions.shutter_s / helix.frames
-                gain = flicker_gain(
-                    times[j], height, line_s, conditions, self._flicker_phase, exposure
-                )
-                image *= gain[:, None, None]
-            if helix.frames == 1:
+                image *= gains[j, y0:y1, None, None]
+            if n == 1:
                 return _to_uint8(image)
             total += image
-        total /= np.float32(helix.frames)
-        return _to_uint8(total)
+        out = self._scene * gains.mean(axis=0)[:, None, None]
+        out[y0:y1, x0:x1] = total / np.float32(n)
+        return _to_uint8(out)
+
+    def _moving_box(self, subframes: list) -> tuple[int, int, int, int]:
+        """The pixels ``(x0, y0, x1, y1)`` any sub-frame's strip, clamp, shadow or marker may
+        touch (with the margins of their anti-aliasing, penumbra and disc)."""
+        points = []
+        for layers, shadow, tip in subframes:
+            points.append(np.concatenate([layer.pixels for layer in layers]).reshape(-1, 2))
+            if shadow is not None and len(shadow):
+                pad = math.ceil(3 * self._shadow_sigma) + 2
+                corners = shadow.reshape(-1, 2)
+                points.append(
+                    np.concatenate([corners.min(axis=0) - pad, corners.max(axis=0) + pad]).reshape(
+                        -1, 2
+                    )
+                )
+            if tip is not None:
+                across = self.camera.R[0] * self.style.marker_radius_mm
+                u, v = self.camera.project(np.stack([tip, tip + across]))
+                r = float(np.hypot(*(v - u))) + 2
+                points.append(np.array([u - r, u + r]))
+        points = np.concatenate(points)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        width, height = self.camera.image_size
+        if len(points) == 0:
+            return 0, 0, width, height
+        x0, y0 = np.floor(points.min(axis=0)).astype(int) - 2
+        x1, y1 = np.ceil(points.max(axis=0)).astype(int) + 3
+        return max(x0, 0), max(y0, 0), max(min(x1, width), 1), max(min(y1, height), 1)
 
     @property
     def _flicker_phase(self) -> float:
@@ -533,17 +579,25 @@ class ViewRenderer:
         rng = np.random.default_rng([self.seed, _stream(self.camera.name), 3])
         return float(rng.uniform(0.0, 2 * np.pi))
 
-    def _darken_shadow(self, image: np.ndarray, vertices: np.ndarray) -> None:
-        """Darken the bench under the strip's and clamp's soft shadow, in place."""
+    def _shadow_quads(self, vertices: np.ndarray) -> np.ndarray:
+        """The strip's and clamp's shadow on the bench, as quads (P, 4, 2) px in the image."""
         cast = self.camera.project(shadow_on_bench(vertices, self.bench.z_mm, LIGHT))
         # one of the strip's two broad faces casts its whole shadow: every station's quad
         # across the cross-section's longest edge
         across = np.linalg.norm(vertices[[1, 2, 3, 0]] - vertices[:4], axis=1)
         broad = self._quads[: 4 * (len(self.s) - 1)][int(np.argmax(across)) :: 4]
         quads = np.concatenate([cast[broad], self._clamp_shadow])
-        quads = quads[np.all(np.isfinite(quads), axis=(1, 2))]
+        return quads[np.all(np.isfinite(quads), axis=(1, 2))]
+
+    def _darken_shadow(
+        self, image: np.ndarray, quads: np.ndarray, origin: tuple[int, int] = (0, 0)
+    ) -> None:
+        """Darken the bench under the shadow ``quads`` (P, 4, 2) px, in place; ``image`` is
+        the part of the frame whose top-left pixel is ``origin``."""
         if len(quads) == 0:
             return
+        quads = quads - origin
+        on_bench = self._on_bench[origin[1] :, origin[0] :]
         height, width = image.shape[:2]
         pad = math.ceil(3 * self._shadow_sigma) + 2
         x0, y0 = np.floor(quads.reshape(-1, 2).min(axis=0)).astype(int) - pad
@@ -565,7 +619,7 @@ class ViewRenderer:
         if f > 1:
             soft = cv2.resize(soft, (small[1] * f, small[0] * f), interpolation=cv2.INTER_LINEAR)
             soft = soft[: y1 - y0, : x1 - x0]
-        soft *= SHADOW_DARKNESS * self._on_bench[y0:y1, x0:x1]
+        soft *= SHADOW_DARKNESS * on_bench[y0:y1, x0:x1]
         image[y0:y1, x0:x1] *= np.repeat((1.0 - soft)[..., None], 3, axis=2)
 
     def exposed_frames(
@@ -836,9 +890,16 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _draw_marker(image: np.ndarray, camera: Camera, centre_mm: np.ndarray, radius_mm: float):
+def _draw_marker(
+    image: np.ndarray,
+    camera: Camera,
+    centre_mm: np.ndarray,
+    radius_mm: float,
+    origin: tuple[int, int] = (0, 0),
+):
     """Composite the image of the marker sphere onto ``image`` (H, W, 3) in place: uint8
-    (rounded) or float32.
+    (rounded) or float32; ``image`` is the part of the frame whose top-left pixel is
+    ``origin``.
 
     The disc's radius is the projected distance from the centre to a point ``radius_mm``
     beside it across the line of sight, so the lens's local magnification (distortion
@@ -849,6 +910,7 @@ def _draw_marker(image: np.ndarray, camera: Camera, centre_mm: np.ndarray, radiu
     if not np.all(np.isfinite(u)):
         return
     r = float(np.hypot(*(v - u)))
+    u = u - origin
     height, width = image.shape[:2]
     j0, i0 = np.floor(u - r - 1).astype(int)
     j1, i1 = np.ceil(u + r + 2).astype(int)
