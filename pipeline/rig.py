@@ -328,6 +328,7 @@ def rest_gates(
     actuator: Actuator,
     cameras: Mapping[str, Camera],
     first_px: Mapping[str, np.ndarray | None],
+    max_fraction: float = TOL.quality_rest_max_fraction_of_diameter,
 ) -> list[Gate]:
     """The rig's sanity check: is the tip where the rig puts it at rest, in each view?
 
@@ -339,21 +340,21 @@ def rest_gates(
     first_px : mapping
         ``{name: (2,) px or None}``: the tip in the first frame of each view's track in
         which it was found (None: never found).
+    max_fraction : float
+        How far the tip may be, as a share of the outer diameter in that view.
 
     Returns
     -------
     list of Gate
         One per camera, ``rest_tip_<name>_px``: the distance, px, from where the rig puts the
         tip at rest (:func:`rest_tip_px`) to where it was tracked, against
-        ``TOL.quality_rest_max_fraction_of_diameter`` of the outer diameter in that view.
+        ``max_fraction`` of the outer diameter in that view.
     """
     expected = rest_tip_px(actuator, cameras)
     scale = rest_scale_px_per_mm(actuator, cameras)
     gates = []
     for name in cameras:
-        threshold = (
-            TOL.quality_rest_max_fraction_of_diameter * actuator.outer_diameter_mm * scale[name]
-        )
+        threshold = max_fraction * actuator.outer_diameter_mm * scale[name]
         where = expected[name]
         found = first_px.get(name)
         if not np.all(np.isfinite(where)):

@@ -236,6 +236,9 @@ class TriangulateParams:
     #: a fixed reprojection gate, px; None scales it to the image (TOL, per method)
     max_rms_px: float | None = None
     max_lost_fraction: float = TOL.quality_max_lost_fraction
+    #: the rig's sanity check: how far, as a share of the outer diameter, the first tracked
+    #: tip may be from where the rig puts the tip at rest
+    max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter
 
     def __post_init__(self) -> None:
         cameras_from_metadata(self.cameras)
@@ -255,6 +258,8 @@ class TriangulateParams:
             raise ValueError("params.triangulate.max_rms_px must be positive")
         if not 0 <= self.max_lost_fraction <= 1:
             raise ValueError("params.triangulate.max_lost_fraction must be 0 to 1")
+        if not 0 < self.max_rest_fraction <= 100:
+            raise ValueError("params.triangulate.max_rest_fraction must be in (0, 100]")
 
 
 def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
@@ -282,6 +287,7 @@ def triangulate_document(
         base_points_px=_clamp_points(params.base_points_px),
         max_rms_px=params.max_rms_px,
         max_lost_fraction=params.max_lost_fraction,
+        max_rest_fraction=params.max_rest_fraction,
     )
 
 

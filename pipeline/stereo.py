@@ -96,6 +96,7 @@ def track_document(
     base_points_px: Mapping[str, Any] | None = None,
     max_rms_px: float | None = None,
     max_lost_fraction: float = TOL.quality_max_lost_fraction,
+    max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter,
 ) -> dict[str, Any]:
     """SPEC §6's track document from the two cameras' pixel tracks.
 
@@ -160,6 +161,7 @@ def track_document(
         max_rms_px,
         max_lost_fraction,
         {"side": _first_found(side_track), "iso": _first_found(iso_track)},
+        max_rest_fraction,
     )
 
     frames = []
@@ -218,6 +220,7 @@ def _quality(
     max_rms_px: float | None,
     max_lost_fraction: float,
     first_px: Mapping[str, np.ndarray | None],
+    max_rest_fraction: float,
 ) -> Quality:
     """The quality gates: scaled to the image by the actuator's rest geometry when it is
     known, with the rig's sanity check on the cameras as given."""
@@ -232,7 +235,9 @@ def _quality(
         basis = f"{fraction:.2g} of the strip's {strip_px:.3g} px width, {method} tracking"
     else:
         threshold, basis = max_rms_px, "set by params.triangulate.max_rms_px"
-    more = rest_gates(actuator, {"side": given["side"], "iso": given["iso"]}, first_px)
+    more = rest_gates(
+        actuator, {"side": given["side"], "iso": given["iso"]}, first_px, max_rest_fraction
+    )
     return assess(tri, lost_fraction, threshold, max_lost_fraction, rms_basis=basis, more=more)
 
 

@@ -26,8 +26,11 @@ from tests.service import postgres_database, serve, synth
 DATABASE_URL = os.environ.get("DATABASE_URL")
 
 #: the misplaced iso camera's offset along its own y axis, mm: the reprojection RMS it gives is
-#: tens of pixels, far over any gate
-CAMERA_OFF_MM = 4.0
+#: tens of pixels, far over any gate, and past what the triangulate stage's refinement may
+#: change (4 mm it corrects); the rig's sanity check fails with it too
+CAMERA_OFF_MM = 6.0
+#: the rerun's gates, wide enough to admit the misplaced run
+RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100}}
 EXCLUDED_KEYS = {"experiment_id", "job_id", "label", "outer_diameter_mm", "voltage_v", "reasons"}
 
 
@@ -67,7 +70,7 @@ def lab(tmp_path_factory):
         # the same track, admitted by a gate wide enough for it
         rerun = server.client.post(
             f"/experiments/{posted['relaxed']['experiment_id']}/runs",
-            json={"params": {"triangulate": {"max_rms_px": 1000}}},
+            json={"params": RELAXED},
         )
         assert rerun.status_code == 202, rerun.text
         jobs["relaxed again"] = server.wait(rerun.json()["job_id"])
@@ -270,7 +273,7 @@ def test_a_rerun_with_a_wider_gate_admits_its_run_on_postgres(tmp_path):
         assert models["models"] == [] and ids(models["excluded"]) == ids([created])
         rerun = server.client.post(
             f"/experiments/{created['experiment_id']}/runs",
-            json={"params": {"triangulate": {"max_rms_px": 1000}}},
+            json={"params": RELAXED},
         ).json()
         assert server.wait(rerun["job_id"])["status"] == "succeeded"
         models = server.client.get("/models", params={"outer_diameter_mm": 17}).json()

@@ -616,7 +616,7 @@ def test_markerless_start_tips_with_a_browser_decoded_view_at_double_density(
 
 
 def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
-    """A run whose track failed the quality gates (its iso camera 4 mm off) and a good one of
+    """A run whose track failed the quality gates (its iso camera 6 mm off) and a good one of
     the same videos: a badge each in the list, the reasons on the experiment's page."""
     required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
     metadata = json.loads((run / "metadata.json").read_text())
@@ -626,7 +626,7 @@ def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
         for name, label in labels.items():
             metadata["label"] = label
             if name == "failed":
-                metadata["cameras"]["iso"]["t"][1] += 4.0
+                metadata["cameras"]["iso"]["t"][1] += 6.0
             response = server.post_experiment(run, metadata=json.dumps(metadata))
             assert response.status_code == 202, response.text
             posted[name] = response.json()
