@@ -206,6 +206,14 @@ class TrackParams:
     initial_tip_px_side: tuple[float, ...] | None = None
     initial_tip_px_iso: tuple[float, ...] | None = None
     interpolate_max_gap: int = 0
+    #: where the actuator moves in each view, [u0, v0, u1, v1] px (metadata ``roi_px``): the
+    #: trackers look nowhere else
+    roi_px_side: tuple[float, ...] | None = None
+    roi_px_iso: tuple[float, ...] | None = None
+    #: where the tip rests in each view, [u, v] px (``pipeline.rig.rest_tip_px`` through the
+    #: cameras): the marker's first search, before the whole view
+    rest_tip_px_side: tuple[float, ...] | None = None
+    rest_tip_px_iso: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.method == "markerless" and (
@@ -214,6 +222,30 @@ class TrackParams:
             raise ValueError("params.track: markerless tracking needs initial_tip_px for both")
         if not 0 <= self.interpolate_max_gap <= 30:
             raise ValueError("params.track.interpolate_max_gap must be 0 to 30 frames")
+        for camera, size in (("side", self.side_size), ("iso", self.iso_size)):
+            box = getattr(self, f"roi_px_{camera}")
+            if box is not None and not _box_within(box, size):
+                raise ValueError(
+                    f"params.track.roi_px_{camera} (roi_px.{camera}) must be [u0, v0, u1, v1] "
+                    f"with 0 <= u0 < u1 <= {size[0]} and 0 <= v0 < v1 <= {size[1]}, the "
+                    f"{size[0]}x{size[1]} image, got {list(box)}"
+                )
+            rest = getattr(self, f"rest_tip_px_{camera}")
+            if rest is not None and len(rest) != 2:
+                raise ValueError(f"params.track.rest_tip_px_{camera} must be [u, v] px")
+
+    def roi(self, camera: str) -> tuple[float, float, float, float] | None:
+        """The camera's region of interest, [u0, v0, u1, v1] px, or None for the whole view."""
+        box = getattr(self, f"roi_px_{camera}")
+        return None if box is None else tuple(box)
+
+
+def _box_within(box: tuple[float, ...], size: tuple[int, ...]) -> bool:
+    """``box`` is [u0, v0, u1, v1] inside an image of ``size`` (width, height) px."""
+    if len(box) != 4 or len(size) != 2:
+        return False
+    u0, v0, u1, v1 = box
+    return 0 <= u0 < u1 <= size[0] and 0 <= v0 < v1 <= size[1]
 
 
 # -- triangulate ----------------------------------------------------------------------------

@@ -106,6 +106,17 @@ class Tolerances:
     marker_rim_px: int = 2
     # weight of each new frame in the running mean of the marker's area
     marker_area_smoothing: float = 0.2
+    # a blob filling less than this share of the circle about its bounding box is not the
+    # marker: a rendered dot fills 0.8–1, one smeared by a 1/60 s shutter at the fastest
+    # motion 0.5–0.7, an electrode lead or a cable under 0.2
+    marker_min_roundness: float = 0.35
+    # the first frames (the rest before the step, under half a second at 30 fps) give the
+    # background model: pixels of the marker's colour in most of them, away from the tip,
+    # are static and never the marker's
+    marker_background_frames: int = 12
+    # half-size of the first search about where the rig puts the tip at rest, px at 640×480
+    # (scaled with the frame): a calibration off by 0.3° and 0.15 mm puts it 10–15 px away
+    marker_rest_window_px: float = 40.0
     # markerless: Lucas–Kanade window, px (odd), and pyramid levels above the full size;
     # the prediction from the last frame's motion leaves LK little to find, so one level
     # and a small window do, on crops small enough to cost less than decoding the frame

@@ -105,15 +105,26 @@ class MarkerTracker:
     """A coloured marker on the tip, frame after frame.
 
     Each frame, pixels in the HSV range are looked for inside a search window around the
-    predicted position (the last one plus the last frame's motion), or in the whole frame at
-    the start and once a window widened by lost frames has outgrown it. Of the blobs (8-connected
-    components of at least ``TOL.marker_min_area_px`` pixels) the one whose area is closest
-    to the marker's and that lies nearest the prediction wins. Its centre is the centroid of
-    the blob widened by ``TOL.marker_rim_px``, each pixel weighed by its chroma less
-    ``TOL.marker_chroma_floor``: over a grey background the chroma grows linearly with the
-    share of the pixel the marker covers, so the anti-aliased rim counts for what it holds
-    (a binary mask of the range, by contrast, takes in more of the rim where the background
-    is dark, and was measured to be biased by 0.2 px towards the strip).
+    predicted position (the last one plus the last frame's motion), or, at the start, around
+    where the tip rests (``rest_px``, from the rig) and then in the whole view, as also once a
+    window widened by lost frames has outgrown it. The view is the region of interest
+    ``roi_px`` when one is given: nothing outside it is ever looked at.
+
+    Of the blobs (8-connected components of at least ``TOL.marker_min_area_px`` pixels), only
+    round ones can be the marker: a blob that fills less than ``TOL.marker_min_roundness`` of
+    the circle about its bounding box (a dot ≈ 1, a dot smeared by a moving shutter ≈ 0.6, an
+    electrode lead or a cable ≪ 0.3) is left out. Nor can a static blob of the marker's
+    colour: the first ``TOL.marker_background_frames`` frames (the run's rest, before the
+    voltage step) give a background model, the pixels of the marker's colour in most of them
+    away from where the tip was, and those pixels never count towards a blob afterwards. Of
+    the blobs left, the one whose area is closest to the marker's and that lies nearest the
+    prediction wins.
+
+    Its centre is the centroid of the blob widened by ``TOL.marker_rim_px``, each pixel weighed
+    by its chroma less ``TOL.marker_chroma_floor``: over a grey background the chroma grows
+    linearly with the share of the pixel the marker covers, so the anti-aliased rim counts for
+    what it holds (a binary mask of the range, by contrast, takes in more of the rim where the
+    background is dark, and was measured to be biased by 0.2 px towards the strip).
 
     Parameters
     ----------
@@ -123,9 +134,17 @@ class MarkerTracker:
     initial_px : (2,) float, px, optional
         Where the marker is in the first frame; the first search is then a window around
         it instead of the whole frame.
+    rest_px : (2,) float, px, optional
+        Where the rig puts the tip at rest in this view: the first search is a window of
+        half-size ``TOL.marker_rest_window_px`` (at 640×480, scaled with the frame) around it,
+        then the whole view when nothing is found there (a rig placed wrongly still tracks;
+        the quality gates tell).
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the region the marker is looked for in, both ends of each
+        range included up to the pixel; the whole frame when not given.
     """
 
-    def __init__(self, hsv_low, hsv_high, *, initial_px=None) -> None:
+    def __init__(self, hsv_low, hsv_high, *, initial_px=None, rest_px=None, roi_px=None) -> None:
         low = _hsv(hsv_low, "hsv_low")
         high = _hsv(hsv_high, "hsv_high")
         if low[1] > high[1] or low[2] > high[2]:
@@ -139,12 +158,21 @@ class MarkerTracker:
             ]
         last = None if initial_px is None else _point(initial_px, "initial_px")
         self._last = None if last is None else (float(last[0]), float(last[1]))
+        rest = None if rest_px is None else _point(rest_px, "rest_px")
+        self._rest = None if rest is None else (float(rest[0]), float(rest[1]))
+        self._roi = None if roi_px is None else _box(roi_px, "roi_px")
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
         self._area = 0.0  # the marker's area, px, a running mean over found frames; 0: none yet
         self._rim = cv2.getStructuringElement(
             cv2.MORPH_RECT, (2 * TOL.marker_rim_px + 1, 2 * TOL.marker_rim_px + 1)
         )
+        self._frames = 0  # frames seen
+        # the background model: per pixel of the view, in how many of the first frames it
+        # had the marker's colour; then (once built) the static pixels of that colour
+        self._counts: np.ndarray | None = None
+        self._static: np.ndarray | None = None
+        self._tips: list[tuple[float, float]] = []  # the tip in the first frames
 
     def update(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """Find the marker in the next frame.
@@ -163,35 +191,69 @@ class MarkerTracker:
             prediction, times its lead over the runner-up blob; 0 when not found.
         """
         height, width = image.shape[:2]
+        if self._frames == 0:
+            self._view = _view(self._roi, width, height)
+        self._frames += 1
+        if self._frames <= TOL.marker_background_frames:
+            self._learn_background(image)
+        x0, y0, x1, y1 = self._view
+        whole = float(max(x1 - x0, y1 - y0))
         if self._last is None:
-            prediction, half = None, float(max(width, height))
-            centre = (width / 2, height / 2)
+            found = None
+            if self._rest is not None:
+                scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+                found = self._search(
+                    image, self._rest, scale * TOL.marker_rest_window_px, self._rest
+                )
+            if found is None:
+                found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None)
         else:
             du, dv = self._velocity
-            prediction = centre = (
-                min(max(self._last[0] + du * self._since, 0.0), width - 1.0),
-                min(max(self._last[1] + dv * self._since, 0.0), height - 1.0),
+            prediction = (
+                min(max(self._last[0] + du * self._since, x0), x1 - 1.0),
+                min(max(self._last[1] + dv * self._since, y0), y1 - 1.0),
             )
             growth = TOL.window_growth ** (self._since - 1)
             half = (TOL.marker_window_px + math.hypot(du, dv)) * growth
+            found = self._search(image, prediction, half, prediction)
+        if found is None:
+            return self._lose()
+        u, v, area, confidence = found
+        if self._area == 0:
+            self._area = area
+        else:
+            self._area += TOL.marker_area_smoothing * (area - self._area)
+        if self._last is not None:
+            self._velocity = ((u - self._last[0]) / self._since, (v - self._last[1]) / self._since)
+        self._last, self._since = (u, v), 1
+        if self._frames <= TOL.marker_background_frames:
+            self._tips.append((u, v))
+        return np.array([u, v]), confidence
+
+    def _search(self, image, centre, half, prediction):
+        """The marker in a window of half-size ``half`` about ``centre``: (u, v, area,
+        confidence), or None when no blob there is the marker."""
+        vx0, vy0, vx1, vy1 = self._view
         while True:
-            if 2 * half >= max(width, height):
-                x0, y0, x1, y1 = 0, 0, width, height
+            if 2 * half >= max(vx1 - vx0, vy1 - vy0):
+                x0, y0, x1, y1 = vx0, vy0, vx1, vy1
             else:
-                x0, y0 = max(int(centre[0] - half), 0), max(int(centre[1] - half), 0)
-                x1 = min(int(centre[0] + half) + 1, width)
-                y1 = min(int(centre[1] + half) + 1, height)
+                x0, y0 = max(int(centre[0] - half), vx0), max(int(centre[1] - half), vy0)
+                x1 = min(int(centre[0] + half) + 1, vx1)
+                y1 = min(int(centre[1] + half) + 1, vy1)
+            if x1 <= x0 or y1 <= y0:
+                return None
             hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
             found = self._best_blob(hsv, (x0, y0), prediction, half)
             if found is None:
-                return self._lose()
+                return None
             labels, stat, centroid, label, confidence = found
             x, y, w, h = stat[:4].tolist()
             cut = (
-                (x == 0 and x0 > 0)
-                or (y == 0 and y0 > 0)
-                or (x + w == x1 - x0 and x1 < width)
-                or (y + h == y1 - y0 and y1 < height)
+                (x == 0 and x0 > vx0)
+                or (y == 0 and y0 > vy0)
+                or (x + w == x1 - x0 and x1 < vx1)
+                or (y + h == y1 - y0 and y1 < vy1)
             )
             if not cut:
                 break
@@ -200,17 +262,35 @@ class MarkerTracker:
             centre = (centroid[0] + x0, centroid[1] + y0)
             half *= TOL.window_growth
         u, v = self._centroid(hsv, labels, stat, label, centroid)
-        u, v = u + x0, v + y0
+        return u + x0, v + y0, float(stat[cv2.CC_STAT_AREA]), confidence
 
-        area = float(stat[cv2.CC_STAT_AREA])
-        if self._area == 0:
-            self._area = area
-        else:
-            self._area += TOL.marker_area_smoothing * (area - self._area)
-        if self._last is not None:
-            self._velocity = ((u - self._last[0]) / self._since, (v - self._last[1]) / self._since)
-        self._last, self._since = (u, v), 1
-        return np.array([u, v]), confidence
+    def _mask(self, hsv: np.ndarray) -> np.ndarray:
+        mask = cv2.inRange(hsv, *self._ranges[0])
+        if len(self._ranges) > 1:
+            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *self._ranges[1]))
+        return mask
+
+    def _learn_background(self, image: np.ndarray) -> None:
+        """Count the view's pixels of the marker's colour; after the first frames, keep the
+        ones that stayed that colour, away from the tip, as the static background."""
+        x0, y0, x1, y1 = self._view
+        mask = self._mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV))
+        if self._counts is None:
+            self._counts = np.zeros(mask.shape, np.uint8)
+        self._counts += mask > 0
+        if self._frames < TOL.marker_background_frames:
+            return
+        static = (self._counts * 2 > self._frames).view(np.uint8) * 255
+        self._counts = None
+        # the tip was still as well: its pixels, and a margin for its rim and a slight
+        # sway, are not the background
+        radius = math.sqrt(max(self._area, TOL.marker_min_area_px) / math.pi)
+        radius = math.ceil(radius + 2 * TOL.marker_rim_px + 2)
+        for u, v in self._tips:
+            cv2.circle(static, (round(u) - x0, round(v) - y0), radius, 0, -1)
+        # the rim of a static blob may fall in and out of the range from frame to frame
+        static = cv2.dilate(static, self._rim)
+        self._static = static if static.any() else None
 
     def _best_blob(self, hsv, origin, prediction, half):
         """The blob most like the marker in an HSV window, or None when there is none.
@@ -218,9 +298,13 @@ class MarkerTracker:
         Returns the labels image, the blob's stats row, centroid (window px), label and the
         confidence of the choice.
         """
-        mask = cv2.inRange(hsv, *self._ranges[0])
-        if len(self._ranges) > 1:
-            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *self._ranges[1]))
+        mask = self._mask(hsv)
+        if self._static is not None:
+            # the background's own pixels of the marker's colour are never the marker's
+            vx0, vy0 = self._view[:2]
+            x0, y0 = origin[0] - vx0, origin[1] - vy0
+            static = self._static[y0 : y0 + mask.shape[0], x0 : x0 + mask.shape[1]]
+            mask = cv2.bitwise_and(mask, cv2.bitwise_not(static))
         # 16-bit labels take OpenCV's sequential path, 3× faster on a window than the 32-bit
         # default; a whole frame may hold more blobs than 16 bits count
         ltype = cv2.CV_16U if mask.size < 1 << 16 else cv2.CV_32S
@@ -228,7 +312,16 @@ class MarkerTracker:
             mask, 8, ltype, cv2.CCL_DEFAULT
         )
         areas = stats[:, cv2.CC_STAT_AREA]
-        candidates = np.flatnonzero(areas[1:] >= TOL.marker_min_area_px) + 1
+        extent = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
+        # the share of the circle about the bounding box the blob fills: a dot's pixels
+        # fill about all of it, a lead's or a cable's a sliver
+        roundness = areas / (0.25 * math.pi * np.maximum(extent, 1) ** 2)
+        candidates = (
+            np.flatnonzero(
+                (areas[1:] >= TOL.marker_min_area_px) & (roundness[1:] >= TOL.marker_min_roundness)
+            )
+            + 1
+        )
         if candidates.size == 0:
             return None
         # at the start the largest blob is the reference, then the marker's running area
@@ -246,6 +339,8 @@ class MarkerTracker:
                 best, runner_up, label = score, best, k
             elif score > runner_up:
                 runner_up = score
+        if best <= 0:
+            return None
         confidence = min(max(best * (1.0 - runner_up / best), 0.0), 1.0)
         return labels, stats[label], centroids[label], label, confidence
 
@@ -315,11 +410,16 @@ class MarkerlessTracker:
     ----------
     initial_px : (2,) float, px
         The tip in the first frame (``tracking.initial_tip_px`` of the camera).
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the region the tip moves in; re-detection looks nowhere else,
+        and a tip found outside it is lost.
     """
 
-    def __init__(self, initial_px) -> None:
+    def __init__(self, initial_px, *, roi_px=None) -> None:
         u, v = _point(initial_px, "initial_px")
         self._initial = (float(u), float(v))
+        self._roi = None if roi_px is None else _box(roi_px, "roi_px")
+        self._view = (0, 0, 0, 0)  # the pixels looked at, set by the first frame
         levels, window = TOL.lk_levels, TOL.lk_window_px
         # LK's window, at its coarsest level, must stay inside the crop after the margin
         self._half = (window // 2 + 1) * 2**levels + TOL.lk_margin_px
@@ -360,6 +460,7 @@ class MarkerlessTracker:
             (the given position); 0 when lost.
         """
         if self._key is None:
+            self._view = _view(self._roi, image.shape[1], image.shape[0])
             crop = self._crop(image, self._initial)
             crop.tip = self._initial
             self._good = crop
@@ -443,11 +544,9 @@ class MarkerlessTracker:
         start = (guess[0] - origin[0], guess[1] - origin[1])
         angle, (u, v), gain, offset, ncc = key.align(grey, self._angle, start)
         tip = (u + origin[0], v + origin[1])
-        height, width = image.shape[:2]
+        x0, y0, x1, y1 = self._view
         # written so that NaN (an alignment gone astray) is refused too
-        if not (
-            ncc >= TOL.surface_min_ncc and 0 <= tip[0] <= width - 1 and 0 <= tip[1] <= height - 1
-        ):
+        if not (ncc >= TOL.surface_min_ncc and x0 <= tip[0] <= x1 - 1 and y0 <= tip[1] <= y1 - 1):
             return None
         self._angle = angle
         if ncc < TOL.surface_renew_ncc:
@@ -457,16 +556,16 @@ class MarkerlessTracker:
 
     def _redetect(self, image: np.ndarray, prediction: tuple[float, float]):
         """Template matching around the prediction, aligned; the frame is lost without a peak."""
-        height, width = image.shape[:2]
+        x0, y0, x1, y1 = self._view
         half = TOL.template_window_px * TOL.window_growth ** (self._since - 1)
         half += TOL.template_half_px
-        if 2 * half >= max(width, height):
-            u0, v0, u1, v1 = 0, 0, width, height
+        if 2 * half >= max(x1 - x0, y1 - y0):
+            u0, v0, u1, v1 = x0, y0, x1, y1
         else:
-            u = min(max(prediction[0], 0.0), width - 1.0)
-            v = min(max(prediction[1], 0.0), height - 1.0)
-            u0, v0 = max(int(u - half), 0), max(int(v - half), 0)
-            u1, v1 = min(int(u + half) + 2, width), min(int(v + half) + 2, height)
+            u = min(max(prediction[0], x0), x1 - 1.0)
+            v = min(max(prediction[1], y0), y1 - 1.0)
+            u0, v0 = max(int(u - half), x0), max(int(v - half), y0)
+            u1, v1 = min(int(u + half) + 2, x1), min(int(v + half) + 2, y1)
         if u1 - u0 < self._side or v1 - v0 < self._side:
             return self._lose()
         window = cv2.cvtColor(image[v0:v1, u0:u1], cv2.COLOR_BGR2GRAY)
@@ -649,6 +748,8 @@ def track_marker(
     hsv_high,
     *,
     initial_px=None,
+    rest_px=None,
+    roi_px=None,
     progress: ProgressCallback | None = None,
     total: int | None = None,
 ) -> Track:
@@ -662,6 +763,10 @@ def track_marker(
         The marker's HSV range (OpenCV's H 0–179); ``hsv_low[0] > hsv_high[0]`` wraps.
     initial_px : (2,) float, px, optional
         The marker in the first frame, when known.
+    rest_px : (2,) float, px, optional
+        Where the rig puts the tip at rest in this view: the first search starts there.
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the only region looked at.
     progress : callable, optional
         ``progress(done, total)`` every ``PROGRESS_EVERY`` frames, and at the end with
         ``done == total ==`` the frames tracked.
@@ -672,7 +777,9 @@ def track_marker(
     -------
     track : Track
     """
-    tracker = MarkerTracker(hsv_low, hsv_high, initial_px=initial_px)
+    tracker = MarkerTracker(
+        hsv_low, hsv_high, initial_px=initial_px, rest_px=rest_px, roi_px=roi_px
+    )
     return _run(tracker, frames, progress, total)
 
 
@@ -680,6 +787,7 @@ def track_markerless(
     frames: Iterable[np.ndarray],
     initial_px,
     *,
+    roi_px=None,
     progress: ProgressCallback | None = None,
     total: int | None = None,
 ) -> Track:
@@ -691,6 +799,8 @@ def track_markerless(
         BGR frames of one size, consumed one at a time.
     initial_px : (2,) float, px
         The tip in the first frame.
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the only region looked at.
     progress : callable, optional
         ``progress(done, total)`` every ``PROGRESS_EVERY`` frames, and at the end with
         ``done == total ==`` the frames tracked.
@@ -701,7 +811,7 @@ def track_markerless(
     -------
     track : Track
     """
-    return _run(MarkerlessTracker(initial_px), frames, progress, total)
+    return _run(MarkerlessTracker(initial_px, roi_px=roi_px), frames, progress, total)
 
 
 def interpolate_gaps(track: Track, max_gap: int, t_s=None) -> Track:
@@ -822,6 +932,28 @@ def _hsv(value, name: str) -> tuple[int, int, int]:
     if not (0 <= h <= _HUE_MAX and 0 <= s <= 255 and 0 <= v <= 255):
         raise ValueError(f"{name} must have H in 0–179 and S, V in 0–255, got {value!r}")
     return h, s, v
+
+
+def _box(value, name: str) -> tuple[float, float, float, float]:
+    try:
+        b = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        b = np.empty(0)
+    if b.shape != (4,) or not np.all(np.isfinite(b)) or not (b[0] < b[2] and b[1] < b[3]):
+        raise ValueError(f"{name} must be [u0, v0, u1, v1] px with u0 < u1, v0 < v1, got {value!r}")
+    return float(b[0]), float(b[1]), float(b[2]), float(b[3])
+
+
+def _view(roi, width: int, height: int) -> tuple[int, int, int, int]:
+    """The pixels a tracker looks at, ``(x0, y0, x1, y1)`` (ends exclusive): the whole frame,
+    or the pixels whose centres lie in the region ``roi`` ([u0, v0, u1, v1] px)."""
+    if roi is None:
+        return 0, 0, width, height
+    x0, y0 = max(math.ceil(roi[0]), 0), max(math.ceil(roi[1]), 0)
+    x1, y1 = min(math.floor(roi[2]) + 1, width), min(math.floor(roi[3]) + 1, height)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"roi_px {list(roi)} holds no pixel of the {width}x{height} frame")
+    return x0, y0, x1, y1
 
 
 def _point(value, name: str) -> np.ndarray:

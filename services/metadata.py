@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
 from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
+from pipeline.rig import rest_tip_px
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Channel = Annotated[int, Field(ge=0, le=255)]
@@ -308,6 +309,15 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
     )
     if iso_offset is None and metadata.recording is not None:
         iso_offset = 0.0  # a recording's frame times are all on its one clock (services.recording)
+    roi = metadata.roi_px
+    # where the tip rests in each view: the marker tracker's first search (None when the
+    # camera has it behind itself)
+    rest = {
+        name: [float(px[0]), float(px[1])] if np.isfinite(px).all() else None
+        for name, px in rest_tip_px(
+            metadata.actuator.actuator(), cameras_from_metadata(cameras)
+        ).items()
+    }
     return {
         "ingest": {
             "side_size": list(cameras["side"]["image_size"]),
@@ -322,6 +332,10 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
             "interpolate_max_gap": tracking.interpolate_max_gap,
             "side_size": list(cameras["side"]["image_size"]),
             "iso_size": list(cameras["iso"]["image_size"]),
+            "roi_px_side": list(roi.side) if roi and roi.side else None,
+            "roi_px_iso": list(roi.iso) if roi and roi.iso else None,
+            "rest_tip_px_side": rest["side"],
+            "rest_tip_px_iso": rest["iso"],
         },
         "triangulate": {
             "cameras": cameras,

@@ -78,11 +78,19 @@ def track_camera(
     try:
         if params.method == "marker":
             track = track_marker(
-                images(), params.hsv_low, params.hsv_high, progress=report, total=total
+                images(),
+                params.hsv_low,
+                params.hsv_high,
+                rest_px=getattr(params, f"rest_tip_px_{camera}"),
+                roi_px=params.roi(camera),
+                progress=report,
+                total=total,
             )
         else:
-            initial = params.initial_tip_px_side if camera == "side" else params.initial_tip_px_iso
-            track = track_markerless(images(), initial, progress=report, total=total)
+            initial = getattr(params, f"initial_tip_px_{camera}")
+            track = track_markerless(
+                images(), initial, roi_px=params.roi(camera), progress=report, total=total
+            )
     except VideoError as e:
         raise StageFailed(f"{camera} video: {e.reason}") from None
     if params.interpolate_max_gap:
@@ -103,8 +111,10 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
     return outputs
 
 
+# 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
+# belong to the still background, and both trackers keep to roi_px
 TRACK = Stage(
-    "track", 1, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
+    "track", 2, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )
 
 
