@@ -164,6 +164,9 @@ class MarkerTracker:
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
         self._area = 0.0  # the marker's area, px, a running mean over found frames; 0: none yet
+        # the area its chroma covers, px (a running mean, measured once there is a static
+        # background); 0: none yet
+        self._covered = 0.0
         self._rim = cv2.getStructuringElement(
             cv2.MORPH_RECT, (2 * TOL.marker_rim_px + 1, 2 * TOL.marker_rim_px + 1)
         )
@@ -219,7 +222,9 @@ class MarkerTracker:
         if found is None:
             return self._lose()
         u, v, area, confidence = found
-        if self._area == 0:
+        if area is None:
+            pass  # the marker is partly hidden: its area is not all in view
+        elif self._area == 0:
             self._area = area
         else:
             self._area += TOL.marker_area_smoothing * (area - self._area)
@@ -261,8 +266,15 @@ class MarkerTracker:
             # again in a wider window centred on it, so the centroid sees all of it
             centre = (centroid[0] + x0, centroid[1] + y0)
             half *= TOL.window_growth
+        area = float(stat[cv2.CC_STAT_AREA])
+        if self._touches_static(labels, stat, label, (x0, y0)):
+            # the marker passes over static pixels of its colour, which took some of its own
+            x, y, w, h = stat[:4].tolist()
+            centre = self._disc_centre(image, (x + x0, y + y0, w, h))
+            if centre is not None:
+                return centre[0], centre[1], None, confidence
         u, v = self._centroid(hsv, labels, stat, label, centroid)
-        return u + x0, v + y0, float(stat[cv2.CC_STAT_AREA]), confidence
+        return u + x0, v + y0, area, confidence
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         mask = cv2.inRange(hsv, *self._ranges[0])
@@ -351,23 +363,93 @@ class MarkerTracker:
         xa, ya = max(x - rim, 0), max(y - rim, 0)
         xb, yb = min(x + w + rim, hsv.shape[1]), min(y + h + rim, hsv.shape[0])
         region = cv2.dilate((labels[ya:yb, xa:xb] == label).view(np.uint8), self._rim)
-        patch = hsv[ya:yb, xa:xb]
-        # chroma = max − min of B, G, R = S · V / 255 exactly up to the rounding of S
-        weight = patch[:, :, 1].astype(np.float32)
-        weight *= patch[:, :, 2]
-        weight -= 255.0 * TOL.marker_chroma_floor
-        np.maximum(weight, 0.0, out=weight)
+        weight = _chroma(hsv[ya:yb, xa:xb])
         weight *= region
         moments = cv2.moments(weight)
         mass = moments["m00"]
         if mass <= 0:
             return float(binary_centroid[0]), float(binary_centroid[1])
+        if self._static is not None:
+            # the disc of a partly hidden marker (_disc_centre) has the area its chroma
+            # covers: the thresholded blob leaves out the outer part of the anti-aliased rim
+            full = _full_chroma(weight[labels[ya:yb, xa:xb] == label])
+            if full > 0:
+                covered = mass / full
+                if self._covered == 0:
+                    self._covered = covered
+                else:
+                    self._covered += TOL.marker_area_smoothing * (covered - self._covered)
         return moments["m10"] / mass + xa, moments["m01"] / mass + ya
+
+    def _touches_static(self, labels, stat, label: int, origin) -> bool:
+        """Blob ``label`` (window ``origin``) and its rim reach static pixels of its colour."""
+        if self._static is None:
+            return False
+        rim = TOL.marker_rim_px
+        x, y, w, h = stat[:4].tolist()
+        xa, ya = max(x - rim, 0), max(y - rim, 0)
+        xb, yb = min(x + w + rim, labels.shape[1]), min(y + h + rim, labels.shape[0])
+        region = cv2.dilate((labels[ya:yb, xa:xb] == label).view(np.uint8), self._rim)
+        sx, sy = origin[0] - self._view[0], origin[1] - self._view[1]
+        static = self._static[sy + ya : sy + yb, sx + xa : sx + xb]
+        return cv2.countNonZero(cv2.bitwise_and(region, static)) > 0
+
+    def _disc_centre(self, image, box) -> tuple[float, float] | None:
+        """Where a disc of the marker's area best covers a blob partly hidden by static
+        pixels of its colour, frame px; None when the marker's size is not known yet.
+
+        Each pixel says how much of it the marker covers (its chroma over the marker's
+        full chroma, from −1 for none to +1 for all); static pixels say nothing. The disc,
+        anti-aliased, is correlated with that over the blob's neighbourhood, and the peak,
+        refined by a parabola, is its centre: the disc must cover the blob's visible part
+        and no plain background, and may reach into the static pixels.
+        """
+        if self._covered <= 0:
+            return None
+        radius = math.sqrt(self._covered / math.pi)
+        reach = math.ceil(2 * radius) + TOL.marker_rim_px + 1
+        x, y, w, h = box
+        vx0, vy0, vx1, vy1 = self._view
+        xa, ya = max(x - reach, vx0), max(y - reach, vy0)
+        xb, yb = min(x + w + reach, vx1), min(y + h + reach, vy1)
+        weight = _chroma(cv2.cvtColor(image[ya:yb, xa:xb], cv2.COLOR_BGR2HSV))
+        visible = weight[y - ya : y - ya + h, x - xa : x - xa + w]
+        full = _full_chroma(visible[visible > 0])
+        if full <= 0:
+            return None
+        cover = np.minimum(weight / full, 1.0) * 2.0 - 1.0
+        cover[self._static[ya - vy0 : yb - vy0, xa - vx0 : xb - vx0] > 0] = 0.0
+        k = math.ceil(radius) + 1
+        offsets = np.arange(-k, k + 1, dtype=np.float32)
+        distance = np.hypot(offsets[None, :], offsets[:, None])
+        disc = np.clip(radius + 0.5 - distance, 0.0, 1.0)
+        scores = cv2.filter2D(cover, cv2.CV_32F, disc, borderType=cv2.BORDER_CONSTANT)
+        _, _, _, (iu, iv) = cv2.minMaxLoc(scores)
+        du, dv = _parabolic_peak(scores, iu, iv)
+        return xa + iu + du, ya + iv + dv
 
     def _lose(self) -> tuple[np.ndarray, float]:
         if self._last is not None:
             self._since += 1
         return np.full(2, np.nan), 0.0
+
+
+def _full_chroma(weights: np.ndarray) -> float:
+    """The chroma weight of a pixel the marker covers whole, from its blob's weights."""
+    if weights.size == 0:
+        return 0.0
+    # the blob's inner pixels, not its brightest: noise and ringing make a few stand out
+    return float(np.percentile(weights, 75))
+
+
+def _chroma(hsv: np.ndarray) -> np.ndarray:
+    """Each pixel's chroma less ``TOL.marker_chroma_floor``, at least 0, times 255: float32."""
+    # chroma = max − min of B, G, R = S · V / 255 exactly up to the rounding of S
+    weight = hsv[:, :, 1].astype(np.float32)
+    weight *= hsv[:, :, 2]
+    weight -= 255.0 * TOL.marker_chroma_floor
+    np.maximum(weight, 0.0, out=weight)
+    return weight
 
 
 class MarkerlessTracker:
