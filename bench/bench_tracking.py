@@ -3,14 +3,18 @@
     .venv/bin/python bench/bench_tracking.py
 
 1. Throughput. For each method (marker, markerless) at 640×480 and 1280×720, a 10 s, 30 fps
-   synthetic run of the 17 mm actuator at 1.5 V (``helixlab synth … --noise 2``). Timed: what
-   ``helixlab track`` does between reading the metadata and writing its files —
+   synthetic run of the 17 mm actuator at 1.5 V (``helixlab synth … --noise 2``), clean and
+   on a cluttered bench (``--conditions clutter,shadow``, and the red lead for the marker).
+   Timed: what ``helixlab track`` does between reading the metadata and writing its files —
    ``services.stages.track_camera`` for the side and then the iso video, then
    ``pipeline.stereo.track_document`` — against the baseline of ``services.video.read_frames``
-   over the same two files, consumed and nothing else, in the same run; best of 3 each, the
-   two interleaved. The figure is baseline time / tracking time, so 1 would mean tracking
-   costs nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone over the
-   two files is printed beside it: ``track_camera`` calls it before reading the frames.
+   over the same two files, consumed and nothing else, in the same run; best of 3 each,
+   interleaved. The figure is baseline time / tracking time, so 1 would mean tracking costs
+   nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone over the two
+   files is printed beside it: ``track_camera`` calls it before reading the frames. Each
+   clip is tracked by this checkout's trackers and by the trackers before issue 10
+   (``bench_footage.BASELINE``); target (issue 10): the robustness costs at most 20 % on
+   clean footage, i.e. ratio after / ratio before ≥ 0.8.
 2. Memory. Peak RSS of ``helixlab track`` on a 60 s run against a 6 s one (640×480, marker),
    each a fresh subprocess whose own peak comes from ``os.wait4``'s rusage for that child
    (``RUSAGE_CHILDREN`` would report the largest of every child so far, the renderers
@@ -32,18 +36,30 @@ from services.metadata import parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
 from services.video import probe_video, read_frames
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_footage import Trackers  # a script beside this one
+
 HELIXLAB = Path(sys.executable).with_name("helixlab")
 REPEATS = 3
 DURATION_S = 10.0
 SIZES = ("640x480", "1280x720")
 METHODS = ("marker", "markerless")
+#: the footage: clean, and a cluttered bench with the strip's shadow (and, for the marker,
+#: a lead of its colour)
+FOOTAGE = {
+    "clean": {"marker": (), "markerless": ()},
+    "cluttered": {
+        "marker": ("--conditions", "clutter,shadow,red-lead"),
+        "markerless": ("--conditions", "clutter,shadow"),
+    },
+}
 RSS_DURATIONS_S = (6.0, 60.0)
 
 
-def synth(folder: Path, size: str, method: str, duration_s: float) -> Path:
+def synth(folder: Path, size: str, method: str, duration_s: float, extra=()) -> Path:
     args = [str(HELIXLAB), "synth", "--outer-diameter-mm", "17", "--voltage-v", "1.5"]
     args += ["--out", str(folder), "--duration-s", f"{duration_s:g}", "--size", size]
-    args += ["--method", method, "--noise", "2"]
+    args += ["--method", method, "--noise", "2", *extra]
     subprocess.run(args, check=True, capture_output=True, timeout=600)
     return folder
 
@@ -91,30 +107,48 @@ def timed(function, *args) -> tuple[float, object]:
 def throughput(scratch: Path) -> None:
     print(
         f"tracking + triangulation of a {DURATION_S:g} s, 30 fps dual-camera run (17 mm, 1.5 V, "
-        f"noise 2) against decoding its two videos alone, best of {REPEATS}"
+        f"noise 2) against decoding its two videos alone, best of {REPEATS}; before = the "
+        "trackers before issue 10, after = this checkout's"
     )
-    for size in SIZES:
-        for method in METHODS:
-            folder = synth(scratch / f"{method}-{size}", size, method, DURATION_S)
-            bare = tracked = probed = float("inf")
-            frames, document = 0, None
-            for _ in range(REPEATS):
-                seconds, frames = timed(decode, folder)
-                bare = min(bare, seconds)
-                seconds, document = timed(track, folder)
-                tracked = min(tracked, seconds)
-                probed = min(probed, timed(probe, folder)[0])
-            quality = document["quality"]
-            verdict = "passed" if quality["passed"] else "failed: " + "; ".join(quality["reasons"])
-            print(f"  {method:10s} {size:>9s}: {frames} frames (both videos), quality {verdict}")
-            print(
-                f"    decode alone {bare:6.2f} s ({frames / bare:5.0f} frames/s, baseline); "
-                f"track + triangulate {tracked:6.2f} s ({frames / tracked:5.0f} frames/s)"
-            )
-            print(
-                f"    ratio decode / track {bare / tracked:5.2f}  (target >= 0.8); "
-                f"probe_video of both files alone {probed:5.2f} s"
-            )
+    trackers = Trackers()
+    for footage, extras in FOOTAGE.items():
+        for size in SIZES:
+            for method in METHODS:
+                folder = scratch / f"{method}-{size}-{footage}"
+                synth(folder, size, method, DURATION_S, extras[method])
+                bare = probed = float("inf")
+                tracked = {"baseline": float("inf"), "current": float("inf")}
+                frames, documents = 0, {}
+                for _ in range(REPEATS):
+                    seconds, frames = timed(decode, folder)
+                    bare = min(bare, seconds)
+                    for which in tracked:
+                        trackers.use(which)
+                        seconds, documents[which] = timed(track, folder)
+                        tracked[which] = min(tracked[which], seconds)
+                    probed = min(probed, timed(probe, folder)[0])
+                trackers.use("current")
+                print(f"  {method:10s} {size:>9s} {footage}: {frames} frames (both videos)")
+                print(
+                    f"    decode alone {bare:6.2f} s ({frames / bare:5.0f} frames/s, baseline); "
+                    f"probe_video of both files alone {probed:5.2f} s"
+                )
+                ratios = {}
+                for which, label in (("baseline", "before"), ("current", "after")):
+                    quality = documents[which]["quality"]
+                    verdict = (
+                        "passed"
+                        if quality["passed"]
+                        else "failed: " + "; ".join(quality["reasons"])
+                    )
+                    ratios[which] = bare / tracked[which]
+                    print(
+                        f"    {label:6s} track + triangulate {tracked[which]:6.2f} s "
+                        f"({frames / tracked[which]:5.0f} frames/s), ratio decode / track "
+                        f"{ratios[which]:5.2f} (target >= 0.8), quality {verdict}"
+                    )
+                target = "  (target >= 0.8 on clean footage)" if footage == "clean" else ""
+                print(f"    after / before {ratios['current'] / ratios['baseline']:5.2f}{target}")
 
 
 def peak_rss_kib(folder: Path, out: Path) -> int:

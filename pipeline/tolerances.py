@@ -106,10 +106,10 @@ class Tolerances:
     marker_rim_px: int = 2
     # weight of each new frame in the running mean of the marker's area
     marker_area_smoothing: float = 0.2
-    # a blob filling less than this share of the circle about its bounding box is not the
-    # marker: a rendered dot fills 0.8–1, one smeared by a 1/60 s shutter at the fastest
-    # motion 0.5–0.7, an electrode lead or a cable under 0.2
-    marker_min_roundness: float = 0.35
+    # a blob (closed by 3×3) filling less than this share of the circle about its bounding
+    # box is not the marker: a rendered dot through MPEG-4 fills 0.65–0.8, a long lead or a
+    # cable under 0.2, a dot merged with the lead it rests on 0.35–0.45
+    marker_min_roundness: float = 0.5
     # the first frames (the rest before the step, under half a second at 30 fps) give the
     # background model: pixels of the marker's colour in most of them, away from the tip,
     # are static and never the marker's
@@ -117,6 +117,19 @@ class Tolerances:
     # half-size of the first search about where the rig puts the tip at rest, px at 640×480
     # (scaled with the frame): a calibration off by 0.3° and 0.15 mm puts it 10–15 px away
     marker_rest_window_px: float = 40.0
+    # and how far from it the marker may be found there, px at 640×480: farther, a round
+    # piece of a lead between two turns of the strip is likelier than the marker (the
+    # whole view is searched once the background is known)
+    marker_rest_reach_px: float = 20.0
+    # frames kept (crops about the rest tip) to revise once the marker is first seen whole,
+    # clear of a lead of its colour it rested on: the rest and the first of the motion
+    marker_history_frames: int = 150
+    # a disc of the marker's size that covers less than this share of it (with pixels of
+    # static marker colour counting nothing) has not found it
+    marker_min_cover: float = 0.2
+    # fewest outline pixels clear of static ones a circle is fitted through, for a marker
+    # partly hidden before its size is known: a quarter of a 5 px dot's outline
+    marker_min_free_outline: int = 8
     # markerless: Lucas–Kanade window, px (odd), and pyramid levels above the full size;
     # the prediction from the last frame's motion leaves LK little to find, so one level
     # and a small window do, on crops small enough to cost less than decoding the frame
@@ -153,6 +166,13 @@ class Tolerances:
     # 0.3–0.6, the synthetic runs at least 0.9)
     surface_renew_ncc: float = 0.97
     surface_min_ncc: float = 0.8
+    # a still background (a cluttered bench) is left out of the surface's outline while the
+    # tip moves faster than this, px per frame at 640×480: pixels that changed less than
+    # this many grey levels since the last frame (noise σ 2–3 and the codec's ringing stay
+    # under it, a moving edge does not), unless that leaves under this share of the weight
+    surface_moving_px: float = 0.5
+    surface_still_levels: float = 6.0
+    surface_min_kept: float = 0.3
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
     # and the half-size of the search window around the prediction once locked on, px
     template_half_px: int = 10

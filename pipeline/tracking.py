@@ -167,6 +167,8 @@ class MarkerTracker:
         # the area its chroma covers, px (a running mean, measured once there is a static
         # background); 0: none yet
         self._covered = 0.0
+        self._full = 0.0  # the chroma weight of a pixel it covers whole, the last measured
+        self._close = np.ones((3, 3), np.uint8)
         self._rim = cv2.getStructuringElement(
             cv2.MORPH_RECT, (2 * TOL.marker_rim_px + 1, 2 * TOL.marker_rim_px + 1)
         )
@@ -176,6 +178,13 @@ class MarkerTracker:
         self._counts: np.ndarray | None = None
         self._static: np.ndarray | None = None
         self._tips: list[tuple[float, float]] = []  # the tip in the first frames
+        # until the marker is first seen whole clear of static pixels of its colour (a lead
+        # it rests on), the frames' crops about where it rests, [frame, BGR crop, to revise]
+        self._history: list[list] | None = None if self._rest is None else []
+        self._box = (0, 0, 0, 0)  # the crops' pixels, (x0, y0, x1, y1)
+        #: frames whose position was revised once the marker was seen whole: {frame: (px,
+        #: confidence)}; ``track_marker`` applies them
+        self.revised: dict[int, tuple[np.ndarray, float]] = {}
 
     def update(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """Find the marker in the next frame.
@@ -197,8 +206,11 @@ class MarkerTracker:
         if self._frames == 0:
             self._view = _view(self._roi, width, height)
         self._frames += 1
-        if self._frames <= TOL.marker_background_frames:
+        learning = self._frames <= TOL.marker_background_frames
+        if learning:
             self._learn_background(image)
+        if self._history is not None:
+            self._remember(image)
         x0, y0, x1, y1 = self._view
         whole = float(max(x1 - x0, y1 - y0))
         if self._last is None:
@@ -206,10 +218,16 @@ class MarkerTracker:
             if self._rest is not None:
                 scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
                 found = self._search(
-                    image, self._rest, scale * TOL.marker_rest_window_px, self._rest
+                    image,
+                    self._rest,
+                    scale * TOL.marker_rest_window_px,
+                    self._rest,
+                    within=scale * TOL.marker_rest_reach_px,
                 )
-            if found is None:
-                found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None)
+            # the whole view only once the background is known: before, a round piece of a
+            # lead of the marker's colour could be taken for it
+            if found is None and not (learning and self._rest is not None):
+                found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None, clear=True)
         else:
             du, dv = self._velocity
             prediction = (
@@ -220,8 +238,16 @@ class MarkerTracker:
             half = (TOL.marker_window_px + math.hypot(du, dv)) * growth
             found = self._search(image, prediction, half, prediction)
         if found is None:
+            if self._history is not None:
+                self._history[-1][2] = True
             return self._lose()
         u, v, area, confidence = found
+        if self._history is not None:
+            if area is None:
+                self._history[-1][2] = True
+            elif self._static is not None:
+                # seen whole, clear of the static pixels: the frames before can be revised
+                self._revise(image, area)
         if area is None:
             pass  # the marker is partly hidden: its area is not all in view
         elif self._area == 0:
@@ -235,9 +261,53 @@ class MarkerTracker:
             self._tips.append((u, v))
         return np.array([u, v]), confidence
 
-    def _search(self, image, centre, half, prediction):
-        """The marker in a window of half-size ``half`` about ``centre``: (u, v, area,
-        confidence), or None when no blob there is the marker."""
+    def _remember(self, image: np.ndarray) -> None:
+        """Keep this frame's crop about the rest tip, for :meth:`_revise`."""
+        if self._frames == 1:
+            height, width = image.shape[:2]
+            scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+            half = scale * (TOL.marker_rest_window_px + TOL.marker_window_px)
+            vx0, vy0, vx1, vy1 = self._view
+            u, v = self._rest
+            self._box = (
+                min(max(int(u - half), vx0), vx1),
+                min(max(int(v - half), vy0), vy1),
+                max(min(int(u + half) + 1, vx1), vx0),
+                max(min(int(v + half) + 1, vy1), vy0),
+            )
+        x0, y0, x1, y1 = self._box
+        if len(self._history) >= TOL.marker_history_frames or x1 <= x0 or y1 <= y0:
+            self._history = None
+            return
+        self._history.append([self._frames - 1, image[y0:y1, x0:x1].copy(), False])
+
+    def _revise(self, image: np.ndarray, area: float) -> None:
+        """The frames kept by :meth:`_remember` where the marker was not found whole: its
+        centre as the disc of its now known size that best covers it, the pixels of its
+        colour that are static (in it in the first frames and still now it has moved away:
+        the lead it rested on) saying nothing; lost where no disc covers it."""
+        history, self._history = self._history, None
+        if self._covered <= 0 or self._full <= 0:
+            return
+        x0, y0, x1, y1 = self._box
+        vx0, vy0 = self._view[:2]
+        static = self._static[y0 - vy0 : y1 - vy0, x0 - vx0 : x1 - vx0] > 0
+        static &= self._mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)) > 0
+        for index, crop, pending in history:
+            if not pending:
+                continue
+            weight = _chroma(cv2.cvtColor(crop, cv2.COLOR_BGR2HSV))
+            found = _disc_fit(weight, static, self._full, math.sqrt(self._covered / math.pi))
+            if found is not None:
+                u, v, cover = found
+                self.revised[index] = (np.array([u + x0, v + y0]), cover)
+
+    def _search(self, image, centre, half, prediction, within=math.inf, clear=False):
+        """The marker in a window of half-size ``half`` about ``centre``, at most ``within``
+        px from the prediction: (u, v, area or None when part of it is hidden, confidence),
+        or None when no blob there is the marker. ``clear``: nor is a blob touching static
+        pixels of its colour (the speckle at a lead's edge, when nothing says where the
+        marker is)."""
         vx0, vy0, vx1, vy1 = self._view
         while True:
             if 2 * half >= max(vx1 - vx0, vy1 - vy0):
@@ -249,7 +319,7 @@ class MarkerTracker:
             if x1 <= x0 or y1 <= y0:
                 return None
             hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
-            found = self._best_blob(hsv, (x0, y0), prediction, half)
+            found = self._best_blob(hsv, (x0, y0), prediction, half, within)
             if found is None:
                 return None
             labels, stat, centroid, label, confidence = found
@@ -268,11 +338,18 @@ class MarkerTracker:
             half *= TOL.window_growth
         area = float(stat[cv2.CC_STAT_AREA])
         if self._touches_static(labels, stat, label, (x0, y0)):
-            # the marker passes over static pixels of its colour, which took some of its own
+            if clear:
+                return None
+            # the marker passes over static pixels of its colour, which took some of its own:
+            # neither its area nor (without its size) its centroid is all its own
             x, y, w, h = stat[:4].tolist()
             centre = self._disc_centre(image, (x + x0, y + y0, w, h))
+            if centre is None:
+                centre = self._free_circle(labels, stat, label, (x0, y0))
             if centre is not None:
                 return centre[0], centre[1], None, confidence
+            u, v = self._centroid(hsv, labels, stat, label, centroid)
+            return u + x0, v + y0, None, confidence
         u, v = self._centroid(hsv, labels, stat, label, centroid)
         return u + x0, v + y0, area, confidence
 
@@ -303,14 +380,18 @@ class MarkerTracker:
         # the rim of a static blob may fall in and out of the range from frame to frame
         static = cv2.dilate(static, self._rim)
         self._static = static if static.any() else None
+        if self._static is None:
+            self._history = None  # nothing static to revise the first frames for
 
-    def _best_blob(self, hsv, origin, prediction, half):
+    def _best_blob(self, hsv, origin, prediction, half, within=math.inf):
         """The blob most like the marker in an HSV window, or None when there is none.
 
         Returns the labels image, the blob's stats row, centroid (window px), label and the
         confidence of the choice.
         """
-        mask = self._mask(hsv)
+        # closed: noise and the codec's half-resolution chroma leave pin-holes in the blob
+        # (and noise turns some of a pure red's hues past 0, out of a 0–10 range)
+        mask = cv2.morphologyEx(self._mask(hsv), cv2.MORPH_CLOSE, self._close)
         if self._static is not None:
             # the background's own pixels of the marker's colour are never the marker's
             vx0, vy0 = self._view[:2]
@@ -346,6 +427,8 @@ class MarkerTracker:
             if prediction is not None:
                 du = centroids[k, 0] + origin[0] - prediction[0]
                 dv = centroids[k, 1] + origin[1] - prediction[1]
+                if du * du + dv * dv > within * within:
+                    continue
                 score *= math.exp(-0.5 * (du * du + dv * dv) / (half * half))
             if score > best:
                 best, runner_up, label = score, best, k
@@ -374,6 +457,7 @@ class MarkerTracker:
             # covers: the thresholded blob leaves out the outer part of the anti-aliased rim
             full = _full_chroma(weight[labels[ya:yb, xa:xb] == label])
             if full > 0:
+                self._full = full
                 covered = mass / full
                 if self._covered == 0:
                     self._covered = covered
@@ -393,6 +477,35 @@ class MarkerTracker:
         sx, sy = origin[0] - self._view[0], origin[1] - self._view[1]
         static = self._static[sy + ya : sy + yb, sx + xa : sx + xb]
         return cv2.countNonZero(cv2.bitwise_and(region, static)) > 0
+
+    def _free_circle(self, labels, stat, label: int, origin) -> tuple[float, float] | None:
+        """The centre of the circle through the outline of blob ``label`` where it borders
+        no static pixels, frame px: a marker of a size not known yet, partly hidden; None
+        when too little of its outline is free."""
+        x, y, w, h = stat[:4].tolist()
+        blob = (labels[y : y + h, x : x + w] == label).view(np.uint8)
+        contours, _ = cv2.findContours(np.pad(blob, 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            return None
+        points = max(contours, key=len)[:, 0, :].astype(np.float64) - 1.0
+        sx, sy = origin[0] - self._view[0] + x, origin[1] - self._view[1] + y
+        rim = TOL.marker_rim_px + 1
+        static = self._static[max(sy - rim, 0) : sy + h + rim, max(sx - rim, 0) : sx + w + rim]
+        near = cv2.dilate(static, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))
+        ox, oy = sx - max(sx - rim, 0), sy - max(sy - rim, 0)
+        iu = np.clip(points[:, 0].astype(int) + ox, 0, near.shape[1] - 1)
+        iv = np.clip(points[:, 1].astype(int) + oy, 0, near.shape[0] - 1)
+        free = points[near[iv, iu] == 0]
+        if len(free) < TOL.marker_min_free_outline:
+            return None
+        # Kåsa's fit: u² + v² + a·u + b·v + c = 0 in least squares
+        design = np.column_stack([free, np.ones(len(free))])
+        (a, b, c), *_ = np.linalg.lstsq(design, -(free**2).sum(axis=1), rcond=None)
+        cu, cv = -a / 2, -b / 2
+        radius = math.sqrt(max(cu * cu + cv * cv - c, 0.0))
+        if not 0 < radius <= max(w, h):
+            return None
+        return cu + x + origin[0], cv + y + origin[1]
 
     def _disc_centre(self, image, box) -> tuple[float, float] | None:
         """Where a disc of the marker's area best covers a blob partly hidden by static
@@ -417,21 +530,38 @@ class MarkerTracker:
         full = _full_chroma(visible[visible > 0])
         if full <= 0:
             return None
-        cover = np.minimum(weight / full, 1.0) * 2.0 - 1.0
-        cover[self._static[ya - vy0 : yb - vy0, xa - vx0 : xb - vx0] > 0] = 0.0
-        k = math.ceil(radius) + 1
-        offsets = np.arange(-k, k + 1, dtype=np.float32)
-        distance = np.hypot(offsets[None, :], offsets[:, None])
-        disc = np.clip(radius + 0.5 - distance, 0.0, 1.0)
-        scores = cv2.filter2D(cover, cv2.CV_32F, disc, borderType=cv2.BORDER_CONSTANT)
-        _, _, _, (iu, iv) = cv2.minMaxLoc(scores)
-        du, dv = _parabolic_peak(scores, iu, iv)
-        return xa + iu + du, ya + iv + dv
+        static = self._static[ya - vy0 : yb - vy0, xa - vx0 : xb - vx0] > 0
+        found = _disc_fit(weight, static, full, radius)
+        return None if found is None else (found[0] + xa, found[1] + ya)
 
     def _lose(self) -> tuple[np.ndarray, float]:
         if self._last is not None:
             self._since += 1
         return np.full(2, np.nan), 0.0
+
+
+def _disc_fit(weight: np.ndarray, unknown: np.ndarray, full: float, radius: float):
+    """Where a disc of ``radius`` px best covers the marker in a crop's chroma ``weight``.
+
+    Each pixel says how much of it the marker covers, from −1 (none) to +1 (all, chroma
+    ``full``); pixels ``unknown`` (static ones of its colour) say nothing. The disc,
+    anti-aliased, is correlated with that, and the peak, refined by a parabola, is its
+    centre. Returns ``(u, v, cover)`` in crop px, ``cover`` the peak over the disc's area
+    (1: all of it seen and the marker's), or None under ``TOL.marker_min_cover``.
+    """
+    cover = np.minimum(weight / full, 1.0) * 2.0 - 1.0
+    cover[unknown] = 0.0
+    k = math.ceil(radius) + 1
+    offsets = np.arange(-k, k + 1, dtype=np.float32)
+    distance = np.hypot(offsets[None, :], offsets[:, None])
+    disc = np.clip(radius + 0.5 - distance, 0.0, 1.0)
+    scores = cv2.filter2D(cover, cv2.CV_32F, disc, borderType=cv2.BORDER_CONSTANT)
+    _, peak, _, (iu, iv) = cv2.minMaxLoc(scores)
+    share = peak / float(disc.sum())
+    if not share >= TOL.marker_min_cover:
+        return None
+    du, dv = _parabolic_peak(scores, iu, iv)
+    return iu + du, iv + dv, min(share, 1.0)
 
 
 def _full_chroma(weights: np.ndarray) -> float:
@@ -524,6 +654,7 @@ class MarkerlessTracker:
         self._last = self._initial
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
+        self._previous: np.ndarray | None = None  # the last frame
 
     def update(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """Follow the tip into the next frame.
@@ -554,18 +685,23 @@ class MarkerlessTracker:
             )
             grey, origin = self._grey(image, self._initial)
             self._key = _Surface(grey, origin, self._initial, self._scale)
+            self._previous = image
             return np.array(self._initial), 1.0
         prediction = (
             self._last[0] + self._velocity[0] * self._since,
             self._last[1] + self._velocity[1] * self._since,
         )
+        found = None
         if self._since == 1:
             crop = self._crop(image, prediction)
             step = self._step(self._good, crop, prediction)
-            found = self._align(image, prediction if step is None else step)
-            if found is not None:
-                return self._found(crop, *found)
-        return self._redetect(image, prediction)
+            aligned = self._align(image, prediction if step is None else step)
+            if aligned is not None:
+                found = self._found(crop, *aligned)
+        if found is None:
+            found = self._redetect(image, prediction)
+        self._previous = image
+        return found
 
     def _crop(self, image: np.ndarray, centre: tuple[float, float]) -> _Crop:
         """A grey crop around ``centre``, of the one size LK needs, moved inside the frame."""
@@ -624,7 +760,9 @@ class MarkerlessTracker:
         grey, origin = self._grey(image, guess)
         key = self._key
         start = (guess[0] - origin[0], guess[1] - origin[1])
-        angle, (u, v), gain, offset, ncc = key.align(grey, self._angle, start)
+        angle, (u, v), gain, offset, ncc = key.align(
+            grey, self._angle, start, self._still(grey, origin)
+        )
         tip = (u + origin[0], v + origin[1])
         x0, y0, x1, y1 = self._view
         # written so that NaN (an alignment gone astray) is refused too
@@ -635,6 +773,23 @@ class MarkerlessTracker:
             self._key = _Surface(grey, origin, tip, self._scale, gain * key.level + offset)
             self._angle = 0.0
         return tip, ncc
+
+    def _still(self, grey: np.ndarray, origin) -> np.ndarray | None:
+        """Where the crop ``grey`` (at ``origin``) has not changed since the last frame, as
+        0/1 float32, while the tip moves; None while it is still, or at the start.
+
+        Around a moving tip, what stays put is the background: a cluttered bench's texture
+        that would hold the alignment back.
+        """
+        previous = self._previous
+        if previous is None or math.hypot(*self._velocity) < self._scale * TOL.surface_moving_px:
+            return None
+        h, w = grey.shape
+        before = cv2.cvtColor(
+            previous[origin[1] : origin[1] + h, origin[0] : origin[0] + w], cv2.COLOR_BGR2GRAY
+        )
+        change = cv2.absdiff(grey, before.astype(np.float32))
+        return (change < TOL.surface_still_levels).view(np.uint8).astype(np.float32)
 
     def _redetect(self, image: np.ndarray, prediction: tuple[float, float]):
         """Template matching around the prediction, aligned; the frame is lost without a peak."""
@@ -705,7 +860,7 @@ class _Surface:
         smoothed 3×3 pixels at the tip.
     """
 
-    __slots__ = ("_half", "_solve", "level", "template", "weights")
+    __slots__ = ("_descent", "_half", "_outline", "_solve", "level", "template", "weights")
 
     def __init__(
         self, grey: np.ndarray, origin, tip, scale: float, level: float | None = None
@@ -717,9 +872,9 @@ class _Surface:
         smooth = cv2.GaussianBlur(template, (0, 0), scale * TOL.surface_blur_px)
         if level is None:
             level = float(np.median(smooth[half - 1 : half + 2, half - 1 : half + 2]))
-        surface = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
+        core = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
         rim = 2 * round(scale * TOL.surface_rim_px) + 1
-        surface = cv2.dilate(surface, np.ones((rim, rim), np.uint8))
+        surface = cv2.dilate(core, np.ones((rim, rim), np.uint8))
         offsets = np.arange(-half, half + 1, dtype=np.float32)
         x, y = np.meshgrid(offsets, offsets)
         weights = surface * np.exp(-0.5 * (x * x + y * y) / (scale * TOL.surface_sigma_px) ** 2)
@@ -732,12 +887,15 @@ class _Surface:
         weighted = descent * weights.reshape(-1, 1)
         # pinv: a surface without contrast along some direction leaves that step at 0
         self._solve = (np.linalg.pinv(weighted.T @ descent) @ weighted.T).astype(np.float32)
+        self._descent = descent
+        # the outline's share of each pixel's weight: the part a still background may take
+        self._outline = (surface - core) / np.maximum(surface, 1e-6)
         self.level = float(level)
         self.template = template
         self.weights = weights
         self._half = half
 
-    def align(self, grey: np.ndarray, angle: float, tip):
+    def align(self, grey: np.ndarray, angle: float, tip, still: np.ndarray | None = None):
         """Align the surface to a crop of another frame, from a turn and a tip position.
 
         Parameters
@@ -748,6 +906,12 @@ class _Surface:
             The surface's turn to start from.
         tip : (2,) float, px
             Where to start the tip from, in the crop.
+        still : (H, W) float32 in {0, 1}, optional
+            Pixels of the crop that have not changed since the last frame while the tip
+            moved: the background. The surface's outline (not its core, the tip's own grey
+            level) leaves them out, seen from where the alignment starts, so that a textured
+            background's stillness does not hold it back; unless that would leave under
+            ``TOL.surface_min_kept`` of its weight.
 
         Returns
         -------
@@ -761,10 +925,17 @@ class _Surface:
         """
         u, v = float(tip[0]), float(tip[1])
         gain, offset = 1.0, 0.0
+        solve, weights = self._solve, self.weights
+        if still is not None:
+            kept = self.weights * (1.0 - self._sample(still, angle, u, v))
+            if kept.sum() >= TOL.surface_min_kept * self.weights.sum():
+                weighted = self._descent * kept.reshape(-1, 1)
+                solve = np.linalg.pinv(weighted.T @ self._descent) @ weighted.T
+                solve, weights = solve.astype(np.float32), kept
         for _ in range(TOL.surface_iterations):
             sampled = self._sample(grey, angle, u, v)
             residual = sampled - (gain * self.template + offset)
-            du, dv, dangle, dgain, doffset = (self._solve @ residual.reshape(-1)).tolist()
+            du, dv, dangle, dgain, doffset = (solve @ residual.reshape(-1)).tolist()
             gain += dgain
             offset += doffset
             # inverse composition: the frame's warp is followed by the inverse of the step,
@@ -778,7 +949,7 @@ class _Surface:
             if math.hypot(du, dv) < TOL.surface_epsilon_px:
                 break
         sampled = self._sample(grey, angle, u, v)
-        return angle, (u, v), gain, offset, _weighted_ncc(sampled, self.template, self.weights)
+        return angle, (u, v), gain, offset, _weighted_ncc(sampled, self.template, weights)
 
     def _sample(self, grey: np.ndarray, angle: float, u: float, v: float) -> np.ndarray:
         """The crop seen through the warp: template pixel (x, y) from R(angle)·(x, y) + tip."""
@@ -862,7 +1033,7 @@ def track_marker(
     tracker = MarkerTracker(
         hsv_low, hsv_high, initial_px=initial_px, rest_px=rest_px, roi_px=roi_px
     )
-    return _run(tracker, frames, progress, total)
+    return _run(tracker, frames, progress, total, tracker.revised)
 
 
 def track_markerless(
@@ -955,7 +1126,9 @@ def interpolate_gaps(track: Track, max_gap: int, t_s=None) -> Track:
     )
 
 
-def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None) -> Track:
+def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None, revised=None) -> Track:
+    """The tracker over every frame; ``revised`` ({frame: (px, confidence)}, filled by the
+    tracker as it goes) replaces what it said of some frames at first."""
     if total is None and isinstance(frames, Sized):
         total = len(frames)
     px: list[np.ndarray] = []
@@ -980,6 +1153,8 @@ def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None) -> 
             progress(len(px), total)
     if progress is not None:
         progress(len(px), len(px))
+    for index, (position, certainty) in (revised or {}).items():
+        px[index], confidence[index] = position, certainty
     positions = np.array(px, dtype=np.float64).reshape(-1, 2)
     lost = np.isnan(positions).any(axis=1)
     return Track(
