@@ -110,6 +110,9 @@ class Tolerances:
     # box is not the marker: a rendered dot through MPEG-4 fills 0.65–0.8, a long lead or a
     # cable under 0.2, a dot merged with the lead it rests on 0.35–0.45
     marker_min_roundness: float = 0.5
+    # nor is a blob under this share of the marker's running area (H.264's chroma speckle
+    # beside a lead at 720p is 4–10 px, the marker 400–700 px)
+    marker_min_area_share: float = 0.2
     # the first frames (the rest before the step, under half a second at 30 fps) give the
     # background model: pixels of the marker's colour in most of them, away from the tip,
     # are static and never the marker's

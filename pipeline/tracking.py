@@ -235,7 +235,9 @@ class MarkerTracker:
                 min(max(self._last[1] + dv * self._since, y0), y1 - 1.0),
             )
             growth = TOL.window_growth ** (self._since - 1)
-            half = (TOL.marker_window_px + math.hypot(du, dv)) * growth
+            # the window holds the marker whatever its size in px (at 1080p, 4 times 480p's)
+            radius = math.sqrt(self._area / math.pi)
+            half = (TOL.marker_window_px + radius + math.hypot(du, dv)) * growth
             found = self._search(image, prediction, half, prediction)
         if found is None:
             if self._history is not None:
@@ -409,12 +411,15 @@ class MarkerTracker:
         # the share of the circle about the bounding box the blob fills: a dot's pixels
         # fill about all of it, a lead's or a cable's a sliver
         roundness = areas / (0.25 * math.pi * np.maximum(extent, 1) ** 2)
-        candidates = (
-            np.flatnonzero(
-                (areas[1:] >= TOL.marker_min_area_px) & (roundness[1:] >= TOL.marker_min_roundness)
-            )
-            + 1
-        )
+        round_ = roundness >= TOL.marker_min_roundness
+        if self._static is not None and self._area > 0:
+            # a blob beside static pixels of its colour may be the marker partly over them:
+            # what is left of it need not look round
+            beside = cv2.dilate(static, self._rim)
+            round_ |= np.bincount(labels[beside > 0], minlength=len(areas)) > 0
+        # nor is a speck a fraction of the marker's size, once that is known
+        least = max(TOL.marker_min_area_px, TOL.marker_min_area_share * self._area)
+        candidates = np.flatnonzero((areas[1:] >= least) & round_[1:]) + 1
         if candidates.size == 0:
             return None
         # at the start the largest blob is the reference, then the marker's running area
