@@ -112,7 +112,8 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
 
 
 # 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
-# belong to the still background, and both trackers keep to roi_px
+# belong to the still background; the markerless alignment leaves out the still background;
+# both keep to roi_px
 TRACK = Stage(
     "track", 2, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.tolerances import TOL
 from pipeline.tracking import (
     PROGRESS_EVERY,
     MarkerTracker,
@@ -89,11 +90,22 @@ def finish(image: np.ndarray, index: int, frames: int, drift: float, sigma: floa
 
 def marker_frames(
     frames=FRAMES, width=WIDTH, height=HEIGHT, *, radius=3.5, colour=RED_BGR, sigma=0.0,
-    drift=0.0, hidden=(), seed=0,
+    drift=0.0, hidden=(), seed=0, lead=False, decoy=None,
 ):  # fmt: skip
-    """BGR frames of a red dot of ``radius`` px following :func:`tip_path`."""
+    """BGR frames of a red dot of ``radius`` px following :func:`tip_path`.
+
+    ``lead``: a still red electrode lead, 6 px thick, lies on the background across the
+    dot's path; ``decoy`` (u, v): a still red dot of twice the radius lies there.
+    """
     rng = np.random.default_rng(seed)
     still = background(width, height, rng)
+    if lead:
+        points = np.array([[150, 120], [330, 260], [470, 250], [620, 400]]) * 16
+        cv2.polylines(still, [points.astype(np.int32)], False, (30.0, 30.0, 190.0), 6,
+                      cv2.LINE_AA, 4)  # fmt: skip
+    if decoy is not None:
+        cv2.circle(still, (round(decoy[0]), round(decoy[1])), round(2 * radius), RED_BGR, -1,
+                   cv2.LINE_AA)  # fmt: skip
     for i, tip in enumerate(tip_path(frames, width, height)):
         image = still.copy()
         draw_strip(image, tip)
@@ -235,6 +247,56 @@ def test_hidden_marker_frames_are_lost_exactly_and_the_others_unaffected(clips):
 def test_an_initial_position_starts_the_search_there(clips):
     track = track_marker(clips["marker"], RED_LOW, RED_HIGH, initial_px=TRUTH[0] + 3.0)
     assert rms_px(track, TRUTH) <= 0.3
+
+
+def test_a_still_lead_of_the_marker_colour_is_not_the_marker(tmp_path_factory):
+    # long and thin, the lead is refused by its shape; where the dot passes over it, the
+    # pixels the first frames saw red say nothing and the dot is the disc that fits the rest
+    frames = encoded(tmp_path_factory, "lead", marker_frames(sigma=2.0, lead=True))
+    track = track_marker(frames, RED_LOW, RED_HIGH)
+    assert track.lost.mean() <= 0.05
+    found = ~track.lost
+    assert rms_px(track, TRUTH, found) <= 0.6
+    # the lead's pixels that are the marker's colour, had they been taken: tens of px off
+    assert np.hypot(*(track.px[found] - TRUTH[found]).T).max() < 2.0
+
+
+DECOY = (120.0, 400.0)  # far from the dot's path, which stays in u 300–490, v 170–310
+
+
+def test_the_trackers_look_only_inside_roi_px(tmp_path_factory):
+    frames = encoded(tmp_path_factory, "decoy", marker_frames(sigma=2.0, decoy=DECOY))
+    # without a region, the larger still decoy is taken for the marker at the start
+    assert rms_px(track_marker(frames, RED_LOW, RED_HIGH), TRUTH) > 50
+    roi = (250.0, 120.0, 560.0, 360.0)
+    track = track_marker(frames, RED_LOW, RED_HIGH, roi_px=roi)
+    assert not track.lost.any()
+    assert rms_px(track, TRUTH) <= 0.6
+    elsewhere = track_marker(frames[:20], RED_LOW, RED_HIGH, roi_px=(0, 0, 60, 60))
+    assert elsewhere.lost.all()
+    markerless = track_markerless(frames[:20], DECOY, roi_px=roi)
+    assert markerless.lost[1:].all()  # its tip is outside the region: never found there
+    with pytest.raises(ValueError, match="roi_px"):
+        MarkerTracker(RED_LOW, RED_HIGH, roi_px=(10, 10, 5, 20))
+
+
+def test_the_search_starts_where_the_tip_rests_and_widens_when_nothing_is_there(
+    tmp_path_factory,
+):
+    frames = encoded(tmp_path_factory, "decoy_rest", marker_frames(sigma=2.0, decoy=DECOY))
+    track = track_marker(frames, RED_LOW, RED_HIGH, rest_px=TRUTH[0] + (4.0, -3.0))
+    assert not track.lost.any()
+    assert rms_px(track, TRUTH) <= 0.6
+    # a rig placed wrongly: nothing where it says the tip rests; once the first frames have
+    # shown the decoy to be still, the whole view is searched and the moving dot found
+    plain = encoded(tmp_path_factory, "plain", marker_frames(sigma=2.0))
+    wrong = track_marker(plain, RED_LOW, RED_HIGH, rest_px=(60.0, 60.0))
+    first = TOL.marker_background_frames
+    assert wrong.lost[: first - 1].all() and not wrong.lost[first:].any()
+    assert rms_px(wrong, TRUTH, slice(first, None)) <= 0.6
+    wrong = track_marker(frames, RED_LOW, RED_HIGH, rest_px=(60.0, 60.0))
+    assert not wrong.lost[first:].any()
+    assert rms_px(wrong, TRUTH, slice(first, None)) <= 0.6
 
 
 def test_hue_range_wraps_through_red():
