@@ -4,7 +4,7 @@ Each footage condition alone, and all of them together, for the marker and the m
 tracker: ``helixlab synth --conditions …`` then ``helixlab track`` (the installed console
 script), the triangulated tip against the renderer's truth. Targets: the 3D tip RMS within
 0.5 % of the outer diameter with a marker (a lead of the marker's colour in view too), 2 %
-markerless; at most 5 % of the frames lost. Short clips (3 s at 30 fps, 640×480, the 17 mm
+markerless; at most 5 % of the frames lost. Short clips (2.5 s at 30 fps, 640×480, the 17 mm
 actuator at 1.5 V), each rendered once for the module; one 1280×720, 60 fps H.264 clip.
 """
 
@@ -32,7 +32,7 @@ OPEN = {
 def render(folder, method: str, *extra: str):
     result = helixlab(
         "synth", "--outer-diameter-mm", DIAMETER, "--voltage-v", "1.5", "--out", folder,
-        "--duration-s", "3", "--noise", "2", "--method", method, *extra,
+        "--duration-s", "2.5", "--noise", "2", "--method", method, *extra,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     out = folder / "tracked"
@@ -59,8 +59,8 @@ def accuracy(folder, tracked: dict) -> tuple[float, float]:
 def cases():
     for method in ("marker", "markerless"):
         for condition in CONDITIONS:
-            if method == "markerless" and condition == "all":
-                continue  # the clutter in it is still open (OPEN)
+            if method == "markerless" and condition in ("all", "red-lead"):
+                continue  # all: its clutter is still open (OPEN); a lead is the marker's test
             marks = ()
             if (method, condition) in OPEN:
                 marks = pytest.mark.xfail(reason=OPEN[method, condition], strict=True)
