@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from pipeline.footage import (
+    BLUR_STEP_PX,
     MAX_SUBFRAMES,
     NAMES,
     Conditions,
@@ -29,6 +30,7 @@ from pipeline.render import (
     tip_path,
 )
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
+from tests.pipeline.test_render import marker_centroid
 
 ACTUATOR = PAPER_ACTUATORS[17.0]
 RESPONSE = StepResponse(voltage_v=3.0)
@@ -154,6 +156,12 @@ def test_the_cluttered_bench_is_one_object_seen_by_both_cameras(rig):
     assert seen.sum() > 300
     agree = labels["side"][seen] == labels["iso"][seen]
     assert agree.mean() > 0.97
+    # and what they agree on is what lies there: the texel under each point
+    texel = np.floor((points[:, :2] - bench.origin_mm) / bench.texel_mm).astype(int)
+    alpha = bench.texture[texel[:, 1], texel[:, 0], 3:].astype(float) / 255
+    colour = bench.texture[texel[:, 1], texel[:, 0], :3] / np.maximum(alpha, 1e-3)
+    under = colour_class(np.where(alpha > 0.5, colour, 210.0))
+    assert np.mean(under[seen] == labels["iso"][seen]) > 0.95
     found = set(labels["iso"][seen].tolist())
     assert {0, 4} <= found and len(found) >= 3  # the mat, its lines, and cables
 
@@ -257,7 +265,7 @@ def test_motion_blur_smears_the_marker_along_its_motion_and_keeps_its_centre(rig
 
 
 def test_a_still_frame_has_one_sub_frame_and_looks_as_without_a_shutter(rig):
-    offsets = exposure_offsets(1 / 60, np.array([0.0, 0.4, 5.0, 1e6]))
+    offsets = exposure_offsets(1 / 60, np.array([0.0, 0.4, 9.5, 1e6]) * BLUR_STEP_PX)
     assert [len(o) for o in offsets] == [1, 1, 10, MAX_SUBFRAMES]
     np.testing.assert_allclose(offsets[2], (np.arange(10) + 0.5) / 600 - 1 / 120)
     blurred = renderers(rig, Conditions(shutter_s=1 / 60))
@@ -293,6 +301,21 @@ def test_flicker_bands_vary_across_rows_and_frames_and_average_out(rig):
     np.testing.assert_allclose(gains.mean(axis=0), 1.0, atol=0.01)
 
 
+@pytest.mark.parametrize(("hz", "kept"), [(100.0, abs(np.sinc(100 / 60))), (120.0, 0.0)])
+def test_a_shutter_averages_the_flicker_as_a_camera_does_still_or_moving(rig, hz, kept):
+    conditions = Conditions(shutter_s=1 / 60, flicker_hz=hz, flicker_depth=0.3)
+    lit = renderers(rig, conditions, marker=False)["iso"]
+    steady = renderers(rig, Conditions(shutter_s=1 / 60), marker=False)["iso"]
+    for t in (REST, MOVING):  # one sub-frame at rest, several while the strip moves
+        ratio = [
+            np.mean(grey(shot(lit, t + k / FPS))[:, :40], axis=1)
+            / np.mean(grey(shot(steady, t + k / FPS))[:, :40], axis=1)
+            for k in range(4)
+        ]
+        amplitude = max(np.ptp(r) / 2 for r in ratio)
+        assert amplitude == pytest.approx(0.3 * kept, abs=0.004), t
+
+
 # -- the shiny strip -------------------------------------------------------------------------
 
 
@@ -319,6 +342,18 @@ def test_a_shiny_strip_has_highlights_that_move_as_it_turns(rig):
 
 
 # -- all of them -----------------------------------------------------------------------------
+
+
+def test_without_the_lead_the_marker_is_the_only_thing_of_its_colour_and_stays_at_the_truth(rig):
+    # the rest do not move the truth: a whole-frame search finds the tip as on clean footage,
+    # to what its anti-aliased rim over a coloured bench (not grey) and flicker's gradient
+    # across it leave (about 0.1 px)
+    conditions = Conditions(clutter=True, shadow=True, flicker_hz=100.0, specular=True)
+    times = np.array([REST, MOVING, 1.6, 2.5, LATE])
+    for name, renderer in renderers(rig, conditions).items():
+        found = np.array([marker_centroid(f) for f in renderer.exposed_frames(RESPONSE, times)])
+        error = np.linalg.norm(found - tip_px(renderer.camera, times), axis=1)
+        assert error.max() < 0.2, name
 
 
 def test_all_conditions_together_are_deterministic_for_a_seed(rig):
