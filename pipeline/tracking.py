@@ -611,8 +611,8 @@ class MarkerlessTracker:
        translation and a gain and offset of the grey levels (so that brightness drifts and
        the end's turning are followed); the tip is where the alignment puts the key's tip.
        While the tip moves, the pixels that have not changed since the last frame are the
-       background's, and are left out (:meth:`_still`): a textured bench that stays put
-       would otherwise hold the alignment back towards where the tip was;
+       background's, and are left out of the surface's outline (:meth:`_still`): a
+       textured bench that stays put would otherwise hold it back towards where the tip was;
     3. an alignment whose weighted correlation with the surface is under
        ``TOL.surface_min_ncc`` is not the tip: the tip is re-detected by template matching
        (normalised cross-correlation with a patch of the last good frame, inside a window
