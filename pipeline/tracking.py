@@ -105,15 +105,26 @@ class MarkerTracker:
     """A coloured marker on the tip, frame after frame.
 
     Each frame, pixels in the HSV range are looked for inside a search window around the
-    predicted position (the last one plus the last frame's motion), or in the whole frame at
-    the start and once a window widened by lost frames has outgrown it. Of the blobs (8-connected
-    components of at least ``TOL.marker_min_area_px`` pixels) the one whose area is closest
-    to the marker's and that lies nearest the prediction wins. Its centre is the centroid of
-    the blob widened by ``TOL.marker_rim_px``, each pixel weighed by its chroma less
-    ``TOL.marker_chroma_floor``: over a grey background the chroma grows linearly with the
-    share of the pixel the marker covers, so the anti-aliased rim counts for what it holds
-    (a binary mask of the range, by contrast, takes in more of the rim where the background
-    is dark, and was measured to be biased by 0.2 px towards the strip).
+    predicted position (the last one plus the last frame's motion), or, at the start, around
+    where the tip rests (``rest_px``, from the rig) and then in the whole view, as also once a
+    window widened by lost frames has outgrown it. The view is the region of interest
+    ``roi_px`` when one is given: nothing outside it is ever looked at.
+
+    Of the blobs (8-connected components of at least ``TOL.marker_min_area_px`` pixels), only
+    round ones can be the marker: a blob that fills less than ``TOL.marker_min_roundness`` of
+    the circle about its bounding box (a dot ≈ 1, a dot smeared by a moving shutter ≈ 0.6, an
+    electrode lead or a cable ≪ 0.3) is left out. Nor can a static blob of the marker's
+    colour: the first ``TOL.marker_background_frames`` frames (the run's rest, before the
+    voltage step) give a background model, the pixels of the marker's colour in most of them
+    away from where the tip was, and those pixels never count towards a blob afterwards. Of
+    the blobs left, the one whose area is closest to the marker's and that lies nearest the
+    prediction wins.
+
+    Its centre is the centroid of the blob widened by ``TOL.marker_rim_px``, each pixel weighed
+    by its chroma less ``TOL.marker_chroma_floor``: over a grey background the chroma grows
+    linearly with the share of the pixel the marker covers, so the anti-aliased rim counts for
+    what it holds (a binary mask of the range, by contrast, takes in more of the rim where the
+    background is dark, and was measured to be biased by 0.2 px towards the strip).
 
     Parameters
     ----------
@@ -123,9 +134,17 @@ class MarkerTracker:
     initial_px : (2,) float, px, optional
         Where the marker is in the first frame; the first search is then a window around
         it instead of the whole frame.
+    rest_px : (2,) float, px, optional
+        Where the rig puts the tip at rest in this view: the first search is a window of
+        half-size ``TOL.marker_rest_window_px`` (at 640×480, scaled with the frame) around it,
+        then the whole view when nothing is found there (a rig placed wrongly still tracks;
+        the quality gates tell).
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the region the marker is looked for in, both ends of each
+        range included up to the pixel; the whole frame when not given.
     """
 
-    def __init__(self, hsv_low, hsv_high, *, initial_px=None) -> None:
+    def __init__(self, hsv_low, hsv_high, *, initial_px=None, rest_px=None, roi_px=None) -> None:
         low = _hsv(hsv_low, "hsv_low")
         high = _hsv(hsv_high, "hsv_high")
         if low[1] > high[1] or low[2] > high[2]:
@@ -139,12 +158,33 @@ class MarkerTracker:
             ]
         last = None if initial_px is None else _point(initial_px, "initial_px")
         self._last = None if last is None else (float(last[0]), float(last[1]))
+        rest = None if rest_px is None else _point(rest_px, "rest_px")
+        self._rest = None if rest is None else (float(rest[0]), float(rest[1]))
+        self._roi = None if roi_px is None else _box(roi_px, "roi_px")
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
         self._area = 0.0  # the marker's area, px, a running mean over found frames; 0: none yet
+        # the area its chroma covers, px (a running mean, measured once there is a static
+        # background); 0: none yet
+        self._covered = 0.0
+        self._full = 0.0  # the chroma weight of a pixel it covers whole, the last measured
+        self._close = np.ones((3, 3), np.uint8)
         self._rim = cv2.getStructuringElement(
             cv2.MORPH_RECT, (2 * TOL.marker_rim_px + 1, 2 * TOL.marker_rim_px + 1)
         )
+        self._frames = 0  # frames seen
+        # the background model: per pixel of the view, in how many of the first frames it
+        # had the marker's colour; then (once built) the static pixels of that colour
+        self._counts: np.ndarray | None = None
+        self._static: np.ndarray | None = None
+        self._tips: list[tuple[float, float]] = []  # the tip in the first frames
+        # until the marker is first seen whole clear of static pixels of its colour (a lead
+        # it rests on), the frames' crops about where it rests, [frame, BGR crop, to revise]
+        self._history: list[list] | None = None if self._rest is None else []
+        self._box = (0, 0, 0, 0)  # the crops' pixels, (x0, y0, x1, y1)
+        #: frames whose position was revised once the marker was seen whole: {frame: (px,
+        #: confidence)}; ``track_marker`` applies them
+        self.revised: dict[int, tuple[np.ndarray, float]] = {}
 
     def update(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """Find the marker in the next frame.
@@ -163,35 +203,134 @@ class MarkerTracker:
             prediction, times its lead over the runner-up blob; 0 when not found.
         """
         height, width = image.shape[:2]
+        if self._frames == 0:
+            self._view = _view(self._roi, width, height)
+        self._frames += 1
+        learning = self._frames <= TOL.marker_background_frames
+        if learning:
+            self._learn_background(image)
+        if self._history is not None:
+            self._remember(image)
+        x0, y0, x1, y1 = self._view
+        whole = float(max(x1 - x0, y1 - y0))
         if self._last is None:
-            prediction, half = None, float(max(width, height))
-            centre = (width / 2, height / 2)
+            found = None
+            if self._rest is not None:
+                scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+                found = self._search(
+                    image,
+                    self._rest,
+                    scale * TOL.marker_rest_window_px,
+                    self._rest,
+                    within=scale * TOL.marker_rest_reach_px,
+                )
+            # the whole view only once the background is known: before, a round piece of a
+            # lead of the marker's colour could be taken for it
+            if found is None and not (learning and self._rest is not None):
+                found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None, clear=True)
         else:
             du, dv = self._velocity
-            prediction = centre = (
-                min(max(self._last[0] + du * self._since, 0.0), width - 1.0),
-                min(max(self._last[1] + dv * self._since, 0.0), height - 1.0),
+            prediction = (
+                min(max(self._last[0] + du * self._since, x0), x1 - 1.0),
+                min(max(self._last[1] + dv * self._since, y0), y1 - 1.0),
             )
             growth = TOL.window_growth ** (self._since - 1)
-            half = (TOL.marker_window_px + math.hypot(du, dv)) * growth
+            # the window holds the marker whatever its size in px (at 1080p, 4 times 480p's)
+            radius = math.sqrt(self._area / math.pi)
+            half = (TOL.marker_window_px + radius + math.hypot(du, dv)) * growth
+            found = self._search(image, prediction, half, prediction)
+        if found is None:
+            if self._history is not None:
+                self._history[-1][2] = True
+            return self._lose()
+        u, v, area, confidence = found
+        if self._history is not None:
+            if area is None:
+                self._history[-1][2] = True
+            elif self._static is not None:
+                # seen whole, clear of the static pixels: the frames before can be revised
+                self._revise(image, area)
+        if area is None:
+            pass  # the marker is partly hidden: its area is not all in view
+        elif self._area == 0:
+            self._area = area
+        else:
+            self._area += TOL.marker_area_smoothing * (area - self._area)
+        if self._last is not None:
+            self._velocity = ((u - self._last[0]) / self._since, (v - self._last[1]) / self._since)
+        self._last, self._since = (u, v), 1
+        if self._frames <= TOL.marker_background_frames:
+            self._tips.append((u, v))
+        return np.array([u, v]), confidence
+
+    def _remember(self, image: np.ndarray) -> None:
+        """Keep this frame's crop about the rest tip, for :meth:`_revise`."""
+        if self._frames == 1:
+            height, width = image.shape[:2]
+            scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+            half = scale * (TOL.marker_rest_window_px + TOL.marker_window_px)
+            vx0, vy0, vx1, vy1 = self._view
+            u, v = self._rest
+            self._box = (
+                min(max(int(u - half), vx0), vx1),
+                min(max(int(v - half), vy0), vy1),
+                max(min(int(u + half) + 1, vx1), vx0),
+                max(min(int(v + half) + 1, vy1), vy0),
+            )
+        x0, y0, x1, y1 = self._box
+        if len(self._history) >= TOL.marker_history_frames or x1 <= x0 or y1 <= y0:
+            self._history = None
+            return
+        self._history.append([self._frames - 1, image[y0:y1, x0:x1].copy(), False])
+
+    def _revise(self, image: np.ndarray, area: float) -> None:
+        """The frames kept by :meth:`_remember` where the marker was not found whole: its
+        centre as the disc of its now known size that best covers it, the pixels of its
+        colour that are static (in it in the first frames and still now it has moved away:
+        the lead it rested on) saying nothing; lost where no disc covers it."""
+        history, self._history = self._history, None
+        if self._covered <= 0 or self._full <= 0:
+            return
+        x0, y0, x1, y1 = self._box
+        vx0, vy0 = self._view[:2]
+        static = self._static[y0 - vy0 : y1 - vy0, x0 - vx0 : x1 - vx0] > 0
+        static &= self._mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)) > 0
+        for index, crop, pending in history:
+            if not pending:
+                continue
+            weight = _chroma(cv2.cvtColor(crop, cv2.COLOR_BGR2HSV))
+            found = _disc_fit(weight, static, self._full, math.sqrt(self._covered / math.pi))
+            if found is not None:
+                u, v, cover = found
+                self.revised[index] = (np.array([u + x0, v + y0]), cover)
+
+    def _search(self, image, centre, half, prediction, within=math.inf, clear=False):
+        """The marker in a window of half-size ``half`` about ``centre``, at most ``within``
+        px from the prediction: (u, v, area or None when part of it is hidden, confidence),
+        or None when no blob there is the marker. ``clear``: nor is a blob touching static
+        pixels of its colour (the speckle at a lead's edge, when nothing says where the
+        marker is)."""
+        vx0, vy0, vx1, vy1 = self._view
         while True:
-            if 2 * half >= max(width, height):
-                x0, y0, x1, y1 = 0, 0, width, height
+            if 2 * half >= max(vx1 - vx0, vy1 - vy0):
+                x0, y0, x1, y1 = vx0, vy0, vx1, vy1
             else:
-                x0, y0 = max(int(centre[0] - half), 0), max(int(centre[1] - half), 0)
-                x1 = min(int(centre[0] + half) + 1, width)
-                y1 = min(int(centre[1] + half) + 1, height)
+                x0, y0 = max(int(centre[0] - half), vx0), max(int(centre[1] - half), vy0)
+                x1 = min(int(centre[0] + half) + 1, vx1)
+                y1 = min(int(centre[1] + half) + 1, vy1)
+            if x1 <= x0 or y1 <= y0:
+                return None
             hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
-            found = self._best_blob(hsv, (x0, y0), prediction, half)
+            found = self._best_blob(hsv, (x0, y0), prediction, half, within)
             if found is None:
-                return self._lose()
+                return None
             labels, stat, centroid, label, confidence = found
             x, y, w, h = stat[:4].tolist()
             cut = (
-                (x == 0 and x0 > 0)
-                or (y == 0 and y0 > 0)
-                or (x + w == x1 - x0 and x1 < width)
-                or (y + h == y1 - y0 and y1 < height)
+                (x == 0 and x0 > vx0)
+                or (y == 0 and y0 > vy0)
+                or (x + w == x1 - x0 and x1 < vx1)
+                or (y + h == y1 - y0 and y1 < vy1)
             )
             if not cut:
                 break
@@ -199,28 +338,68 @@ class MarkerTracker:
             # again in a wider window centred on it, so the centroid sees all of it
             centre = (centroid[0] + x0, centroid[1] + y0)
             half *= TOL.window_growth
-        u, v = self._centroid(hsv, labels, stat, label, centroid)
-        u, v = u + x0, v + y0
-
         area = float(stat[cv2.CC_STAT_AREA])
-        if self._area == 0:
-            self._area = area
-        else:
-            self._area += TOL.marker_area_smoothing * (area - self._area)
-        if self._last is not None:
-            self._velocity = ((u - self._last[0]) / self._since, (v - self._last[1]) / self._since)
-        self._last, self._since = (u, v), 1
-        return np.array([u, v]), confidence
+        if self._touches_static(labels, stat, label, (x0, y0)):
+            if clear:
+                return None
+            # the marker passes over static pixels of its colour, which took some of its own:
+            # neither its area nor (without its size) its centroid is all its own
+            x, y, w, h = stat[:4].tolist()
+            centre = self._disc_centre(image, (x + x0, y + y0, w, h))
+            if centre is None:
+                centre = self._free_circle(labels, stat, label, (x0, y0))
+            if centre is not None:
+                return centre[0], centre[1], None, confidence
+            u, v = self._centroid(hsv, labels, stat, label, centroid)
+            return u + x0, v + y0, None, confidence
+        u, v = self._centroid(hsv, labels, stat, label, centroid)
+        return u + x0, v + y0, area, confidence
 
-    def _best_blob(self, hsv, origin, prediction, half):
+    def _mask(self, hsv: np.ndarray) -> np.ndarray:
+        mask = cv2.inRange(hsv, *self._ranges[0])
+        if len(self._ranges) > 1:
+            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *self._ranges[1]))
+        return mask
+
+    def _learn_background(self, image: np.ndarray) -> None:
+        """Count the view's pixels of the marker's colour; after the first frames, keep the
+        ones that stayed that colour, away from the tip, as the static background."""
+        x0, y0, x1, y1 = self._view
+        mask = self._mask(cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV))
+        if self._counts is None:
+            self._counts = np.zeros(mask.shape, np.uint8)
+        self._counts += mask > 0
+        if self._frames < TOL.marker_background_frames:
+            return
+        static = (self._counts * 2 > self._frames).view(np.uint8) * 255
+        self._counts = None
+        # the tip was still as well: its pixels, and a margin for its rim and a slight
+        # sway, are not the background
+        radius = math.sqrt(max(self._area, TOL.marker_min_area_px) / math.pi)
+        radius = math.ceil(radius + 2 * TOL.marker_rim_px + 2)
+        for u, v in self._tips:
+            cv2.circle(static, (round(u) - x0, round(v) - y0), radius, 0, -1)
+        # the rim of a static blob may fall in and out of the range from frame to frame
+        static = cv2.dilate(static, self._rim)
+        self._static = static if static.any() else None
+        if self._static is None:
+            self._history = None  # nothing static to revise the first frames for
+
+    def _best_blob(self, hsv, origin, prediction, half, within=math.inf):
         """The blob most like the marker in an HSV window, or None when there is none.
 
         Returns the labels image, the blob's stats row, centroid (window px), label and the
         confidence of the choice.
         """
-        mask = cv2.inRange(hsv, *self._ranges[0])
-        if len(self._ranges) > 1:
-            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *self._ranges[1]))
+        # closed: noise and the codec's half-resolution chroma leave pin-holes in the blob
+        # (and noise turns some of a pure red's hues past 0, out of a 0–10 range)
+        mask = cv2.morphologyEx(self._mask(hsv), cv2.MORPH_CLOSE, self._close)
+        if self._static is not None:
+            # the background's own pixels of the marker's colour are never the marker's
+            vx0, vy0 = self._view[:2]
+            x0, y0 = origin[0] - vx0, origin[1] - vy0
+            static = self._static[y0 : y0 + mask.shape[0], x0 : x0 + mask.shape[1]]
+            mask = cv2.bitwise_and(mask, cv2.bitwise_not(static))
         # 16-bit labels take OpenCV's sequential path, 3× faster on a window than the 32-bit
         # default; a whole frame may hold more blobs than 16 bits count
         ltype = cv2.CV_16U if mask.size < 1 << 16 else cv2.CV_32S
@@ -228,7 +407,19 @@ class MarkerTracker:
             mask, 8, ltype, cv2.CCL_DEFAULT
         )
         areas = stats[:, cv2.CC_STAT_AREA]
-        candidates = np.flatnonzero(areas[1:] >= TOL.marker_min_area_px) + 1
+        extent = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
+        # the share of the circle about the bounding box the blob fills: a dot's pixels
+        # fill about all of it, a lead's or a cable's a sliver
+        roundness = areas / (0.25 * math.pi * np.maximum(extent, 1) ** 2)
+        round_ = roundness >= TOL.marker_min_roundness
+        if self._static is not None and self._area > 0:
+            # a blob beside static pixels of its colour may be the marker partly over them:
+            # what is left of it need not look round
+            beside = cv2.dilate(static, self._rim)
+            round_ |= np.bincount(labels[beside > 0], minlength=len(areas)) > 0
+        # nor is a speck a fraction of the marker's size, once that is known
+        least = max(TOL.marker_min_area_px, TOL.marker_min_area_share * self._area)
+        candidates = np.flatnonzero((areas[1:] >= least) & round_[1:]) + 1
         if candidates.size == 0:
             return None
         # at the start the largest blob is the reference, then the marker's running area
@@ -241,11 +432,15 @@ class MarkerTracker:
             if prediction is not None:
                 du = centroids[k, 0] + origin[0] - prediction[0]
                 dv = centroids[k, 1] + origin[1] - prediction[1]
+                if du * du + dv * dv > within * within:
+                    continue
                 score *= math.exp(-0.5 * (du * du + dv * dv) / (half * half))
             if score > best:
                 best, runner_up, label = score, best, k
             elif score > runner_up:
                 runner_up = score
+        if best <= 0:
+            return None
         confidence = min(max(best * (1.0 - runner_up / best), 0.0), 1.0)
         return labels, stats[label], centroids[label], label, confidence
 
@@ -256,23 +451,140 @@ class MarkerTracker:
         xa, ya = max(x - rim, 0), max(y - rim, 0)
         xb, yb = min(x + w + rim, hsv.shape[1]), min(y + h + rim, hsv.shape[0])
         region = cv2.dilate((labels[ya:yb, xa:xb] == label).view(np.uint8), self._rim)
-        patch = hsv[ya:yb, xa:xb]
-        # chroma = max − min of B, G, R = S · V / 255 exactly up to the rounding of S
-        weight = patch[:, :, 1].astype(np.float32)
-        weight *= patch[:, :, 2]
-        weight -= 255.0 * TOL.marker_chroma_floor
-        np.maximum(weight, 0.0, out=weight)
+        weight = _chroma(hsv[ya:yb, xa:xb])
         weight *= region
         moments = cv2.moments(weight)
         mass = moments["m00"]
         if mass <= 0:
             return float(binary_centroid[0]), float(binary_centroid[1])
+        if self._static is not None:
+            # the disc of a partly hidden marker (_disc_centre) has the area its chroma
+            # covers: the thresholded blob leaves out the outer part of the anti-aliased rim
+            full = _full_chroma(weight[labels[ya:yb, xa:xb] == label])
+            if full > 0:
+                self._full = full
+                covered = mass / full
+                if self._covered == 0:
+                    self._covered = covered
+                else:
+                    self._covered += TOL.marker_area_smoothing * (covered - self._covered)
         return moments["m10"] / mass + xa, moments["m01"] / mass + ya
+
+    def _touches_static(self, labels, stat, label: int, origin) -> bool:
+        """Blob ``label`` (window ``origin``) and its rim reach static pixels of its colour."""
+        if self._static is None:
+            return False
+        rim = TOL.marker_rim_px
+        x, y, w, h = stat[:4].tolist()
+        xa, ya = max(x - rim, 0), max(y - rim, 0)
+        xb, yb = min(x + w + rim, labels.shape[1]), min(y + h + rim, labels.shape[0])
+        region = cv2.dilate((labels[ya:yb, xa:xb] == label).view(np.uint8), self._rim)
+        sx, sy = origin[0] - self._view[0], origin[1] - self._view[1]
+        static = self._static[sy + ya : sy + yb, sx + xa : sx + xb]
+        return cv2.countNonZero(cv2.bitwise_and(region, static)) > 0
+
+    def _free_circle(self, labels, stat, label: int, origin) -> tuple[float, float] | None:
+        """The centre of the circle through the outline of blob ``label`` where it borders
+        no static pixels, frame px: a marker of a size not known yet, partly hidden; None
+        when too little of its outline is free."""
+        x, y, w, h = stat[:4].tolist()
+        blob = (labels[y : y + h, x : x + w] == label).view(np.uint8)
+        contours, _ = cv2.findContours(np.pad(blob, 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            return None
+        points = max(contours, key=len)[:, 0, :].astype(np.float64) - 1.0
+        sx, sy = origin[0] - self._view[0] + x, origin[1] - self._view[1] + y
+        rim = TOL.marker_rim_px + 1
+        static = self._static[max(sy - rim, 0) : sy + h + rim, max(sx - rim, 0) : sx + w + rim]
+        near = cv2.dilate(static, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))
+        ox, oy = sx - max(sx - rim, 0), sy - max(sy - rim, 0)
+        iu = np.clip(points[:, 0].astype(int) + ox, 0, near.shape[1] - 1)
+        iv = np.clip(points[:, 1].astype(int) + oy, 0, near.shape[0] - 1)
+        free = points[near[iv, iu] == 0]
+        if len(free) < TOL.marker_min_free_outline:
+            return None
+        # Kåsa's fit: u² + v² + a·u + b·v + c = 0 in least squares
+        design = np.column_stack([free, np.ones(len(free))])
+        (a, b, c), *_ = np.linalg.lstsq(design, -(free**2).sum(axis=1), rcond=None)
+        cu, cv = -a / 2, -b / 2
+        radius = math.sqrt(max(cu * cu + cv * cv - c, 0.0))
+        if not 0 < radius <= max(w, h):
+            return None
+        return cu + x + origin[0], cv + y + origin[1]
+
+    def _disc_centre(self, image, box) -> tuple[float, float] | None:
+        """Where a disc of the marker's area best covers a blob partly hidden by static
+        pixels of its colour, frame px; None when the marker's size is not known yet.
+
+        Each pixel says how much of it the marker covers (its chroma over the marker's
+        full chroma, from −1 for none to +1 for all); static pixels say nothing. The disc,
+        anti-aliased, is correlated with that over the blob's neighbourhood, and the peak,
+        refined by a parabola, is its centre: the disc must cover the blob's visible part
+        and no plain background, and may reach into the static pixels.
+        """
+        if self._covered <= 0:
+            return None
+        radius = math.sqrt(self._covered / math.pi)
+        reach = math.ceil(2 * radius) + TOL.marker_rim_px + 1
+        x, y, w, h = box
+        vx0, vy0, vx1, vy1 = self._view
+        xa, ya = max(x - reach, vx0), max(y - reach, vy0)
+        xb, yb = min(x + w + reach, vx1), min(y + h + reach, vy1)
+        weight = _chroma(cv2.cvtColor(image[ya:yb, xa:xb], cv2.COLOR_BGR2HSV))
+        visible = weight[y - ya : y - ya + h, x - xa : x - xa + w]
+        full = _full_chroma(visible[visible > 0])
+        if full <= 0:
+            return None
+        static = self._static[ya - vy0 : yb - vy0, xa - vx0 : xb - vx0] > 0
+        found = _disc_fit(weight, static, full, radius)
+        return None if found is None else (found[0] + xa, found[1] + ya)
 
     def _lose(self) -> tuple[np.ndarray, float]:
         if self._last is not None:
             self._since += 1
         return np.full(2, np.nan), 0.0
+
+
+def _disc_fit(weight: np.ndarray, unknown: np.ndarray, full: float, radius: float):
+    """Where a disc of ``radius`` px best covers the marker in a crop's chroma ``weight``.
+
+    Each pixel says how much of it the marker covers, from −1 (none) to +1 (all, chroma
+    ``full``); pixels ``unknown`` (static ones of its colour) say nothing. The disc,
+    anti-aliased, is correlated with that, and the peak, refined by a parabola, is its
+    centre. Returns ``(u, v, cover)`` in crop px, ``cover`` the peak over the disc's area
+    (1: all of it seen and the marker's), or None under ``TOL.marker_min_cover``.
+    """
+    cover = np.minimum(weight / full, 1.0) * 2.0 - 1.0
+    cover[unknown] = 0.0
+    k = math.ceil(radius) + 1
+    offsets = np.arange(-k, k + 1, dtype=np.float32)
+    distance = np.hypot(offsets[None, :], offsets[:, None])
+    disc = np.clip(radius + 0.5 - distance, 0.0, 1.0)
+    scores = cv2.filter2D(cover, cv2.CV_32F, disc, borderType=cv2.BORDER_CONSTANT)
+    _, peak, _, (iu, iv) = cv2.minMaxLoc(scores)
+    share = peak / float(disc.sum())
+    if not share >= TOL.marker_min_cover:
+        return None
+    du, dv = _parabolic_peak(scores, iu, iv)
+    return iu + du, iv + dv, min(share, 1.0)
+
+
+def _full_chroma(weights: np.ndarray) -> float:
+    """The chroma weight of a pixel the marker covers whole, from its blob's weights."""
+    if weights.size == 0:
+        return 0.0
+    # the blob's inner pixels, not its brightest: noise and ringing make a few stand out
+    return float(np.percentile(weights, 75))
+
+
+def _chroma(hsv: np.ndarray) -> np.ndarray:
+    """Each pixel's chroma less ``TOL.marker_chroma_floor``, at least 0, times 255: float32."""
+    # chroma = max − min of B, G, R = S · V / 255 exactly up to the rounding of S
+    weight = hsv[:, :, 1].astype(np.float32)
+    weight *= hsv[:, :, 2]
+    weight -= 255.0 * TOL.marker_chroma_floor
+    np.maximum(weight, 0.0, out=weight)
+    return weight
 
 
 class MarkerlessTracker:
@@ -297,7 +609,10 @@ class MarkerlessTracker:
     2. the surface of the key frame (the first, at first) is aligned to the frame from the
        guess by inverse-compositional Gauss–Newton (Baker & Matthews) over a rotation, a
        translation and a gain and offset of the grey levels (so that brightness drifts and
-       the end's turning are followed); the tip is where the alignment puts the key's tip;
+       the end's turning are followed); the tip is where the alignment puts the key's tip.
+       While the tip moves, the pixels that have not changed since the last frame are the
+       background's, and are left out of the surface's outline (:meth:`_still`): a
+       textured bench that stays put would otherwise hold it back towards where the tip was;
     3. an alignment whose weighted correlation with the surface is under
        ``TOL.surface_min_ncc`` is not the tip: the tip is re-detected by template matching
        (normalised cross-correlation with a patch of the last good frame, inside a window
@@ -315,11 +630,16 @@ class MarkerlessTracker:
     ----------
     initial_px : (2,) float, px
         The tip in the first frame (``tracking.initial_tip_px`` of the camera).
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the region the tip moves in; re-detection looks nowhere else,
+        and a tip found outside it is lost.
     """
 
-    def __init__(self, initial_px) -> None:
+    def __init__(self, initial_px, *, roi_px=None) -> None:
         u, v = _point(initial_px, "initial_px")
         self._initial = (float(u), float(v))
+        self._roi = None if roi_px is None else _box(roi_px, "roi_px")
+        self._view = (0, 0, 0, 0)  # the pixels looked at, set by the first frame
         levels, window = TOL.lk_levels, TOL.lk_window_px
         # LK's window, at its coarsest level, must stay inside the crop after the margin
         self._half = (window // 2 + 1) * 2**levels + TOL.lk_margin_px
@@ -342,6 +662,7 @@ class MarkerlessTracker:
         self._last = self._initial
         self._velocity = (0.0, 0.0)  # px per frame
         self._since = 1  # frames since the last position: 1 when the last frame was found
+        self._previous: np.ndarray | None = None  # the last frame
 
     def update(self, image: np.ndarray) -> tuple[np.ndarray, float]:
         """Follow the tip into the next frame.
@@ -360,6 +681,7 @@ class MarkerlessTracker:
             (the given position); 0 when lost.
         """
         if self._key is None:
+            self._view = _view(self._roi, image.shape[1], image.shape[0])
             crop = self._crop(image, self._initial)
             crop.tip = self._initial
             self._good = crop
@@ -371,18 +693,23 @@ class MarkerlessTracker:
             )
             grey, origin = self._grey(image, self._initial)
             self._key = _Surface(grey, origin, self._initial, self._scale)
+            self._previous = image
             return np.array(self._initial), 1.0
         prediction = (
             self._last[0] + self._velocity[0] * self._since,
             self._last[1] + self._velocity[1] * self._since,
         )
+        found = None
         if self._since == 1:
             crop = self._crop(image, prediction)
             step = self._step(self._good, crop, prediction)
-            found = self._align(image, prediction if step is None else step)
-            if found is not None:
-                return self._found(crop, *found)
-        return self._redetect(image, prediction)
+            aligned = self._align(image, prediction if step is None else step)
+            if aligned is not None:
+                found = self._found(crop, *aligned)
+        if found is None:
+            found = self._redetect(image, prediction)
+        self._previous = image
+        return found
 
     def _crop(self, image: np.ndarray, centre: tuple[float, float]) -> _Crop:
         """A grey crop around ``centre``, of the one size LK needs, moved inside the frame."""
@@ -441,13 +768,13 @@ class MarkerlessTracker:
         grey, origin = self._grey(image, guess)
         key = self._key
         start = (guess[0] - origin[0], guess[1] - origin[1])
-        angle, (u, v), gain, offset, ncc = key.align(grey, self._angle, start)
+        angle, (u, v), gain, offset, ncc = key.align(
+            grey, self._angle, start, self._still(grey, origin)
+        )
         tip = (u + origin[0], v + origin[1])
-        height, width = image.shape[:2]
+        x0, y0, x1, y1 = self._view
         # written so that NaN (an alignment gone astray) is refused too
-        if not (
-            ncc >= TOL.surface_min_ncc and 0 <= tip[0] <= width - 1 and 0 <= tip[1] <= height - 1
-        ):
+        if not (ncc >= TOL.surface_min_ncc and x0 <= tip[0] <= x1 - 1 and y0 <= tip[1] <= y1 - 1):
             return None
         self._angle = angle
         if ncc < TOL.surface_renew_ncc:
@@ -455,18 +782,35 @@ class MarkerlessTracker:
             self._angle = 0.0
         return tip, ncc
 
+    def _still(self, grey: np.ndarray, origin) -> np.ndarray | None:
+        """Where the crop ``grey`` (at ``origin``) has not changed since the last frame, as
+        0/1 float32, while the tip moves; None while it is still, or at the start.
+
+        Around a moving tip, what stays put is the background: a cluttered bench's texture
+        that would hold the alignment back.
+        """
+        previous = self._previous
+        if previous is None or math.hypot(*self._velocity) < self._scale * TOL.surface_moving_px:
+            return None
+        h, w = grey.shape
+        before = cv2.cvtColor(
+            previous[origin[1] : origin[1] + h, origin[0] : origin[0] + w], cv2.COLOR_BGR2GRAY
+        )
+        change = cv2.absdiff(grey, before.astype(np.float32))
+        return (change < TOL.surface_still_levels).view(np.uint8).astype(np.float32)
+
     def _redetect(self, image: np.ndarray, prediction: tuple[float, float]):
         """Template matching around the prediction, aligned; the frame is lost without a peak."""
-        height, width = image.shape[:2]
+        x0, y0, x1, y1 = self._view
         half = TOL.template_window_px * TOL.window_growth ** (self._since - 1)
         half += TOL.template_half_px
-        if 2 * half >= max(width, height):
-            u0, v0, u1, v1 = 0, 0, width, height
+        if 2 * half >= max(x1 - x0, y1 - y0):
+            u0, v0, u1, v1 = x0, y0, x1, y1
         else:
-            u = min(max(prediction[0], 0.0), width - 1.0)
-            v = min(max(prediction[1], 0.0), height - 1.0)
-            u0, v0 = max(int(u - half), 0), max(int(v - half), 0)
-            u1, v1 = min(int(u + half) + 2, width), min(int(v + half) + 2, height)
+            u = min(max(prediction[0], x0), x1 - 1.0)
+            v = min(max(prediction[1], y0), y1 - 1.0)
+            u0, v0 = max(int(u - half), x0), max(int(v - half), y0)
+            u1, v1 = min(int(u + half) + 2, x1), min(int(v + half) + 2, y1)
         if u1 - u0 < self._side or v1 - v0 < self._side:
             return self._lose()
         window = cv2.cvtColor(image[v0:v1, u0:u1], cv2.COLOR_BGR2GRAY)
@@ -524,7 +868,7 @@ class _Surface:
         smoothed 3×3 pixels at the tip.
     """
 
-    __slots__ = ("_half", "_solve", "level", "template", "weights")
+    __slots__ = ("_descent", "_half", "_outline", "_solve", "level", "template", "weights")
 
     def __init__(
         self, grey: np.ndarray, origin, tip, scale: float, level: float | None = None
@@ -536,9 +880,9 @@ class _Surface:
         smooth = cv2.GaussianBlur(template, (0, 0), scale * TOL.surface_blur_px)
         if level is None:
             level = float(np.median(smooth[half - 1 : half + 2, half - 1 : half + 2]))
-        surface = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
+        core = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
         rim = 2 * round(scale * TOL.surface_rim_px) + 1
-        surface = cv2.dilate(surface, np.ones((rim, rim), np.uint8))
+        surface = cv2.dilate(core, np.ones((rim, rim), np.uint8))
         offsets = np.arange(-half, half + 1, dtype=np.float32)
         x, y = np.meshgrid(offsets, offsets)
         weights = surface * np.exp(-0.5 * (x * x + y * y) / (scale * TOL.surface_sigma_px) ** 2)
@@ -551,12 +895,15 @@ class _Surface:
         weighted = descent * weights.reshape(-1, 1)
         # pinv: a surface without contrast along some direction leaves that step at 0
         self._solve = (np.linalg.pinv(weighted.T @ descent) @ weighted.T).astype(np.float32)
+        self._descent = descent
+        # the outline's share of each pixel's weight: the part a still background may take
+        self._outline = (surface - core) / np.maximum(surface, 1e-6)
         self.level = float(level)
         self.template = template
         self.weights = weights
         self._half = half
 
-    def align(self, grey: np.ndarray, angle: float, tip):
+    def align(self, grey: np.ndarray, angle: float, tip, still: np.ndarray | None = None):
         """Align the surface to a crop of another frame, from a turn and a tip position.
 
         Parameters
@@ -567,6 +914,12 @@ class _Surface:
             The surface's turn to start from.
         tip : (2,) float, px
             Where to start the tip from, in the crop.
+        still : (H, W) float32 in {0, 1}, optional
+            Pixels of the crop that have not changed since the last frame while the tip
+            moved: the background. The surface's outline (not its core, the tip's own grey
+            level) leaves them out, seen from where the alignment starts, so that a textured
+            background's stillness does not hold it back; unless that would leave under
+            ``TOL.surface_min_kept`` of its weight.
 
         Returns
         -------
@@ -580,10 +933,17 @@ class _Surface:
         """
         u, v = float(tip[0]), float(tip[1])
         gain, offset = 1.0, 0.0
+        solve, weights = self._solve, self.weights
+        if still is not None:
+            kept = self.weights * (1.0 - self._sample(still, angle, u, v))
+            if kept.sum() >= TOL.surface_min_kept * self.weights.sum():
+                weighted = self._descent * kept.reshape(-1, 1)
+                solve = np.linalg.pinv(weighted.T @ self._descent) @ weighted.T
+                solve, weights = solve.astype(np.float32), kept
         for _ in range(TOL.surface_iterations):
             sampled = self._sample(grey, angle, u, v)
             residual = sampled - (gain * self.template + offset)
-            du, dv, dangle, dgain, doffset = (self._solve @ residual.reshape(-1)).tolist()
+            du, dv, dangle, dgain, doffset = (solve @ residual.reshape(-1)).tolist()
             gain += dgain
             offset += doffset
             # inverse composition: the frame's warp is followed by the inverse of the step,
@@ -597,7 +957,7 @@ class _Surface:
             if math.hypot(du, dv) < TOL.surface_epsilon_px:
                 break
         sampled = self._sample(grey, angle, u, v)
-        return angle, (u, v), gain, offset, _weighted_ncc(sampled, self.template, self.weights)
+        return angle, (u, v), gain, offset, _weighted_ncc(sampled, self.template, weights)
 
     def _sample(self, grey: np.ndarray, angle: float, u: float, v: float) -> np.ndarray:
         """The crop seen through the warp: template pixel (x, y) from R(angle)·(x, y) + tip."""
@@ -649,6 +1009,8 @@ def track_marker(
     hsv_high,
     *,
     initial_px=None,
+    rest_px=None,
+    roi_px=None,
     progress: ProgressCallback | None = None,
     total: int | None = None,
 ) -> Track:
@@ -662,6 +1024,10 @@ def track_marker(
         The marker's HSV range (OpenCV's H 0–179); ``hsv_low[0] > hsv_high[0]`` wraps.
     initial_px : (2,) float, px, optional
         The marker in the first frame, when known.
+    rest_px : (2,) float, px, optional
+        Where the rig puts the tip at rest in this view: the first search starts there.
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the only region looked at.
     progress : callable, optional
         ``progress(done, total)`` every ``PROGRESS_EVERY`` frames, and at the end with
         ``done == total ==`` the frames tracked.
@@ -672,14 +1038,17 @@ def track_marker(
     -------
     track : Track
     """
-    tracker = MarkerTracker(hsv_low, hsv_high, initial_px=initial_px)
-    return _run(tracker, frames, progress, total)
+    tracker = MarkerTracker(
+        hsv_low, hsv_high, initial_px=initial_px, rest_px=rest_px, roi_px=roi_px
+    )
+    return _run(tracker, frames, progress, total, tracker.revised)
 
 
 def track_markerless(
     frames: Iterable[np.ndarray],
     initial_px,
     *,
+    roi_px=None,
     progress: ProgressCallback | None = None,
     total: int | None = None,
 ) -> Track:
@@ -691,6 +1060,8 @@ def track_markerless(
         BGR frames of one size, consumed one at a time.
     initial_px : (2,) float, px
         The tip in the first frame.
+    roi_px : (4,) float, px, optional
+        ``[u0, v0, u1, v1]``: the only region looked at.
     progress : callable, optional
         ``progress(done, total)`` every ``PROGRESS_EVERY`` frames, and at the end with
         ``done == total ==`` the frames tracked.
@@ -701,7 +1072,7 @@ def track_markerless(
     -------
     track : Track
     """
-    return _run(MarkerlessTracker(initial_px), frames, progress, total)
+    return _run(MarkerlessTracker(initial_px, roi_px=roi_px), frames, progress, total)
 
 
 def interpolate_gaps(track: Track, max_gap: int, t_s=None) -> Track:
@@ -763,7 +1134,9 @@ def interpolate_gaps(track: Track, max_gap: int, t_s=None) -> Track:
     )
 
 
-def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None) -> Track:
+def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None, revised=None) -> Track:
+    """The tracker over every frame; ``revised`` ({frame: (px, confidence)}, filled by the
+    tracker as it goes) replaces what it said of some frames at first."""
     if total is None and isinstance(frames, Sized):
         total = len(frames)
     px: list[np.ndarray] = []
@@ -788,6 +1161,8 @@ def _run(tracker, frames: Iterable[np.ndarray], progress, total: int | None) -> 
             progress(len(px), total)
     if progress is not None:
         progress(len(px), len(px))
+    for index, (position, certainty) in (revised or {}).items():
+        px[index], confidence[index] = position, certainty
     positions = np.array(px, dtype=np.float64).reshape(-1, 2)
     lost = np.isnan(positions).any(axis=1)
     return Track(
@@ -822,6 +1197,28 @@ def _hsv(value, name: str) -> tuple[int, int, int]:
     if not (0 <= h <= _HUE_MAX and 0 <= s <= 255 and 0 <= v <= 255):
         raise ValueError(f"{name} must have H in 0–179 and S, V in 0–255, got {value!r}")
     return h, s, v
+
+
+def _box(value, name: str) -> tuple[float, float, float, float]:
+    try:
+        b = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        b = np.empty(0)
+    if b.shape != (4,) or not np.all(np.isfinite(b)) or not (b[0] < b[2] and b[1] < b[3]):
+        raise ValueError(f"{name} must be [u0, v0, u1, v1] px with u0 < u1, v0 < v1, got {value!r}")
+    return float(b[0]), float(b[1]), float(b[2]), float(b[3])
+
+
+def _view(roi, width: int, height: int) -> tuple[int, int, int, int]:
+    """The pixels a tracker looks at, ``(x0, y0, x1, y1)`` (ends exclusive): the whole frame,
+    or the pixels whose centres lie in the region ``roi`` ([u0, v0, u1, v1] px)."""
+    if roi is None:
+        return 0, 0, width, height
+    x0, y0 = max(math.ceil(roi[0]), 0), max(math.ceil(roi[1]), 0)
+    x1, y1 = min(math.floor(roi[2]) + 1, width), min(math.floor(roi[3]) + 1, height)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"roi_px {list(roi)} holds no pixel of the {width}x{height} frame")
+    return x0, y0, x1, y1
 
 
 def _point(value, name: str) -> np.ndarray:
