@@ -45,6 +45,7 @@ from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
 from services.figures import comparison_figure_bytes
+from services.metadata import json_schema as metadata_json_schema
 from services.uploads import UploadError, read_multipart
 
 V1 = "/api/v1"
@@ -52,6 +53,10 @@ V1 = "/api/v1"
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
+METADATA_SCHEMA_TYPE = "application/schema+json"
+ExperimentId = Annotated[str, Path(description="the experiment's id (from POST /experiments)")]
+JobId = Annotated[str, Path(description="the job's id (from a post, its Location header)")]
+Format = Annotated[str, Query(pattern="^(json|csv)$", description="json, or csv for a table")]
 
 
 def _json(artifact) -> Response:
@@ -92,6 +97,18 @@ def health(services: ServicesDep) -> JSONResponse:
     )
 
 
+@router.get(
+    "/schemas/metadata.json",
+    tags=["service"],
+    response_class=Response,
+    responses={200: {"content": {METADATA_SCHEMA_TYPE: {"schema": {"type": "object"}}}}},
+)
+def get_metadata_schema() -> Response:
+    """The upload's ``metadata`` as a JSON Schema (draft 2020-12) with two examples; no token
+    needed (like ``/openapi.json``), so an editor can fetch it by its URL."""
+    return JSONResponse(metadata_json_schema(), media_type=METADATA_SCHEMA_TYPE)
+
+
 @router.post(
     "/experiments",
     status_code=202,
@@ -105,7 +122,14 @@ async def post_experiment(
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            max_length=200,
+            description="a key of the client's: the same key again answers with the first "
+            "post's experiment and job instead of a new one",
+        ),
+    ] = None,
 ) -> JSONResponse:
     """Upload the side and iso videos, or one MCAP recording of both, with their metadata
     (multipart); queue the job."""
@@ -155,9 +179,13 @@ async def post_experiment(
 def get_experiments(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    voltage_v: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    label: Annotated[str | None, Query(max_length=500)] = None,
+    outer_diameter_mm: Annotated[
+        float | None, Query(allow_inf_nan=False, description="only this outer diameter, mm")
+    ] = None,
+    voltage_v: Annotated[
+        float | None, Query(allow_inf_nan=False, description="only this step voltage, V")
+    ] = None,
+    label: Annotated[str | None, Query(max_length=500, description="only this label")] = None,
 ) -> list[dict[str, Any]]:
     """Experiments, filtered by diameter, voltage or label."""
     return [
@@ -172,7 +200,7 @@ def get_experiments(
     tags=["experiments"],
     responses=READ_ONE,
 )
-def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -> dict:
+def get_experiment(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
     return experiment_out(session, ex.get_experiment(session, experiment_id))
 
@@ -183,10 +211,10 @@ def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -
     responses={200: {"model": TrackOut, "content": {"text/csv": {}}}, **READ_ONE},
 )
 def get_track(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     session: SessionDep,
     _token: ReadToken,
-    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+    format: Format = "json",
 ) -> Response:
     """The 3D tip track (SPEC §6 shape); ``?format=csv`` for the CSV of ``helixlab track``."""
     if format == "csv":
@@ -199,7 +227,7 @@ def get_track(
     tags=["results"],
     responses={200: {"model": FitOut}, **READ_ONE},
 )
-def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
     """The quintic parameter set (SPEC §4)."""
     return _json(ex.result(session, experiment_id, "fit.json"))
 
@@ -209,7 +237,9 @@ def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Respo
     tags=["results"],
     responses={200: {"model": ReconstructionOut}, **READ_ONE},
 )
-def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+def get_reconstruction(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+) -> Response:
     """Per-frame helix parameters (SPEC §3)."""
     return _json(ex.result(session, experiment_id, "reconstruction.json"))
 
@@ -221,14 +251,37 @@ def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToke
     responses={200: {"content": {"model/stl": {}, "model/gltf-binary": {}}}, **READ_ONE},
 )
 def get_mesh(
-    experiment_id: str,
-    name: Annotated[str, Path(examples=list(ex.MESH_NAMES))],
+    experiment_id: ExperimentId,
+    name: Annotated[
+        str,
+        Path(
+            examples=list(ex.MESH_NAMES),
+            description="final.stl, final.glb, animated.glb or rest.stl",
+        ),
+    ],
     session: SessionDep,
     _token: ReadToken,
-    time_s: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    links: Annotated[int | None, Query(ge=1, le=10_000)] = None,
-    thickness_scale: Annotated[float | None, Query(gt=0, le=100, allow_inf_nan=False)] = None,
-    min_thickness_mm: Annotated[float | None, Query(ge=0, le=100, allow_inf_nan=False)] = None,
+    time_s: Annotated[
+        float | None,
+        Query(allow_inf_nan=False, description="the shape at this time instead of the last, s"),
+    ] = None,
+    links: Annotated[
+        int | None,
+        Query(ge=1, le=10_000, description="stations along the strip (default: 2° apart)"),
+    ] = None,
+    thickness_scale: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=100,
+            allow_inf_nan=False,
+            description="multiply the strip's thickness, for printing (default 1)",
+        ),
+    ] = None,
+    min_thickness_mm: Annotated[
+        float | None,
+        Query(ge=0, le=100, allow_inf_nan=False, description="thicken the strip to at least, mm"),
+    ] = None,
 ) -> Response:
     """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
     experiment = ex.get_experiment(session, experiment_id)
@@ -252,7 +305,7 @@ def get_mesh(
     response_class=Response,
     responses={200: {"content": {RECORD_MEDIA_TYPE: {}}}, **READ_ONE},
 )
-def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+def get_record(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
     artifact = ex.result(session, experiment_id, RECORD_NAME)
     return _download(artifact, f"{experiment_id}.mcap")
@@ -264,7 +317,15 @@ def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Re
     response_class=Response,
     responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}, **READ_ONE},
 )
-def get_figure(experiment_id: str, name: str, session: SessionDep, _token: ReadToken) -> Response:
+def get_figure(
+    experiment_id: ExperimentId,
+    name: Annotated[
+        str,
+        Path(description="trajectory, shape or sequence, with .png or .svg: trajectory.png"),
+    ],
+    session: SessionDep,
+    _token: ReadToken,
+) -> Response:
     """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``."""
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
@@ -278,7 +339,9 @@ def get_figure(experiment_id: str, name: str, session: SessionDep, _token: ReadT
     response_model=list[ProvenanceRun],
     responses=READ_ONE,
 )
-def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -> list[dict]:
+def get_provenance(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+) -> list[dict]:
     """Every stage run behind the results: version, params, digests, libraries, timings."""
     return ex.provenance(session, experiment_id)
 
@@ -291,7 +354,7 @@ def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -
     responses=errors(400, 401, 403, 404, 422, 429),
 )
 def post_run(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
@@ -322,11 +385,19 @@ def post_run(
     },
 )
 async def post_reproduce(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
-    wait_s: Annotated[float, Query(ge=0, le=3600, allow_inf_nan=False)] = 600.0,
+    wait_s: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=3600,
+            allow_inf_nan=False,
+            description="how long to wait for the rerun before answering 202, s",
+        ),
+    ] = 600.0,
 ) -> JSONResponse:
     """Run every stage again ignoring the cache, and report per artifact whether the digest
     matched. Waits up to ``wait_s`` for the job; past that, 202 with the job to poll."""
@@ -364,7 +435,7 @@ async def post_reproduce(
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"], responses=READ_ONE)
-def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
+def get_job(job_id: JobId, session: SessionDep, _token: ReadToken) -> dict:
     """A job's status and, per stage: version, status, progress, cache hit, times, error."""
     return job_out(session, ex.get_job(session, job_id))
 
@@ -373,8 +444,13 @@ def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
 def get_models(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
-    voltage_v: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
+    outer_diameter_mm: Annotated[
+        float | None,
+        Query(gt=0, allow_inf_nan=False, description="the outer diameter, mm; absent: list them"),
+    ] = None,
+    voltage_v: Annotated[
+        float | None, Query(gt=0, allow_inf_nan=False, description="only this voltage, V")
+    ] = None,
 ) -> dict:
     """Fitted parameter sets of a diameter; without ``outer_diameter_mm``, the diameters."""
     return ex.models(session, outer_diameter_mm, voltage_v)
@@ -385,9 +461,24 @@ def get_prediction(
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[
-        float, Query(gt=0, allow_inf_nan=False, examples=[8.5, 10.5, 17.0])
+        float,
+        Query(
+            gt=0,
+            allow_inf_nan=False,
+            examples=[8.5, 10.5, 17.0],
+            description="a diameter with fitted runs, mm",
+        ),
     ],
-    voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False, examples=[1.5])],
+    voltage_v: Annotated[
+        float,
+        Query(
+            gt=0,
+            le=100,
+            allow_inf_nan=False,
+            examples=[1.5],
+            description="the voltage to predict, V",
+        ),
+    ],
 ) -> dict:
     """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
     return ex.predict(session, outer_diameter_mm, voltage_v)
@@ -401,8 +492,10 @@ def get_prediction(
 def get_comparisons(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
-    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+    outer_diameter_mm: Annotated[
+        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
+    ] = [],  # noqa: B006 (FastAPI's idiom)
+    format: Format = "json",
 ) -> Response:
     """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
     (mean ± sd); ordered by diameter."""
@@ -423,8 +516,10 @@ def get_comparisons(
 def get_comparison_figure(
     session: SessionDep,
     _token: ReadToken,
-    fmt: Annotated[str, Path(pattern="^(png|svg)$")],
-    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    fmt: Annotated[str, Path(pattern="^(png|svg)$", description="png or svg")],
+    outer_diameter_mm: Annotated[
+        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
+    ] = [],  # noqa: B006 (FastAPI's idiom)
 ) -> Response:
     """The diameters side by side: tip displacement against time, and the final shapes."""
     data = comparison_figure_bytes(session, outer_diameter_mm, fmt)
@@ -460,7 +555,9 @@ def create_app(services: Services) -> FastAPI:
         version="1",
         summary="Dual-camera videos of helix-forming EAP actuators in, kinematic models out.",
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        # api/web.py serves /docs and /redoc from the service's own files, not a CDN
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.services = services
     app.state.limits = Limits.from_settings(services.settings, services.sessions)

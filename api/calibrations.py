@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Path, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
@@ -35,7 +35,9 @@ class AniposeImport(BaseModel):
 
 class CalibrationOut(BaseModel):
     calibration_id: str = Field(description="for the metadata's calibration_id (SPEC §5)")
-    source: Literal["checkerboard", "anipose"]
+    source: Literal["checkerboard", "anipose"] = Field(
+        description="made from checkerboard images, or imported from an anipose file"
+    )
     rms_px: dict[str, float] | None = Field(
         description="RMS reprojection error of the side and iso cameras and of the stereo "
         "fit, px; null when imported"
@@ -45,8 +47,8 @@ class CalibrationOut(BaseModel):
         description="how it was made: per-image RMS, pairs used, boards not found, the board, "
         "the image names in pair order; or what was imported"
     )
-    created_at: datetime
-    links: dict[str, str]
+    created_at: datetime = Field(description="RFC 3339, UTC")
+    links: dict[str, str] = Field(description="name → path")
 
 
 def calibration_out(calibration: Calibration) -> dict[str, Any]:
@@ -124,6 +126,10 @@ def post_anipose(
 
 
 @router.get("/calibrations/{calibration_id}", response_model=CalibrationOut)
-def get_calibration(calibration_id: str, session: SessionDep, _token: ReadToken) -> dict:
+def get_calibration(
+    calibration_id: Annotated[str, Path(description="the calibration's id")],
+    session: SessionDep,
+    _token: ReadToken,
+) -> dict:
     """A calibration: its cameras (SPEC §5) and how it was made."""
     return calibration_out(cal.get_calibration(session, calibration_id))

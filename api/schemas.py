@@ -68,8 +68,8 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 class ExperimentCreated(BaseModel):
-    experiment_id: str
-    job_id: str
+    experiment_id: str = Field(description="the new experiment's id (a UUID)")
+    job_id: str = Field(description="its first job, to poll at GET /jobs/{job_id}")
 
 
 def _plain_numbers(params: dict[str, Any]) -> dict[str, Any]:
@@ -97,38 +97,40 @@ class RunRequest(BaseModel):
 
 
 class StageOut(BaseModel):
-    name: str
-    version: int
-    status: str
-    progress: float
-    cache_hit: bool
-    started_at: UtcDatetime | None
-    finished_at: UtcDatetime | None
-    error: str | None
+    name: str = Field(description="ingest, track, triangulate, fit, reconstruct or export")
+    version: int = Field(description="the stage's version; a new one changes its outputs")
+    status: str = Field(description="pending, running, succeeded or failed")
+    progress: float = Field(description="0–1")
+    cache_hit: bool = Field(description="outputs reused from an earlier run of the same inputs")
+    started_at: UtcDatetime | None = Field(description="RFC 3339, UTC; null before it starts")
+    finished_at: UtcDatetime | None = Field(description="RFC 3339, UTC; null until it ends")
+    error: str | None = Field(description="why it failed; null otherwise")
 
 
 class JobOut(BaseModel):
-    job_id: str
-    experiment_id: str
-    kind: str
+    job_id: str = Field(description="the job's id (a UUID)")
+    experiment_id: str = Field(description="the experiment it runs")
+    kind: str = Field(description="run (a post or POST .../runs) or reproduce")
     status: str = Field(description="queued, running, succeeded or failed")
-    attempts: int
-    error: str | None
-    params: dict[str, Any]
-    stages: list[StageOut]
-    reproduction: dict[str, Any] | None = None
+    attempts: int = Field(description="workers that took it so far (it fails after 3)")
+    error: str | None = Field(description="why it failed; null otherwise")
+    params: dict[str, Any] = Field(description="per stage, the params this run changed")
+    stages: list[StageOut] = Field(description="every stage of the pipeline, in order")
+    reproduction: dict[str, Any] | None = Field(
+        None, description="a reproduce job's result (as POST .../reproduce answers)"
+    )
 
 
 class ExperimentOut(BaseModel):
-    experiment_id: str
-    label: str
-    status: str
-    outer_diameter_mm: float
-    voltage_v: float
-    metadata: dict[str, Any]
-    created_at: UtcDatetime
-    latest_job_id: str | None
-    links: dict[str, str]
+    experiment_id: str = Field(description="the experiment's id (a UUID)")
+    label: str = Field(description="the metadata's label")
+    status: str = Field(description="its latest job's status, or none")
+    outer_diameter_mm: float = Field(description="the actuator's outer diameter, mm")
+    voltage_v: float = Field(description="the step voltage, V")
+    metadata: dict[str, Any] = Field(description="the metadata as posted, validated")
+    created_at: UtcDatetime = Field(description="RFC 3339, UTC")
+    latest_job_id: str | None = Field(description="its newest job; null before any")
+    links: dict[str, str] = Field(description="name → path of each of its results")
 
 
 def job_out(session: Session, job: Job) -> dict[str, Any]:
@@ -193,123 +195,140 @@ def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
 
 
 class XYZ(BaseModel):
-    x: float
-    y: float
-    z: float
+    x: float = Field(description="along the base frame's x")
+    y: float = Field(description="along the base frame's y")
+    z: float = Field(description="along the base frame's z (up)")
 
 
 class CoefficientsXYZ(BaseModel):
     x: list[float] = Field(description="constant term first: c0 + c1·τ + … + c5·τ⁵")
-    y: list[float]
-    z: list[float]
+    y: list[float] = Field(description="as x, for y")
+    z: list[float] = Field(description="as x, for z")
 
 
 class IntervalsXYZ(BaseModel):
-    x: list[tuple[float, float]]
-    y: list[tuple[float, float]]
-    z: list[tuple[float, float]]
+    x: list[tuple[float, float]] = Field(description="per coefficient of x, [lo, hi], mm")
+    y: list[tuple[float, float]] = Field(description="per coefficient of y, [lo, hi], mm")
+    z: list[tuple[float, float]] = Field(description="per coefficient of z, [lo, hi], mm")
 
 
 class FitOut(BaseModel):
     """SPEC §6 ``GET .../fit``: the quintic parameter set of SPEC §4."""
 
-    degree: int
-    onset_s: float
-    onset_detected: bool
+    degree: int = Field(description="polynomial degree (5, the paper's Eq. 18)")
+    onset_s: float = Field(description="the voltage step on the side video's clock, s")
+    onset_detected: bool = Field(description="true: found from the motion; false: given")
     window_s: tuple[float, float] = Field(description="[0, T] after the onset, s")
-    voltage_v: float | None
-    anchored: bool
-    robust: bool
-    rest_mm: tuple[float, float, float]
-    n_samples: int
+    voltage_v: float | None = Field(description="the run's step voltage, V")
+    anchored: bool = Field(description="constant terms fixed at 0")
+    robust: bool = Field(description="soft-L1 loss (outliers weigh less)")
+    rest_mm: tuple[float, float, float] = Field(
+        description="the rest tip the displacements start from, base frame, mm"
+    )
+    n_samples: int = Field(description="frames fitted")
     coefficients_s: CoefficientsXYZ = Field(description="in τ = t − onset, seconds")
     coefficients_u: CoefficientsXYZ = Field(description="in u = τ/T, dimensionless (Eq. 19)")
-    ci95_s: IntervalsXYZ
-    ci95_u: IntervalsXYZ
-    rmse_mm: XYZ
-    r2: XYZ
+    ci95_s: IntervalsXYZ = Field(description="95 % confidence intervals of coefficients_s")
+    ci95_u: IntervalsXYZ = Field(description="95 % confidence intervals of coefficients_u")
+    rmse_mm: XYZ = Field(description="root mean square residual per axis, mm")
+    r2: XYZ = Field(description="coefficient of determination per axis")
     residuals_mm: CoefficientsXYZ = Field(description="per axis, per fitted sample, mm")
 
 
 class TrackFrame(BaseModel):
-    t_s: float
+    t_s: float = Field(description="the frame's time on the side video's clock, s")
     tip_mm: tuple[float, float | None, float] | None = Field(
         description="base frame; null when lost; y null for a side-only frame"
     )
-    side_px: tuple[float, float] | None
-    iso_px: tuple[float, float] | None = Field(description="on the side camera's clock")
-    reprojection_error_px: float | None
-    confidence: float
-    lost: bool
-    interpolated: bool
-    side_only: bool
+    side_px: tuple[float, float] | None = Field(
+        description="the tip in the side image, [u, v] px; null when not found"
+    )
+    iso_px: tuple[float, float] | None = Field(
+        description="the tip in the iso image at t_s, [u, v] px (resampled onto the side "
+        "camera's clock)"
+    )
+    reprojection_error_px: float | None = Field(
+        description="RMS distance of the 3D tip's projections from the tracked pixels, px"
+    )
+    confidence: float = Field(description="0–1; 0 when lost")
+    lost: bool = Field(description="no tip in this frame")
+    interpolated: bool = Field(description="filled across a short gap")
+    side_only: bool = Field(description="from the side view alone (y unknown)")
 
 
 class Quality(BaseModel):
-    reprojection_rms_px: float | None
-    lost_fraction: float
-    passed: bool
-    reasons: list[str]
+    reprojection_rms_px: float | None = Field(description="RMS reprojection error, px")
+    lost_fraction: float = Field(description="share of frames lost, 0–1")
+    passed: bool = Field(description="whether the track passes the quality gates")
+    reasons: list[str] = Field(description="why it does not, one line each")
 
 
 class TrackOut(BaseModel):
     """SPEC §6 ``GET .../track``."""
 
-    frames: list[TrackFrame]
-    iso_offset_s: float
-    iso_offset_estimated: bool
-    quality: Quality
-    timestamps_source: dict[str, str | None]
+    frames: list[TrackFrame] = Field(description="one per side frame")
+    iso_offset_s: float = Field(
+        description="when the iso video's first frame happened on the side video's clock, s"
+    )
+    iso_offset_estimated: bool = Field(description="true: found from the motion; false: given")
+    quality: Quality = Field(description="the track's quality gates")
+    timestamps_source: dict[str, str | None] = Field(
+        description="per camera, where frame times came from: container or frame-rate"
+    )
 
 
 class ReconstructionFrame(BaseModel):
-    t_s: float
-    height_mm: float = Field(description="v")
-    rotation_rad: float = Field(description="ψ")
-    outer_radius_mm: float = Field(description="r2′")
-    coils: float = Field(description="l′")
-    torsion_factor: float
-    arc_length_mm: float
-    tip_residual_mm: float
+    t_s: float = Field(description="the frame's time, s")
+    height_mm: float = Field(description="v, the helix height (negative downward), mm")
+    rotation_rad: float = Field(description="ψ, rotation about z, rad")
+    outer_radius_mm: float = Field(description="r2′, the backbone's outer radius, mm")
+    coils: float = Field(description="l′, turns of the helix")
+    torsion_factor: float = Field(description="k (φ = kγ), dimensionless")
+    arc_length_mm: float = Field(description="the backbone's length, mm")
+    tip_residual_mm: float = Field(description="distance of the model's tip from the measured")
 
 
 class ReconstructionOut(BaseModel):
     """SPEC §6 ``GET .../reconstruction``: per-frame helix parameters (SPEC §3)."""
 
-    model: str
-    links: int
-    torsion_factor: float
-    actuator: dict[str, Any]
-    rest_length_mm: float
-    infeasible_frames: int
-    frames: list[ReconstructionFrame]
-    rest_backbone_mm: list[tuple[float, float, float]]
-    final_backbone_mm: list[tuple[float, float, float]]
+    model: str = Field(description="fixed-length or fixed-radii")
+    links: int = Field(description="N, the kinematic chain's links")
+    torsion_factor: float = Field(description="k, dimensionless")
+    actuator: dict[str, Any] = Field(description="the metadata's actuator")
+    rest_length_mm: float = Field(description="the backbone's length at rest, mm")
+    infeasible_frames: int = Field(description="frames whose tip was out of reach")
+    frames: list[ReconstructionFrame] = Field(description="one per tracked 3D frame")
+    rest_backbone_mm: list[tuple[float, float, float]] = Field(
+        description="the backbone at rest at the N + 1 stations, base frame, mm"
+    )
+    final_backbone_mm: list[tuple[float, float, float]] = Field(
+        description="the backbone in the last frame, base frame, mm"
+    )
 
 
 class HealthOut(BaseModel):
     status: str = Field(description="ok, or degraded (503) with the failing check's reason")
-    database: str
-    queue: str
-    blob_store: str
+    database: str = Field(description="ok, or unavailable: the reason")
+    queue: str = Field(description="ok, or unavailable: the reason")
+    blob_store: str = Field(description="ok, or unavailable: the reason")
 
 
 class ProvenanceRun(BaseModel):
     """One stage run behind an experiment's results (``GET .../provenance``)."""
 
-    job_id: str
-    stage: str
-    version: int
-    status: str
-    cache_hit: bool
+    job_id: str = Field(description="the job that ran it")
+    stage: str = Field(description="the stage's name")
+    version: int = Field(description="the stage's version")
+    status: str = Field(description="succeeded, failed or running")
+    cache_hit: bool = Field(description="outputs reused from an earlier run")
     cache_key: str = Field(description="sha256 of the stage's name, version, params and inputs")
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(description="the stage's params")
     inputs: dict[str, Any] = Field(description="input name → sha256 digest")
     outputs: dict[str, Any] = Field(description="output name → sha256 digest")
-    library_versions: dict[str, Any]
-    started_at: UtcDatetime | None
-    finished_at: UtcDatetime | None
-    duration_s: float | None
+    library_versions: dict[str, Any] = Field(description="package → version it ran with")
+    started_at: UtcDatetime | None = Field(description="RFC 3339, UTC")
+    finished_at: UtcDatetime | None = Field(description="RFC 3339, UTC")
+    duration_s: float | None = Field(description="wall time, s")
 
 
 def multipart_body(required: list[str], properties: dict[str, dict], **schema: str) -> dict:
@@ -343,25 +362,25 @@ EXPERIMENT_UPLOAD = multipart_body(
 
 
 class ReproducedArtifact(BaseModel):
-    stage: str
-    name: str
+    stage: str = Field(description="the stage that wrote it")
+    name: str = Field(description="the output's name, e.g. fit.json")
     digest: str | None = Field(description="sha256 in the run reproduced")
     reproduced_digest: str | None = Field(description="sha256 in this rerun")
-    match: bool
+    match: bool = Field(description="the two digests are equal")
 
 
 class ReproductionOut(BaseModel):
     """SPEC §6 ``POST .../reproduce``, once the rerun has finished."""
 
-    job_id: str
+    job_id: str = Field(description="the reproduce job")
     reference_job_id: str | None = Field(None, description="the run reproduced")
     all_match: bool | None = Field(None, description="null when the rerun failed")
-    artifacts: list[ReproducedArtifact] | None = None
+    artifacts: list[ReproducedArtifact] | None = Field(None, description="one per output")
     detail: str | None = Field(None, description="why the rerun failed, when it did")
 
 
 class JobStatusOut(BaseModel):
     """A job still queued or running: poll ``GET /jobs/{job_id}``."""
 
-    job_id: str
-    status: str
+    job_id: str = Field(description="the job to poll")
+    status: str = Field(description="queued or running")

@@ -31,10 +31,12 @@ class Strict(BaseModel):
 class ActuatorModel(Strict):
     outer_diameter_mm: Finite = Field(gt=0, description="outer diameter of the cut spiral, mm")
     width_mm: Finite = Field(gt=0, description="strip width in the spiral's plane, mm")
-    inner_radius_mm: Finite = Field(1.5, gt=0, description="backbone radius at the clamp, r1")
+    inner_radius_mm: Finite = Field(1.5, gt=0, description="backbone radius at the clamp, r1, mm")
     coils: Finite = Field(3.0, gt=0, description="spiral turns at rest, l")
     thickness_mm: Finite = Field(0.17, gt=0, description="strip thickness, mm")
-    handedness: Literal["left", "right"] = "left"
+    handedness: Literal["left", "right"] = Field(
+        "left", description="the spiral's turn seen from above: left (q = −1, the paper's)"
+    )
 
     @model_validator(mode="after")
     def _possible(self) -> ActuatorModel:
@@ -66,8 +68,8 @@ class CameraModel(Strict):
 
 
 class CamerasModel(Strict):
-    side: CameraModel
-    iso: CameraModel
+    side: CameraModel = Field(description="the camera perpendicular to the bending plane")
+    iso: CameraModel = Field(description="the camera at an oblique angle")
 
     @model_validator(mode="after")
     def _valid(self) -> CamerasModel:
@@ -112,19 +114,25 @@ def check_in_front(cameras: Mapping[str, Camera]) -> None:
 
 
 class MarkerModel(Strict):
-    hsv_low: Hsv = (0, 120, 80)
-    hsv_high: Hsv = (10, 255, 255)
+    hsv_low: Hsv = Field(
+        (0, 120, 80), description="the marker's lowest [H, S, V], OpenCV 0–180/255"
+    )
+    hsv_high: Hsv = Field((10, 255, 255), description="the marker's highest [H, S, V]")
 
 
 class InitialTipModel(Strict):
-    side: Pixel
-    iso: Pixel
+    side: Pixel = Field(description="the tip in the side video's first frame, [u, v] px")
+    iso: Pixel = Field(description="the tip in the iso video's first frame, [u, v] px")
 
 
 class TrackingModel(Strict):
-    method: Literal["marker", "markerless"] = "marker"
-    marker: MarkerModel = MarkerModel()
-    initial_tip_px: InitialTipModel | None = None
+    method: Literal["marker", "markerless"] = Field(
+        "marker", description="marker (a coloured dot on the tip) or markerless"
+    )
+    marker: MarkerModel = Field(MarkerModel(), description="the marker's colour range")
+    initial_tip_px: InitialTipModel | None = Field(
+        None, description="markerless: where the tip starts in each view"
+    )
     interpolate_max_gap: int = Field(0, ge=0, le=30, description="frames; 0 leaves gaps lost")
 
     @model_validator(mode="after")
@@ -135,9 +143,11 @@ class TrackingModel(Strict):
 
 
 class ReconstructModel(Strict):
-    model: Literal["fixed-length", "fixed-radii"] = "fixed-length"
-    links: int = Field(60, ge=1, le=10_000)
-    torsion_factor: Finite = 0.0
+    model: Literal["fixed-length", "fixed-radii"] = Field(
+        "fixed-length", description="fixed-length (inextensible strip) or fixed-radii"
+    )
+    links: int = Field(60, ge=1, le=10_000, description="N, the kinematic chain's links")
+    torsion_factor: Finite = Field(0.0, description="k of φ = kγ, dimensionless")
 
 
 Matrix3 = tuple[
@@ -176,8 +186,8 @@ class ViewPointsModel(Strict):
 class BasePointsModel(Strict):
     """The base frame given by pixels clicked on a rest frame of both views (SPEC §5)."""
 
-    side: ViewPointsModel
-    iso: ViewPointsModel
+    side: ViewPointsModel = Field(description="the points in the side view")
+    iso: ViewPointsModel = Field(description="the same points in the iso view")
     up: Literal["side", "plane"] = Field(
         "side",
         description="z from the side camera's image-up made orthogonal to x (side), or normal "
@@ -233,20 +243,26 @@ class RecordingModel(Strict):
 class ExperimentMetadata(Strict):
     """The ``metadata`` part of an upload (SPEC §5)."""
 
-    label: str = Field("", max_length=500)
-    actuator: ActuatorModel
+    label: str = Field("", max_length=500, description="a name for people, e.g. 17mm run 3")
+    actuator: ActuatorModel = Field(description="the strip's geometry")
     voltage_v: Finite = Field(gt=0, le=100, description="the step voltage, V")
     onset_s: Finite | None = Field(None, ge=0, description="time of the voltage step, s")
-    cameras: CamerasModel | None = None
-    calibration_id: str | None = Field(None, max_length=36)
+    cameras: CamerasModel | None = Field(
+        None, description="both cameras' calibration (or give calibration_id)"
+    )
+    calibration_id: str | None = Field(
+        None, max_length=36, description="a calibration made by POST /calibrations (or cameras)"
+    )
     iso_offset_s: Finite | None = Field(
         None,
         description="with calibration_id: when the iso video's first frame happened on the "
         "side video's clock; estimated from the motion when null (with cameras, their "
         "iso.offset_s says it)",
     )
-    tracking: TrackingModel = TrackingModel()
-    reconstruct: ReconstructModel = ReconstructModel()
+    tracking: TrackingModel = Field(TrackingModel(), description="how the tip is found")
+    reconstruct: ReconstructModel = Field(
+        ReconstructModel(), description="the reconstruct stage's defaults"
+    )
     recording: RecordingModel | None = Field(
         None,
         description="with a recording upload (one MCAP file instead of the side and iso "
@@ -292,6 +308,84 @@ def parse_metadata(raw: str | bytes) -> ExperimentMetadata:
         return ExperimentMetadata.model_validate_json(raw)
     except ValidationError as e:
         raise ValueError(validation_message(e)) from None
+
+
+#: two metadata documents the JSON Schema shows as examples (the tests validate both): a marker
+#: run with its cameras, and a markerless run on a calibration of the service, its base frame
+#: clicked on a rest frame
+EXAMPLES: tuple[dict[str, Any], ...] = (
+    {
+        "label": "17mm run 3",
+        "actuator": {
+            "outer_diameter_mm": 17.0,
+            "inner_radius_mm": 1.5,
+            "coils": 3,
+            "width_mm": 1.0,
+            "thickness_mm": 0.17,
+            "handedness": "left",
+        },
+        "voltage_v": 1.5,
+        "onset_s": None,
+        "cameras": {
+            "side": {
+                "K": [[900, 0, 320], [0, 900, 240], [0, 0, 1]],
+                "dist": [0, 0, 0, 0, 0],
+                "R": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
+                "t": [0, 0, 150],
+                "image_size": [640, 480],
+            },
+            "iso": {
+                "K": [[900, 0, 320], [0, 900, 240], [0, 0, 1]],
+                "dist": [-0.05, 0, 0, 0, 0],
+                "R": [
+                    [0.707106781, 0.707106781, 0.0],
+                    [0.405579788, -0.405579788, -0.819152044],
+                    [-0.579227965, 0.579227965, -0.573576436],
+                ],
+                "t": [0, 0, 150],
+                "image_size": [640, 480],
+                "offset_s": 0.0,
+            },
+        },
+        "tracking": {
+            "method": "marker",
+            "marker": {"hsv_low": [0, 120, 80], "hsv_high": [10, 255, 255]},
+        },
+        "reconstruct": {"model": "fixed-length", "links": 60, "torsion_factor": 0.0},
+    },
+    {
+        "label": "10.5mm markerless, rig B",
+        "actuator": {"outer_diameter_mm": 10.5, "width_mm": 0.8},
+        "voltage_v": 1.0,
+        "calibration_id": "3f2c9d4e-8a1b-4c6d-9e0f-1a2b3c4d5e6f",
+        "iso_offset_s": 0.04,
+        "tracking": {
+            "method": "markerless",
+            "initial_tip_px": {"side": [402.5, 251.0], "iso": [377.0, 268.5]},
+        },
+        "base_points_px": {
+            "side": {"clamp": [320.0, 250.0], "tip": [402.5, 251.0]},
+            "iso": {"clamp": [318.0, 262.0], "tip": [377.0, 268.5]},
+            "up": "side",
+        },
+        "roi_px": {"side": [200, 120, 520, 400], "iso": [180, 110, 500, 420]},
+    },
+)
+
+
+def json_schema() -> dict[str, Any]:
+    """The metadata as a JSON Schema (draft 2020-12), with :data:`EXAMPLES`.
+
+    It says each field's type, range and meaning; the rules across fields (``cameras`` or
+    ``calibration_id``, a rotation's orthonormality, a spiral that does not overlap itself)
+    are the service's, which answers 422 naming the field.
+    """
+    schema = ExperimentMetadata.model_json_schema()
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        **schema,
+        "examples": [dict(example) for example in EXAMPLES],
+    }
 
 
 def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dict[str, dict]:

@@ -25,6 +25,8 @@ from tests.pipeline.test_calibration import anipose_toml
 from tests.service import API, helixlab, serve, synth
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
+#: the operations that need no token
+PUBLIC = {f"{API}/health", f"{API}/schemas/metadata.json"}
 MAX_EXAMPLES = 8
 RUN_TIMEOUT_S = 300
 # schema-valid requests the API refuses are fine: a stage's params, an anipose file or a ZIP
@@ -138,7 +140,7 @@ def test_schemathesis_finds_no_5xx_and_no_undocumented_answer(service, tmp_path)
         assert template in reached, sorted(reached)
 
 
-def test_every_route_but_health_is_401_without_a_token(service):
+def test_every_route_but_the_public_ones_is_401_without_a_token(service):
     server, ids = service
     spec = httpx.get(server.url + "/openapi.json").json()
     assert spec["paths"], spec
@@ -151,7 +153,7 @@ def test_every_route_but_health_is_401_without_a_token(service):
                 {"Authorization": "Basic eDp5"},
             ):
                 response = anonymous.request(method, url, headers=headers)
-                if path == f"{API}/health":
+                if path in PUBLIC:
                     assert response.status_code == 200, response.text
                     continue
                 assert response.status_code == 401, (method, url, headers, response.text)
@@ -180,8 +182,8 @@ def test_the_schema_documents_every_refusal_as_json_detail(service):
     error = {"$ref": "#/components/schemas/ErrorOut"}
     for method, path in operations(spec):
         responses = spec["paths"][path][method.lower()]["responses"]
-        if path == f"{API}/health":
-            assert set(responses) == {"200", "503"}
+        if path in PUBLIC:
+            assert set(responses) <= {"200", "503"}, (path, sorted(responses))
             continue
         # every route with a token: no token, too many requests, a bad parameter
         assert {"401", "422", "429"} <= set(responses), (method, path, sorted(responses))
