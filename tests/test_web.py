@@ -157,7 +157,8 @@ def test_the_build_copies_the_pinned_three_and_every_module_it_imports(tmp_path)
 def test_the_build_refuses_a_missing_install_in_one_line(tmp_path):
     script = tmp_path / "build.py"
     script.write_text((ROOT / "tools" / "web" / "build.py").read_text())
-    (tmp_path / "package.json").write_text(json.dumps({"dependencies": {"three": "1.2.3"}}))
+    pins = {"three": "1.2.3", "swagger-ui-dist": "1.2.3", "redoc": "1.2.3"}
+    (tmp_path / "package.json").write_text(json.dumps({"dependencies": pins}))
     result = subprocess.run(
         [sys.executable, str(script), "--out", str(tmp_path / "vendor")],
         capture_output=True,
