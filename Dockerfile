@@ -27,17 +27,19 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
     && pip install -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
-# services/db.py finds migrations/ next to the package sources (Path(__file__).parents[1]), so
-# the source tree stays in /app and is installed editable: a plain `pip install .` would put
-# the packages in site-packages and leave migrations/ behind
-COPY api ./api
-COPY pipeline ./pipeline
-COPY services ./services
-COPY migrations ./migrations
-COPY tools/web ./tools/web
-COPY --from=web /web/node_modules ./tools/web/node_modules
-RUN python tools/web/build.py && rm -r tools/web/node_modules \
-    && pip install --no-deps -e . \
+# a plain install, as from a wheel: the packages, migrations/ and the web page with its built
+# assets go into site-packages (setup.py keeps the vendor folder build.py made), and the
+# sources are removed; nothing is imported from /app
+COPY setup.py MANIFEST.in LICENSE /src/
+COPY api /src/api
+COPY pipeline /src/pipeline
+COPY services /src/services
+COPY migrations /src/migrations
+COPY tools/web /src/tools/web
+COPY --from=web /web/node_modules /src/tools/web/node_modules
+RUN cp pyproject.toml README.md /src/ \
+    && python /src/tools/web/build.py && rm -r /src/tools/web/node_modules \
+    && pip install --no-deps /src && rm -r /src \
     && python -c "from services.db import MIGRATIONS; assert (MIGRATIONS / 'versions').is_dir(), MIGRATIONS" \
     && helixlab --help > /dev/null
 

@@ -6,11 +6,14 @@ metadata ``helixlab synth`` writes validates against."""
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
 import jsonschema_rs
 import pytest
+import yaml
 
 from api import web
 from services.metadata import EXAMPLES, parse_metadata
@@ -18,6 +21,7 @@ from tests.service import API, serve, synth
 from tests.test_web import CHROMIUM, CHROMIUM_ARGS, required
 
 SCHEMA = f"{API}/schemas/metadata.json"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -204,3 +208,35 @@ def test_without_the_vendor_files_the_docs_say_how_to_build_them(tmp_path, monke
         response = route(None)
         assert response.status_code == 503
         assert b"tools/web/build.py" in response.body
+
+
+# -- the documentation in the repository ------------------------------------------------------
+
+
+def _route_shape(path: str) -> str:
+    """``/experiments/{experiment_id}/meshes/{name}`` → ``/experiments/{}/meshes/{}``."""
+    return re.sub(r"\{[^}]*\}", "{}", path.removeprefix(API))
+
+
+def test_the_rest_guide_names_every_route(spec):
+    guide = (ROOT / "docs" / "rest.md").read_text()
+    named = {
+        _route_shape(p) for p in re.findall(r"`(?:GET|POST|DELETE|PUT|PATCH) (/[^`? ]+)", guide)
+    }
+    routes = {_route_shape(path) for path in spec["paths"]}
+    assert routes <= named, sorted(routes - named)
+
+
+def test_the_docs_link_to_files_that_exist():
+    for page in (ROOT / "docs").glob("*.md"):
+        for target in re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", page.read_text()):
+            assert (page.parent / target).is_file(), (page.name, target)
+
+
+def test_the_citation_names_the_software_and_the_paper():
+    citation = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert citation["cff-version"] == "1.2.0" and citation["type"] == "software"
+    assert citation["license"] == "MIT" and (ROOT / "LICENSE").read_text().startswith("MIT")
+    (paper,) = citation["references"]
+    assert [a["family-names"] for a in paper["authors"]] == ["Mutlu", "Alici", "Li"]
+    assert "Helix-Forming" in paper["title"]
