@@ -238,3 +238,23 @@ def test_the_installed_wheel_serves_a_run_the_page_and_the_docs(installed, serve
             assert all(u.startswith((server.url, "blob:", "data:")) for u in urls), set(urls)
         finally:
             browser.close()
+
+
+def test_without_the_assets_or_npm_the_build_says_what_to_install(tmp_path):
+    # build.py as setup.py runs it, in a tools/web of its own: pins, no node_modules, no npm
+    web_dir = tmp_path / "tools" / "web"
+    web_dir.mkdir(parents=True)
+    (web_dir / "build.py").write_text((ROOT / "tools" / "web" / "build.py").read_text())
+    (web_dir / "package.json").write_text((ROOT / "tools" / "web" / "package.json").read_text())
+    bare = tmp_path / "bin"
+    bare.mkdir()
+    result = subprocess.run(
+        [sys.executable, str(web_dir / "build.py"), "--if-needed"],
+        capture_output=True,
+        text=True,
+        env=clean_env(PATH=str(bare)),
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.count("\n") == 1, result.stderr
+    assert "npm is not on PATH" in result.stderr and "Node.js" in result.stderr
+    assert not (tmp_path / "api" / "static" / "vendor").exists()
