@@ -57,7 +57,8 @@ router = APIRouter(include_in_schema=False)
 
 
 def vendor_missing() -> str | None:
-    """Why the vendored 3D library cannot be served, or None when every file it lists is there."""
+    """Why the vendored files (3D library, docs' bundles) cannot be served, or None when every
+    file the manifest lists is there."""
     try:
         manifest = json.loads(VENDOR_MANIFEST.read_text())
         files = manifest["files"]
@@ -111,8 +112,9 @@ def swagger_ui(request: Request) -> Response:
             swagger_js_url=f"{VENDOR}/swagger-ui-dist/swagger-ui-bundle.js",
             swagger_css_url=f"{VENDOR}/swagger-ui-dist/swagger-ui.css",
             swagger_favicon_url=FAVICON,
-            # no badge that sends the document to validator.swagger.io; tokens kept across reloads
-            swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": True},
+            # no badge that sends the document to validator.swagger.io; the token pasted in
+            # Authorize is kept in no storage (the web page keeps its own per tab)
+            swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": False},
         )
     )
 
