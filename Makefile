@@ -1,5 +1,5 @@
 # Thin wrappers over tasks.py, which needs nothing but Python.
-.PHONY: help run test lint bench
+.PHONY: help run test lint bench dist
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -15,3 +15,7 @@ lint:  ## ruff
 
 bench:  ## the benchmarks; figures are ratios against a baseline of the same run
 	for b in bench/bench_*.py; do .venv/bin/python $$b || exit 1; done
+
+dist:  ## the wheel and the sdist in dist/, with the web assets built in (setup.py)
+	.venv/bin/python -m pip wheel --no-deps -w dist . \
+	  && .venv/bin/python -c "from setuptools import build_meta; build_meta.build_sdist('dist')"
