@@ -1,4 +1,4 @@
-"""The REST API of SPEC §6: thin routes over ``services``; every error is JSON ``detail``."""
+"""The REST API of docs/rest.md: thin routes over ``services``; every error is JSON ``detail``."""
 
 from __future__ import annotations
 
@@ -216,7 +216,7 @@ def get_track(
     _token: ReadToken,
     format: Format = "json",
 ) -> Response:
-    """The 3D tip track (SPEC §6 shape); ``?format=csv`` for the CSV of ``helixlab track``."""
+    """The 3D tip track (docs/rest.md shape); ``?format=csv`` for the CSV of ``helixlab track``."""
     if format == "csv":
         return Response(ex.result(session, experiment_id, "track.csv").data, media_type="text/csv")
     return _json(ex.result(session, experiment_id, "track.json"))
@@ -228,7 +228,7 @@ def get_track(
     responses={200: {"model": FitOut}, **READ_ONE},
 )
 def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
-    """The quintic parameter set (SPEC §4)."""
+    """The quintic parameter set (docs/model.md)."""
     return _json(ex.result(session, experiment_id, "fit.json"))
 
 
@@ -240,7 +240,7 @@ def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken)
 def get_reconstruction(
     experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
 ) -> Response:
-    """Per-frame helix parameters (SPEC §3)."""
+    """Per-frame helix parameters (docs/model.md)."""
     return _json(ex.result(session, experiment_id, "reconstruction.json"))
 
 
@@ -480,7 +480,7 @@ def get_prediction(
         ),
     ],
 ) -> dict:
-    """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
+    """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (docs/)."""
     return ex.predict(session, outer_diameter_mm, voltage_v)
 
 

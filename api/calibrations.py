@@ -1,4 +1,4 @@
-"""The calibration routes (SPEC §5 ``calibration_id``, §6 ``/calibrations``)."""
+"""The calibration routes: ``calibration_id`` (docs/rig-and-metadata.md), ``/calibrations``."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ class AniposeImport(BaseModel):
 
 
 class CalibrationOut(BaseModel):
-    calibration_id: str = Field(description="for the metadata's calibration_id (SPEC §5)")
+    calibration_id: str = Field(description="for the metadata's calibration_id (docs/rest.md)")
     source: Literal["checkerboard", "anipose"] = Field(
         description="made from checkerboard images, or imported from an anipose file"
     )
@@ -42,7 +42,7 @@ class CalibrationOut(BaseModel):
         description="RMS reprojection error of the side and iso cameras and of the stereo "
         "fit, px; null when imported"
     )
-    cameras: CamerasModel = Field(description="SPEC §5's cameras object")
+    cameras: CamerasModel = Field(description="the cameras object (docs/rig-and-metadata.md)")
     report: dict[str, Any] = Field(
         description="how it was made: per-image RMS, pairs used, boards not found, the board, "
         "the image names in pair order; or what was imported"
@@ -131,5 +131,5 @@ def get_calibration(
     session: SessionDep,
     _token: ReadToken,
 ) -> dict:
-    """A calibration: its cameras (SPEC §5) and how it was made."""
+    """A calibration: its cameras (docs/rig-and-metadata.md) and how it was made."""
     return calibration_out(cal.get_calibration(session, calibration_id))

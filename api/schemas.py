@@ -213,7 +213,7 @@ class IntervalsXYZ(BaseModel):
 
 
 class FitOut(BaseModel):
-    """SPEC §6 ``GET .../fit``: the quintic parameter set of SPEC §4."""
+    """docs/rest.md ``GET .../fit``: the quintic parameter set of docs/model.md."""
 
     degree: int = Field(description="polynomial degree (5, the paper's Eq. 18)")
     onset_s: float = Field(description="the voltage step on the side video's clock, s")
@@ -264,7 +264,7 @@ class Quality(BaseModel):
 
 
 class TrackOut(BaseModel):
-    """SPEC §6 ``GET .../track``."""
+    """docs/rest.md ``GET .../track``."""
 
     frames: list[TrackFrame] = Field(description="one per side frame")
     iso_offset_s: float = Field(
@@ -289,7 +289,7 @@ class ReconstructionFrame(BaseModel):
 
 
 class ReconstructionOut(BaseModel):
-    """SPEC §6 ``GET .../reconstruction``: per-frame helix parameters (SPEC §3)."""
+    """docs/rest.md ``GET .../reconstruction``: per-frame helix parameters (docs/model.md)."""
 
     model: str = Field(description="fixed-length or fixed-radii")
     links: int = Field(description="N, the kinematic chain's links")
@@ -353,7 +353,7 @@ EXPERIMENT_UPLOAD = multipart_body(
         ),
         "metadata": {
             "type": "string",
-            "description": "JSON: the experiment's metadata (SPEC §5): label, actuator, "
+            "description": "JSON: the metadata (docs/rig-and-metadata.md): label, actuator, "
             "voltage_v, onset_s, cameras or calibration_id, tracking, reconstruct, recording",
         },
     },
@@ -370,7 +370,7 @@ class ReproducedArtifact(BaseModel):
 
 
 class ReproductionOut(BaseModel):
-    """SPEC §6 ``POST .../reproduce``, once the rerun has finished."""
+    """docs/rest.md ``POST .../reproduce``, once the rerun has finished."""
 
     job_id: str = Field(description="the reproduce job")
     reference_job_id: str | None = Field(None, description="the run reproduced")

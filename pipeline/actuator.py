@@ -1,4 +1,4 @@
-"""The actuator's geometry (SPEC §3): a flat spiral strip cut from a PPy/PVDF/PPy laminate."""
+"""The actuator's geometry (docs/model.md): a flat spiral strip cut from a PPy/PVDF/PPy laminate."""
 
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ class Actuator:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Actuator:
-        """Build from the ``actuator`` object of SPEC §5, refusing unknown or missing fields."""
+        """Build from the metadata's ``actuator`` object, refusing unknown or missing fields."""
         if not isinstance(data, Mapping):
             raise GeometryError(f"actuator must be a JSON object, got {type(data).__name__}")
         known = {f.name for f in fields(cls)}

@@ -1,4 +1,4 @@
-"""The two cameras' calibration (SPEC §2, §5): explicit, from checkerboard images, or anipose's.
+"""The two cameras' calibration (docs/rig-and-metadata.md): explicit, checkerboard or anipose.
 
 Each way in gives ``{"side": Camera, "iso": Camera}`` (the checkerboard's inside a
 :class:`StereoCalibration`), or raises :class:`~pipeline.camera.CalibrationError` (a
@@ -22,7 +22,7 @@ plane, printed face towards the side camera, so the side camera sees it as descr
 base x = board x, base z = −board y (up), base y = board z (away from the side camera).
 ``board_plane="xy"`` lays it flat, face up, in the spiral's plane z = 0: base x = board x,
 base y = −board y, base z = −board z. That plane is edge-on to a side camera perpendicular to
-the bending plane (SPEC §1), so it only serves rigs whose side camera looks down on it. In
+the bending plane (README), so it only serves rigs whose side camera looks down on it. In
 either case the board's origin is at ``board_origin_mm`` of the base frame (default the
 clamp's centre, the base origin).
 """
@@ -55,7 +55,7 @@ ANIPOSE_FIELDS = ("size", "matrix", "distortions", "rotation", "translation")
 
 
 def cameras_from_metadata(cameras: Mapping[str, Any]) -> dict[str, Camera]:
-    """The two cameras of SPEC §5's ``cameras`` object.
+    """The two cameras of the ``cameras`` object (docs/rig-and-metadata.md).
 
     Parameters
     ----------
@@ -194,7 +194,7 @@ class StereoCalibration:
     board_origin_mm: np.ndarray
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form; ``cameras`` is SPEC §5's object, for :func:`cameras_from_metadata`.
+        """Plain-JSON form; ``cameras`` is the metadata's, for :func:`cameras_from_metadata`.
 
         NaN (images not used) is written as ``None``.
         """
@@ -598,13 +598,13 @@ def cameras_from_anipose_toml(
     aniposelib's ``CameraGroup.dump`` writes one ``[cam_N]`` table per camera with ``name``,
     ``size`` [w, h] px, ``matrix`` (3 × 3 intrinsics), ``distortions`` (OpenCV's
     [k1, k2, p1, p2, k3]), ``rotation`` (Rodrigues vector, world → camera) and
-    ``translation``, in OpenCV's convention x = R·X + t like helixlab's (SPEC §2), and a
+    ``translation``, in OpenCV's convention x = R·X + t like helixlab's (docs/), and a
     ``[metadata]`` table, ignored here.
 
     Units and frame: aniposelib's translations are in the unit its board's square size was
     given in. helixlab reads them as mm, so the board size must have been given in mm. The
     cameras stay in the file's world frame (aniposelib puts its first camera at the origin),
-    which is the base frame of SPEC §2 only if the file was made so; otherwise move them
+    which is the base frame (docs/) only if the file was made so; otherwise move them
     with :func:`rebase_cameras`. The iso camera's ``offset_s`` is 0: the file has no timing.
 
     Parameters

@@ -1,4 +1,4 @@
-"""Calibrated cameras in OpenCV's conventions (SPEC §2, §5).
+"""Calibrated cameras in OpenCV's conventions (docs/rig-and-metadata.md).
 
 A world point X (base frame, mm) maps to camera coordinates x = R·X + t, then through the
 distortion ``dist = [k1, k2, p1, p2, k3]`` and the intrinsics K to pixels: exactly
@@ -148,7 +148,7 @@ class Camera:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], name: str) -> Camera:
-        """From SPEC §5's camera object; unknown or missing fields are refused by name."""
+        """From the metadata's camera object; unknown or missing fields are refused by name."""
         if not isinstance(data, Mapping):
             raise CalibrationError(f"cameras.{name} must be an object")
         known = {"K", "dist", "R", "t", "image_size", "offset_s"}

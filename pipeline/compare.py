@@ -1,4 +1,4 @@
-"""Runs summarised, compared across diameters, and predicted at new voltages (SPEC §4, §6).
+"""Runs summarised, compared across diameters, and predicted at new voltages (docs/model.md).
 
 The science behind ``GET /comparisons`` and ``GET /models/predict``. Everything here works on
 the stored documents of a run: the fit document (:meth:`pipeline.fit.TrajectoryFit.to_dict`,
@@ -484,7 +484,7 @@ def predict(
     model: Model = "fixed-length",
     links: int = 60,
 ) -> dict[str, Any]:
-    """The tip trajectory and final helix of one diameter at ``voltage_v`` (SPEC §4, A_n(V)).
+    """The tip trajectory and final helix of one diameter at ``voltage_v`` (docs/model.md, A_n(V)).
 
     Every u-coefficient and the window T are modelled as polynomials in V over the runs
     (:func:`~pipeline.fit.fit_voltage_model`) and evaluated at ``voltage_v``. The predicted
@@ -507,7 +507,7 @@ def predict(
     samples : int
         Number of times τ in [0, T] at which the trajectory is given, at least 2.
     model : {"fixed-length", "fixed-radii"}
-        The inverse-kinematics model of SPEC §3.
+        The inverse-kinematics model of docs/model.md.
     links : int
         The final backbone is given at the ``links + 1`` stations of this chain.
 

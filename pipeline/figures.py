@@ -1,7 +1,7 @@
 """The paper's figures of a run, and of runs across diameters, as PNG and SVG bytes.
 
 One run (:func:`experiment_figures`), from its stored documents — the track document
-(SPEC §6 ``GET .../track``), the fit document (:meth:`pipeline.fit.TrajectoryFit.to_dict`) and
+(docs/rest.md ``GET .../track``), the fit document (:meth:`pipeline.fit.TrajectoryFit.to_dict`) and
 the reconstruction document (:func:`pipeline.model.reconstruction_document`), as made or after
 a JSON round trip:
 
@@ -144,7 +144,7 @@ def measured_tips(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     track : mapping
-        The SPEC §6 track document: ``frames``, each with ``t_s`` and ``tip_mm`` (``[x, y, z]``
+        The docs/rest.md track document: ``frames``, each with ``t_s`` and ``tip_mm`` (``[x, y, z]``
         or null; y is null in a side-only frame), and ``lost``.
 
     Returns
@@ -449,7 +449,7 @@ def experiment_figures(
     Parameters
     ----------
     track : mapping
-        The track document (SPEC §6); its frames with a tip are the measured points.
+        The track document (docs/rest.md); its frames with a tip are the measured points.
     fit : mapping
         The fit document (:meth:`~pipeline.fit.TrajectoryFit.to_dict`).
     reconstruction : mapping

@@ -1,4 +1,4 @@
-"""The parametric tip-trajectory model (paper Eq. 18–19, SPEC §4).
+"""The parametric tip-trajectory model (paper Eq. 18–19, docs/model.md).
 
 The tip's displacement from rest, Δp(τ) = p(t_onset + τ) − p_rest, is fitted per axis with a
 polynomial of ``degree`` (the paper's quintic by default) over the window τ ∈ [0, T]. The fit is
@@ -210,7 +210,7 @@ class TrajectoryFit:
         return self.rest_mm + self.displacement_u(tau / self.window_s)
 
     def to_dict(self) -> dict[str, Any]:
-        """The SPEC §6 ``GET .../fit`` body, plus ``ci95_u``, ``rest_mm``, ``n_samples``,
+        """The docs/rest.md ``GET .../fit`` body, plus ``ci95_u``, ``rest_mm``, ``n_samples``,
         ``residuals_mm`` and ``onset_detected``; plain Python values only."""
         return {
             "degree": self.degree,
@@ -432,7 +432,7 @@ def _hinge_rss(t: np.ndarray, s: np.ndarray, onsets: np.ndarray) -> np.ndarray:
 
 
 def detect_onset(t_s: object, tip_mm: object, *, unit: str = "mm") -> float:
-    """Time the tip leaves its rest position, s (SPEC §4).
+    """Time the tip leaves its rest position, s (docs/model.md).
 
     Rest and noise come from an early window: the first ``TOL.onset_rest_min_samples``
     samples or ``TOL.onset_rest_window_s`` seconds, whichever is more, but at most a quarter
@@ -665,7 +665,7 @@ class VoltageModel:
 
 
 def fit_voltage_model(fits: Sequence[TrajectoryFit], voltages_v: Sequence[float]) -> VoltageModel:
-    """Model the trajectory's voltage dependence A_n(V) from fits of one diameter (SPEC §4).
+    """Model the trajectory's voltage dependence A_n(V) from fits of one diameter (docs/model.md).
 
     Each u-coefficient (per axis and power) and the window T is fitted by least squares with
     a polynomial in V of degree min(2, distinct voltages − 1): a constant from one voltage, a

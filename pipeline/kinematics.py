@@ -1,4 +1,4 @@
-"""Backbone kinematics of the helix-forming actuator (paper Eq. 7–17, SPEC §3).
+"""Backbone kinematics of the helix-forming actuator (paper Eq. 7–17, docs/model.md).
 
 The backbone is a conical helix with ``l`` coils from radius ``r1`` (the clamp) to ``r2`` (the
 tip), of height ``v``, turned rigidly by ``ψ`` about z. Positions along it are given by the
@@ -32,7 +32,7 @@ def _as_frames(x: object, name: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Helix:
-    """Shape parameters of the backbone for ``F`` frames (SPEC §3), each an ``(F,)`` array.
+    """Shape parameters of the backbone for ``F`` frames (docs/model.md), each an ``(F,)`` array.
 
     Scalars are accepted and broadcast against the other parameters.
 
@@ -232,7 +232,7 @@ def backbone(helix: Helix, s: np.ndarray) -> np.ndarray:
 
 
 def tangents(helix: Helix, s: np.ndarray) -> np.ndarray:
-    """Unit tangent t = R′/|R′|, clamp → tip (Eq. 11 as corrected by SPEC §7.2).
+    """Unit tangent t = R′/|R′|, clamp → tip (Eq. 11 as corrected in docs/model.md).
 
     Returns
     -------
@@ -282,9 +282,9 @@ def link_poses(helix: Helix, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def arc_length(r1: object, r2: object, coils: object, height: object) -> np.ndarray:
-    """Closed-form arc length of the conical-helix backbone, mm (SPEC §3).
+    """Closed-form arc length of the conical-helix backbone, mm (docs/model.md).
 
-    SPEC gives L = (F(r2) − F(r1))/m with F(ρ) = ½(ρ√(ρ²+B²) + B² asinh(ρ/B)),
+    docs/model.md gives L = (F(r2) − F(r1))/m with F(ρ) = ½(ρ√(ρ²+B²) + B² asinh(ρ/B)),
     m = (r2 − r1)/(2πl), c = v/(2πl), B² = m² + c². Both differences are rewritten here without
     the division by m, so the same expression holds without cancellation as r2 → r1 (where it
     becomes 2πl√(r1² + c²)) and as l → 0 (where it becomes the chord √((r2 − r1)² + v²)):
@@ -462,7 +462,7 @@ def turning_rate(helix: Helix, samples_per_coil: int = 128) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------
-# Inverse kinematics (SPEC §3)
+# Inverse kinematics (docs/model.md)
 
 Model = Literal["fixed-length", "fixed-radii"]
 MODELS: tuple[Model, ...] = ("fixed-length", "fixed-radii")
@@ -483,7 +483,7 @@ class Reconstruction:
     feasible: np.ndarray
 
     def frame_records(self, t_s: np.ndarray) -> list[dict[str, float]]:
-        """Per-frame parameters in the SPEC §6 ``reconstruction`` shape."""
+        """Per-frame parameters in the docs/rest.md ``reconstruction`` shape."""
         h = self.helix
         columns = {
             "t_s": np.asarray(t_s, dtype=np.float64),
@@ -544,7 +544,7 @@ def inverse_kinematics(
     torsion_factor: float = 0.0,
     rest_length_mm: float | None = None,
 ) -> Reconstruction:
-    """Recover the helix of every frame from its measured tip (SPEC §3, inverse kinematics).
+    """Recover the helix of every frame from its measured tip (docs/model.md, inverse kinematics).
 
     ``fixed-length`` (the inextensible strip): v = p_z, r2′ = √(p_x² + p_y²), l′ solves
     L(r1, r2′, l′, v) = L_rest, ψ = atan2(p_y, p_x) − q·2πl′. A tip farther from the clamp than

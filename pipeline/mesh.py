@@ -1,4 +1,4 @@
-"""The strip as a closed triangle mesh (SPEC §3 Mesh).
+"""The strip as a closed triangle mesh (docs/model.md Mesh).
 
 The 60 links are the model's kinematic resolution, not the mesh's: by default the mesh
 resamples the continuous backbone so that neither the tangent nor the cross-section turns by
@@ -17,7 +17,7 @@ from pipeline.tolerances import TOL
 
 @dataclass(frozen=True)
 class MeshOptions:
-    """Export options of SPEC §3.
+    """Export options of docs/model.md.
 
     Parameters
     ----------

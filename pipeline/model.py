@@ -37,7 +37,7 @@ def reconstruct(
     model: Model = "fixed-length",
     torsion_factor: float = 0.0,
 ) -> Reconstruction:
-    """Per-frame helix of the actuator from its tip track (SPEC §3, inverse kinematics)."""
+    """Per-frame helix of the actuator from its tip track (docs/model.md, inverse kinematics)."""
     return inverse_kinematics(
         tip_mm,
         inner_radius_mm=actuator.inner_radius_mm,
@@ -53,7 +53,7 @@ def reconstruct(
 def reconstruction_document(
     reconstruction: Reconstruction, t_s: np.ndarray, actuator: Actuator, links: int = 60
 ) -> dict[str, Any]:
-    """The SPEC §6 ``reconstruction`` JSON, with the rest and final backbones as a chain.
+    """The docs/rest.md ``reconstruction`` JSON, with the rest and final backbones as a chain.
 
     ``links`` is the kinematic resolution: the backbones are given at its ``links + 1``
     stations (the paper's 60-link chain), for plotting the shape.

@@ -1,4 +1,4 @@
-"""The whole run as one MCAP file for Foxglove (SPEC §6 ``GET .../record.mcap``).
+"""The whole run as one MCAP file for Foxglove (docs/rest.md ``GET .../record.mcap``).
 
 Every message is logged, and published, at its experiment time in nanoseconds on the side
 camera's clock: ``round(t_s · 1e9)``, t = 0 at the side video's first frame; an iso frame at
@@ -162,7 +162,7 @@ def record_bytes(
     Parameters
     ----------
     track : mapping
-        The ``track.json`` document (SPEC §6 ``GET .../track``); its ``iso_offset_s`` puts the
+        The ``track.json`` document (docs/rest.md ``GET .../track``); its ``iso_offset_s`` puts the
         iso camera's frames on the side clock.
     side_track, iso_track : mapping
         Each camera's pixel track (:func:`pipeline.stereo.camera_track_document`): ``t_s``
@@ -172,7 +172,7 @@ def record_bytes(
     reconstruction : mapping
         The ``reconstruction.json`` document (:func:`pipeline.model.reconstruction_document`).
     cameras : mapping or None
-        SPEC §5's ``cameras``; None leaves out the cameras' transforms and calibrations and
+        The metadata's ``cameras``; None leaves out the cameras' transforms and calibrations and
         the projected model tips.
     images : mapping of str to iterable of (float, (H, W, 3) uint8), optional
         Per camera (``side``, ``iso``), its frames in order: the time on that camera's own

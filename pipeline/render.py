@@ -38,7 +38,7 @@ from pipeline.kinematics import Helix, backbone, cross_section, stations, turnin
 from pipeline.synthetic import StepResponse
 
 #: the marker's colour, BGR; HSV (0, 220, 220) in OpenCV's ranges (H 0–179), inside the
-#: example range of SPEC §5, which ``MARKER_HSV`` repeats for metadata
+#: example range of docs/rig-and-metadata.md, which ``MARKER_HSV`` repeats for metadata
 MARKER_BGR = (30.0, 30.0, 220.0)
 MARKER_HSV = {"hsv_low": [0, 120, 80], "hsv_high": [10, 255, 255]}
 
@@ -98,10 +98,10 @@ class Style:
 
 @dataclass(frozen=True)
 class Rig:
-    """Where the two cameras stand (SPEC §1: a side and an oblique iso view).
+    """Where the two cameras stand (README: a side and an oblique iso view).
 
     The side camera looks along +y at the centre of the motion, perpendicular to the x–z
-    bending plane, z up: R = [[1, 0, 0], [0, 0, −1], [0, 1, 0]] as in SPEC §5. The iso camera
+    bending plane, z up: R = [[1, 0, 0], [0, 0, −1], [0, 1, 0]] as in the docs. The iso camera
     looks down at it from azimuth ``iso_azimuth_rad`` (from +x towards +y) and elevation
     ``iso_elevation_rad``, with radial distortion ``iso_k1``. Both stand ``distance_ratio``
     times the motion's largest extent away, their focal lengths chosen so that the motion

@@ -1,4 +1,4 @@
-"""Where the actuator stands in the cameras' views (SPEC §5, placing the rig).
+"""Where the actuator stands in the cameras' views (docs/rig-and-metadata.md, placing the rig).
 
 The actuator's geometry says where its tip rests in the base frame; through the cameras it
 says where the tip should appear in each view before the voltage step. Tracking starts its

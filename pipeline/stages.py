@@ -1,4 +1,4 @@
-"""The job's versioned stages (SPEC §1): each a name, a version, a params model and a pure run.
+"""The job's versioned stages (README): each a name, a version, a params model and a pure run.
 
 A stage reads named artifacts (bytes, or the path of a video it is handed) and returns named
 artifacts as bytes, serialised canonically so that a rerun is byte-identical. Its cache key
@@ -377,7 +377,7 @@ class ExportParams:
     thickness_scale: float = 1.0
     min_thickness_mm: float = 0.0
     time_s: float | None = None
-    #: SPEC §5 cameras, for the record's calibrations, transforms and reprojected model tip
+    #: the metadata's cameras, for the record's calibrations, transforms and reprojected model tip
     cameras: dict[str, Any] | None = None
     #: leave the camera images out of record.mcap to keep it small
     record_images: bool = True

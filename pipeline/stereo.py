@@ -1,4 +1,4 @@
-"""From the two cameras' pixel tracks to the 3D tip track of SPEC §6 (``GET .../track``).
+"""From the two cameras' pixel tracks to the 3D tip track of docs/rest.md (``GET .../track``).
 
 The iso track is put on the side camera's clock (by the iso camera's ``offset_s``, or by the
 offset the motion onsets in both views give), both views are triangulated frame by frame,
@@ -86,7 +86,7 @@ def track_document(
     max_rms_px: float,
     max_lost_fraction: float,
 ) -> dict[str, Any]:
-    """SPEC §6's track document from the two cameras' pixel tracks.
+    """The track document (docs/rest.md) from the two cameras' pixel tracks.
 
     ``iso_offset_s`` None estimates the offset from the motion onsets (``iso_offset_estimated``
     says so). Frames are the side camera's; ``lost`` is a frame with no 3D tip at all;
@@ -151,7 +151,7 @@ def track_document(
 
 
 def track_csv(document: Mapping[str, Any]) -> bytes:
-    """SPEC §6b's ``track.csv``: one row per frame, empty cells where a frame was lost."""
+    """The ``track.csv`` of ``helixlab track``: a row per frame, empty cells where one was lost."""
 
     def cell(value: Any, digits: int = 6) -> str:
         return "" if value is None else f"{value:.{digits}f}"

@@ -83,7 +83,7 @@ class Tolerances:
     # a DLT solution whose homogeneous weight is below this (relative) is at infinity:
     # parallel rays, nothing to triangulate
     triangulation_min_weight: float = 1e-12
-    # quality gates of a triangulated track (SPEC §6 `quality`)
+    # quality gates of a triangulated track (docs/rest.md `quality`)
     quality_max_rms_px: float = 2.0
     quality_max_lost_fraction: float = 0.10
 

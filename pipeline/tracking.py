@@ -1,4 +1,4 @@
-"""The actuator's tip in one camera's frames (SPEC §5 ``tracking.method``).
+"""The actuator's tip in one camera's frames (docs/rig-and-metadata.md ``tracking.method``).
 
 Two methods, each a tracker with an ``update(image)`` per frame and a function over a whole
 sequence that returns a :class:`Track`:

@@ -1,4 +1,4 @@
-"""From two pixel tracks to the 3D tip (SPEC §2, §5, §6 ``GET .../track``, §7.5).
+"""From two pixel tracks to the 3D tip (docs/rig-and-metadata.md; the track in docs/rest.md).
 
 The iso track is put on the side camera's clock (:func:`align_to_reference`), by the metadata's
 ``offset_s`` or, when it is not given, by the motion onset seen in each view
@@ -57,7 +57,7 @@ def _pixels(px: Any, name: str, n: int | None = None) -> np.ndarray:
 def align_to_reference(t_ref_s: Any, t_other_s: Any, other_px: Any, offset_s: float) -> np.ndarray:
     """Resample the iso track onto the side camera's frame times.
 
-    Iso frame k happened at ``t_other_s[k] + offset_s`` on the side clock (SPEC §5's
+    Iso frame k happened at ``t_other_s[k] + offset_s`` on the side clock (the metadata's
     ``offset_s``: when the iso video's first frame happened on the side video's clock, for
     iso times that start at 0). Each side time gets the iso pixels linearly interpolated
     between the two iso frames around it.
@@ -192,7 +192,7 @@ class Triangulation:
     reprojection_error_px : (N, 2) float, px
         Distance between each view's pixel and the tip's reprojection: (side, iso).
     combined_error_px : (N,) float, px
-        The RMS of the two: √((e_side² + e_iso²)/2), SPEC §6's per-frame
+        The RMS of the two: √((e_side² + e_iso²)/2), docs/rest.md's per-frame
         ``reprojection_error_px``.
     missing : (N,) bool
         A view had no pixel (the tip was lost in it).
@@ -358,7 +358,7 @@ def side_only(side: Camera, side_px: Any, plane_y_mm: float = 0.0) -> np.ndarray
 
 @dataclass(frozen=True)
 class Quality:
-    """SPEC §6's ``quality`` object of a track.
+    """The ``quality`` object (docs/rest.md) of a track.
 
     Attributes
     ----------

@@ -1,8 +1,8 @@
-"""Stereo calibrations made by the service (SPEC §5 ``calibration_id``, §6 ``/calibrations``).
+"""Stereo calibrations made by the service (``calibration_id``, docs/rig-and-metadata.md).
 
 Two ways in, one table: checkerboard images of both cameras, uploaded as a ZIP with the board's
 description and calibrated by :func:`pipeline.calibration.calibrate_stereo`; or an anipose
-``calibration.toml`` imported as it is. Either stores SPEC §5's ``cameras`` object, which an
+``calibration.toml`` imported as it is. Either stores the metadata's ``cameras``, which an
 experiment's metadata then names by ``calibration_id``.
 
 **The ZIP.** Its top level holds two folders, ``side/`` and ``iso/``, of PNG or JPEG images;
@@ -304,7 +304,7 @@ def create_calibration(
     Returns
     -------
     Calibration
-        ``cameras`` SPEC §5's object; ``report`` how it was made: ``source: "checkerboard"``,
+        ``cameras`` the metadata's object; ``report`` how it was made: ``source: "checkerboard"``,
         the RMS figures (``rms_px``, ``per_image_rms_px``), ``pairs_used``, ``not_found``,
         ``base_pair``, ``board``, the member ``images`` per camera in pair order and the ZIP's
         ``images_digest``.

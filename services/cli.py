@@ -1,4 +1,4 @@
-"""The ``helixlab`` command line (SPEC §6b).
+"""The ``helixlab`` command line (the README's command line).
 
 Bad input to any command is one line on stderr naming the problem, exit status 2, and nothing
 half-written in the output folder.
@@ -82,7 +82,7 @@ def run_model(args: argparse.Namespace) -> None:
 
 
 def run_track(args: argparse.Namespace) -> None:
-    """Track the tip in both videos and triangulate it (SPEC §6b ``helixlab track``)."""
+    """Track the tip in both videos and triangulate it (``helixlab track``, in the README)."""
     try:
         text = Path(args.metadata).read_bytes()
     except OSError as e:
@@ -129,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="From a tip trajectory (CSV t_s,x_mm,y_mm,z_mm in the base frame) write "
         "fit.json, reconstruction.json, final.stl, final.glb, animated.glb and rest.stl.",
     )
-    model.add_argument("--actuator", type=Path, required=True, help="actuator.json (SPEC §5)")
+    model.add_argument("--actuator", type=Path, required=True, help="actuator.json (see docs/)")
     model.add_argument("--tip", type=Path, required=True, help="tip trajectory CSV")
     model.add_argument("--out", type=Path, required=True, help="output folder")
     model.add_argument("--model", choices=MODELS, default="fixed-length")
@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     track.add_argument("--side", type=Path, required=True, help="the side camera's video")
     track.add_argument("--iso", type=Path, required=True, help="the iso camera's video")
-    track.add_argument("--metadata", type=Path, required=True, help="metadata.json (SPEC §5)")
+    track.add_argument("--metadata", type=Path, required=True, help="metadata.json (see docs/)")
     track.add_argument("--out", type=Path, required=True, help="output folder")
     track.set_defaults(run=run_track)
 

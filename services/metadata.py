@@ -1,4 +1,4 @@
-"""The experiment metadata of SPEC §5, validated field by field, and the stage params it sets.
+"""The experiment metadata (docs/rig-and-metadata.md), validated field by field, and its params.
 
 The same models serve the command line and the REST API (where they document every field in
 ``/openapi.json``); a bad field is refused with its path, e.g. ``actuator.width_mm``.
@@ -156,7 +156,7 @@ Matrix3 = tuple[
 
 
 class BaseFrameModel(Strict):
-    """Where the actuator's base frame (SPEC §2) stands in the cameras' world."""
+    """Where the actuator's base frame (docs/rig-and-metadata.md) stands in the cameras' world."""
 
     R: Matrix3 = Field(
         description="the base frame's axes in the cameras' world: X_world = R·X_base + t_mm"
@@ -184,7 +184,7 @@ class ViewPointsModel(Strict):
 
 
 class BasePointsModel(Strict):
-    """The base frame given by pixels clicked on a rest frame of both views (SPEC §5)."""
+    """The base frame from pixels clicked in both views at rest (docs/rig-and-metadata.md)."""
 
     side: ViewPointsModel = Field(description="the points in the side view")
     iso: ViewPointsModel = Field(description="the same points in the iso view")
@@ -241,7 +241,7 @@ class RecordingModel(Strict):
 
 
 class ExperimentMetadata(Strict):
-    """The ``metadata`` part of an upload (SPEC §5)."""
+    """The ``metadata`` part of an upload (docs/rig-and-metadata.md)."""
 
     label: str = Field("", max_length=500, description="a name for people, e.g. 17mm run 3")
     actuator: ActuatorModel = Field(description="the strip's geometry")
@@ -303,7 +303,7 @@ def validation_message(error: ValidationError) -> str:
 
 
 def parse_metadata(raw: str | bytes) -> ExperimentMetadata:
-    """Validate SPEC §5 metadata from JSON text; ValueError with the fields' paths."""
+    """Validate metadata (docs/rig-and-metadata.md) from JSON text; ValueError naming the fields."""
     try:
         return ExperimentMetadata.model_validate_json(raw)
     except ValidationError as e:
@@ -391,7 +391,7 @@ def json_schema() -> dict[str, Any]:
 def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dict[str, dict]:
     """Each stage's params as the metadata sets them (a run's overrides go on top).
 
-    ``cameras`` are the SPEC §5 cameras, from the metadata or from its calibration.
+    ``cameras`` are the docs/rig-and-metadata.md cameras, from the metadata or from its calibration.
     """
     actuator = metadata.actuator.model_dump()
     tracking = metadata.tracking

@@ -55,7 +55,7 @@ class Token(Base):
 
 
 class Actuator(Base):
-    """One actuator geometry (SPEC §3); experiments of the same strip share it."""
+    """One actuator geometry (docs/model.md); experiments of the same strip share it."""
 
     __tablename__ = "actuators"
     __table_args__ = (
@@ -103,7 +103,7 @@ class Calibration(Base):
 
 
 class Experiment(Base):
-    """One actuation run: two videos, its metadata (SPEC §5) and the jobs run on it."""
+    """One actuation run: two videos, its metadata (docs/rig-and-metadata.md), its jobs."""
 
     __tablename__ = "experiments"
 

@@ -1,4 +1,4 @@
-"""The service's commands: serve, worker, token create, migrate, demo (SPEC §6b)."""
+"""The service's commands: serve, worker, token create, migrate, demo (the README's table)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
-"""``helixlab synth``: render a synthetic dual-camera experiment (SPEC §6b).
+"""``helixlab synth``: render a synthetic dual-camera experiment (the README's command line).
 
 Writes ``side.mp4`` and ``iso.mp4`` (the forward model of ``pipeline.synthetic`` imaged by
-``pipeline.render``), ``metadata.json`` (SPEC §5, with the true cameras) and ``truth.json``:
+``pipeline.render``), ``metadata.json`` (docs/rig-and-metadata.md, true cameras) and ``truth.json``:
 
 - ``frames``: per side frame ``k``, at ``t_s = k/fps`` on the side clock, the true tip
   ``tip_mm`` (base frame), its pixels ``side_px`` in side frame ``k`` and ``iso_px`` in the
@@ -104,7 +104,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "synth",
         help="render a synthetic dual-camera experiment",
         description="Render side.mp4 and iso.mp4 of a simulated actuation with metadata.json "
-        "(SPEC §5) and truth.json (the true tip, pixels and helix of every frame).",
+        "(docs/rig-and-metadata.md) and truth.json (the true tip, pixels and helix of each frame).",
     )
     _add_options(parser)
     parser.set_defaults(run=run)

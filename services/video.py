@@ -5,7 +5,7 @@ video's length. Each frame's time is its presentation timestamp in the container
 ``CAP_PROP_POS_MSEC`` after the frame is decoded (FFmpeg's best-effort timestamp, in
 presentation order even with B-frames), so a variable-frame-rate phone video comes out with
 its real times. Times are counted from the first frame: ``t_s = 0`` there, which is what a
-camera's ``offset_s`` refers to (SPEC §5).
+camera's ``offset_s`` refers to (docs/rig-and-metadata.md).
 
 Only where the container has no timestamp does a time come from elsewhere:
 

@@ -283,7 +283,7 @@ function uploadForm(uploaded) {
 
 class InputError extends Error {}
 
-/** The SPEC §5 metadata document from the form's fields (left empty: the API's default). */
+/** The docs/rig-and-metadata.md metadata document from the form's fields (left empty: the API's default). */
 async function buildMetadata(form, fromCalibration) {
   const value = (name) => form.elements[name].value.trim();
   const number = (name) => (value(name) === "" ? undefined : Number(value(name)));
