@@ -83,7 +83,7 @@ class Tolerances:
     # a DLT solution whose homogeneous weight is below this (relative) is at infinity:
     # parallel rays, nothing to triangulate
     triangulation_min_weight: float = 1e-12
-    # quality gates of a triangulated track (SPEC §6 `quality`), which decide what enters
+    # quality gates of a triangulated track (docs/rest.md `quality`), which decide what enters
     # the science. The reprojection gate scales with the image: a fraction of the strip's
     # width at the tip's rest in pixels (25–30 px at 640×480 for the paper's spirals, twice
     # that at 1280×720), per method. Marker: a centroid is good to 0.1–0.3 px, a third of a
