@@ -390,11 +390,11 @@ class ReconstructionOut(BaseModel):
 class ExcludedRun(BaseModel):
     """A run left out of the answer because its track failed the quality gates."""
 
-    experiment_id: str
+    experiment_id: str = Field(description="the experiment whose run was left out")
     job_id: str = Field(description="the run whose parameter set was left out")
     label: str = Field(description="the experiment's label")
-    outer_diameter_mm: float
-    voltage_v: float
+    outer_diameter_mm: float = Field(description="its actuator's outer diameter, mm")
+    voltage_v: float = Field(description="its step voltage, V")
     reasons: list[str] = Field(description="why its track failed, one sentence per gate")
 
 
@@ -405,9 +405,9 @@ EXCLUDED = Field(
 
 
 class ModelOut(BaseModel):
-    experiment_id: str
+    experiment_id: str = Field(description="the experiment the parameter set is of")
     job_id: str = Field(description="the run that made this parameter set")
-    voltage_v: float
+    voltage_v: float = Field(description="its step voltage, V")
     fit: FitOut = Field(description="the parameter set (SPEC §4), as GET .../fit gives it")
     quality: RunQuality | None = Field(
         description="the run's quality verdict; failed only with include_failed=true"
@@ -415,7 +415,7 @@ class ModelOut(BaseModel):
 
 
 class DiameterRuns(BaseModel):
-    outer_diameter_mm: float
+    outer_diameter_mm: float = Field(description="an outer diameter with fitted runs, mm")
     runs: int = Field(description="experiments with a fitted run that enters the science")
 
 
@@ -431,20 +431,29 @@ class ModelsOut(BaseModel):
 class PredictionOut(BaseModel):
     """``GET /models/predict``: the predicted trajectory and final helix (SPEC §4)."""
 
-    outer_diameter_mm: float
-    voltage_v: float
+    outer_diameter_mm: float = Field(description="the diameter predicted for, mm")
+    voltage_v: float = Field(description="the voltage predicted for, V")
     extrapolated: bool = Field(description="outside the voltages of the runs")
     runs: int = Field(description="runs the voltage model was fitted to")
-    voltage_model: dict[str, Any]
-    trajectory: dict[str, Any]
-    final_helix: dict[str, Any]
+    voltage_model: dict[str, Any] = Field(
+        description="each coefficient as a polynomial of the voltage (docs/model.md, A_n(V))"
+    )
+    trajectory: dict[str, Any] = Field(
+        description="the predicted tip over time: t_s and tip_mm, base frame"
+    )
+    final_helix: dict[str, Any] = Field(
+        description="the helix parameters of the predicted final shape (docs/model.md)"
+    )
     excluded: list[ExcludedRun] = EXCLUDED
 
 
 class ComparisonsOut(BaseModel):
     """``GET /comparisons``: per diameter, its runs' figures as mean and sd."""
 
-    comparisons: list[dict[str, Any]]
+    comparisons: list[dict[str, Any]] = Field(
+        description="per diameter: its runs, their final displacement, height, rotation, t90 "
+        "and fit RMSE (mean and sd), mean coefficients"
+    )
     excluded: list[ExcludedRun] = EXCLUDED
 
 
