@@ -100,6 +100,10 @@ def test_schemathesis_finds_no_5xx_and_no_undocumented_answer(service, tmp_path)
         "--generation-deterministic",  # which keeps no example database either
         "--request-timeout",
         "30",
+        # POST .../reproduce waits for its rerun by design (seconds on a loaded machine); the
+        # check is for a request that hangs, not for one that works
+        "--max-response-time",
+        "120",
         "--workers",
         "1",
         "--no-color",
