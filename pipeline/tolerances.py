@@ -187,8 +187,10 @@ class Tolerances:
     marker_area_smoothing: float = 0.2
     # a blob (closed by 3×3) filling less than this share of the circle about its bounding
     # box is not the marker: a rendered dot through MPEG-4 fills 0.65–0.8, a long lead or a
-    # cable under 0.2, a dot merged with the lead it rests on 0.35–0.45
-    marker_min_roundness: float = 0.5
+    # cable under 0.2, a dot merged with the lead it rests on 0.35–0.45; a dot smeared by a
+    # 1/60 s shutter through H.264 at crf 28 (1280×720, 60 fps) 0.45–0.5, lost in 6 % of
+    # the iso frames at 0.5, 1.3 % at 0.45
+    marker_min_roundness: float = 0.45
     # nor is a blob under this share of the marker's running area (H.264's chroma speckle
     # beside a lead at 720p is 4–10 px, the marker 400–700 px)
     marker_min_area_share: float = 0.2
@@ -237,6 +239,9 @@ class Tolerances:
     # at worst; 3 levels 0.89 % and 3.6 %, 5 levels 0.78 % and 1.27 %, a rim of 2 px 1.18 %
     # and 3.8 %
     surface_grey_levels: float = 4.0
+    # the levels are grey plus this times the chroma: a grey strip and a green cutting mat
+    # or a blue cable of its grey level are 60–80 chroma apart
+    surface_chroma_weight: float = 1.0
     surface_blur_px: float = 1.0
     surface_rim_px: int = 3
     # Gauss–Newton steps of the alignment at most, and the step below which it stops, px
@@ -245,9 +250,17 @@ class Tolerances:
     # the surface is taken afresh from the frame once the aligned one correlates less than
     # this with it (weighted; 0.95 and 0.98 did a little worse on the runs above); a frame
     # whose alignment correlates less than the floor is not the tip (a covered tip measured
-    # 0.3–0.6, the synthetic runs at least 0.9)
+    # 0.3–0.6, the synthetic runs at least 0.9; on a cutting mat with a cable beside the tip
+    # 0.7–0.8 while its outline's background changes under it: lost from the onset at 0.8)
     surface_renew_ncc: float = 0.97
-    surface_min_ncc: float = 0.8
+    surface_min_ncc: float = 0.7
+    # an alignment from where the surface's own pixels match (the tip jumped past the
+    # alignment's reach on a textured bench) that stays within this many px of the match
+    # (640×480) needs only this correlation: the outline's background changed under it
+    # (0.6–0.7 measured at the voltage step on a cutting mat), and match and alignment agree
+    surface_match_score: float = 0.5
+    surface_match_px: float = 1.5
+    surface_matched_ncc: float = 0.5
     # a still background (a cluttered bench) is left out of the surface's outline while the
     # tip moves faster than this, px per frame at 640×480: pixels that changed less than
     # this many grey levels since the last frame (noise σ 2–3 and the codec's ringing stay

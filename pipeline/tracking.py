@@ -8,9 +8,9 @@ sequence that returns a :class:`Track`:
   position; its sub-pixel centre is the chroma-weighted centroid of the blob and its rim.
 - ``markerless`` (:class:`MarkerlessTracker`, :func:`track_markerless`): from the tip's pixel
   in the first frame, a guess by pyramidal Lucas–Kanade checked forward–backward, then the
-  tip's own surface (the pixels of its grey level about it, not the background) of a key
-  frame aligned to the frame over a turn and a shift, and re-detection by template matching
-  when the alignment is not the tip's.
+  tip's own surface (the pixels of its level, grey and chroma, about it, not the background)
+  of a key frame aligned to the frame over a turn and a shift, and re-detection by matching
+  its surface, then a template, when the alignment is not the tip's.
 
 Frames are BGR ``uint8`` images ``(height, width, 3)``, as OpenCV decodes them. Positions are
 OpenCV pixel coordinates ``(u, v)`` = (column, row), with integer values at pixel centres.
@@ -594,12 +594,15 @@ class MarkerlessTracker:
     on the tip is half background, whose texture stays put, and half strip, whose end edge
     gives no hold along itself, so the track slides along the end and lags the motion (8–19
     px within a second on the synthetic videos). This tracker aligns instead only the tip's
-    surface: the pixels whose grey level, smoothed, is within ``TOL.surface_grey_levels`` of
-    the tip's own, with ``TOL.surface_rim_px`` around them for their outline, weighed by a
+    surface: the pixels whose level, smoothed, is within ``TOL.surface_grey_levels`` of the
+    tip's own, with ``TOL.surface_rim_px`` around them for their outline, weighed by a
     Gaussian of σ ``TOL.surface_sigma_px`` about the tip. On a strip's end that is the end
     face (or the strip itself where the end is black throughout), not the background behind
     it nor the strip's other faces, whose motions differ. Those sizes are for 640×480 and
     scale with the frame (the same scene filmed at 1280×720 is 1.5 times larger in pixels).
+    The level of a pixel is its grey plus ``TOL.surface_chroma_weight`` times its chroma
+    (:func:`_levels`): a grey strip on a green cutting mat, or beside a blue cable, of its
+    own grey differs from them in colour only.
 
     Each frame:
 
@@ -608,13 +611,17 @@ class MarkerlessTracker:
        refused), else the last position plus the last frame's motion;
     2. the surface of the key frame (the first, at first) is aligned to the frame from the
        guess by inverse-compositional Gauss–Newton (Baker & Matthews) over a rotation, a
-       translation and a gain and offset of the grey levels (so that brightness drifts and
+       translation and a gain and offset of the levels (so that brightness drifts and
        the end's turning are followed); the tip is where the alignment puts the key's tip.
        While the tip moves, the pixels that have not changed since the last frame are the
        background's, and are left out of the surface's outline (:meth:`_still`): a
        textured bench that stays put would otherwise hold it back towards where the tip was;
     3. an alignment whose weighted correlation with the surface is under
-       ``TOL.surface_min_ncc`` is not the tip: the tip is re-detected by template matching
+       ``TOL.surface_min_ncc`` is not the tip: the key's surface is matched around the
+       prediction by its core alone (:meth:`_match`: on a textured bench the tip can jump
+       past the alignment's reach at the voltage step while its outline's background
+       changes), and aligned from the match; failing that, the tip is re-detected by
+       template matching
        (normalised cross-correlation with a patch of the last good frame, inside a window
        around the prediction that widens with each lost frame, refined to sub-pixel by a
        parabola through the peak, then aligned as above); a peak under
@@ -707,6 +714,8 @@ class MarkerlessTracker:
             if aligned is not None:
                 found = self._found(crop, *aligned)
         if found is None:
+            found = self._match(image, prediction)
+        if found is None:
             found = self._redetect(image, prediction)
         self._previous = image
         return found
@@ -725,14 +734,14 @@ class MarkerlessTracker:
         return _Crop(grey, u0, v0)
 
     def _grey(self, image: np.ndarray, centre: tuple[float, float]):
-        """The float grey crop the surface is aligned in, and its top-left pixel in the frame."""
+        """The crop's levels the surface is aligned in (:func:`_levels`), and its top-left
+        pixel in the frame."""
         height, width = image.shape[:2]
         half = self._surface_half
         side_u, side_v = min(2 * half + 1, width), min(2 * half + 1, height)
         u0 = min(max(round(centre[0]) - half, 0), width - side_u)
         v0 = min(max(round(centre[1]) - half, 0), height - side_v)
-        grey = cv2.cvtColor(image[v0 : v0 + side_v, u0 : u0 + side_u], cv2.COLOR_BGR2GRAY)
-        return grey.astype(np.float32), (u0, v0)
+        return _levels(image[v0 : v0 + side_v, u0 : u0 + side_u]), (u0, v0)
 
     def _step(self, source: _Crop, target: _Crop, guess: tuple[float, float]):
         """LK from ``source``'s tip to ``target``, checked back: the tip (u, v) or None."""
@@ -758,11 +767,14 @@ class MarkerlessTracker:
             return None
         return u + target.u0, v + target.v0
 
-    def _align(self, image: np.ndarray, guess: tuple[float, float]):
+    def _align(self, image: np.ndarray, guess: tuple[float, float], matched: bool = False):
         """The key's surface aligned to the frame from ``guess``: (tip, correlation) or None.
 
         None when the aligned surface correlates less than ``TOL.surface_min_ncc`` with the
-        key's, or puts the tip outside the frame. Renews the key when it correlates less than
+        key's, or puts the tip outside the frame; ``matched`` (the guess is where the
+        surface's own pixels match, :meth:`_match`): the floor is
+        ``TOL.surface_matched_ncc`` for an alignment that stays within
+        ``TOL.surface_match_px`` of the guess. Renews the key when it correlates less than
         ``TOL.surface_renew_ncc``.
         """
         grey, origin = self._grey(image, guess)
@@ -773,8 +785,11 @@ class MarkerlessTracker:
         )
         tip = (u + origin[0], v + origin[1])
         x0, y0, x1, y1 = self._view
+        floor = TOL.surface_min_ncc
+        if matched and math.hypot(u - start[0], v - start[1]) <= self._scale * TOL.surface_match_px:
+            floor = TOL.surface_matched_ncc
         # written so that NaN (an alignment gone astray) is refused too
-        if not (ncc >= TOL.surface_min_ncc and x0 <= tip[0] <= x1 - 1 and y0 <= tip[1] <= y1 - 1):
+        if not (ncc >= floor and x0 <= tip[0] <= x1 - 1 and y0 <= tip[1] <= y1 - 1):
             return None
         self._angle = angle
         if ncc < TOL.surface_renew_ncc:
@@ -793,11 +808,46 @@ class MarkerlessTracker:
         if previous is None or math.hypot(*self._velocity) < self._scale * TOL.surface_moving_px:
             return None
         h, w = grey.shape
-        before = cv2.cvtColor(
-            previous[origin[1] : origin[1] + h, origin[0] : origin[0] + w], cv2.COLOR_BGR2GRAY
-        )
-        change = cv2.absdiff(grey, before.astype(np.float32))
+        before = _levels(previous[origin[1] : origin[1] + h, origin[0] : origin[0] + w])
+        change = cv2.absdiff(grey, before)
         return (change < TOL.surface_still_levels).view(np.uint8).astype(np.float32)
+
+    def _match(self, image: np.ndarray, prediction: tuple[float, float]):
+        """The key's surface matched around the prediction by its own pixels, then aligned.
+
+        On a textured bench the tip can jump past where Lucas–Kanade and the alignment
+        reach (at the voltage step: 5–6 px in a frame) while its outline's background
+        changes under it. Its core (the pixels of its level, not the outline) is matched
+        instead, by normalised cross-correlation with it as the mask, in a window around
+        the prediction that widens with each lost frame; a peak over
+        ``TOL.surface_match_score`` is aligned from (:meth:`_align`, ``matched``). None when
+        nothing matches.
+        """
+        key = self._key
+        x0, y0, x1, y1 = self._view
+        half = key.half + self._scale * TOL.template_window_px * TOL.window_growth ** (
+            self._since - 1
+        )
+        u = min(max(prediction[0], x0), x1 - 1.0)
+        v = min(max(prediction[1], y0), y1 - 1.0)
+        u0, v0 = max(int(u - half), x0), max(int(v - half), y0)
+        u1, v1 = min(int(u + half) + 2, x1), min(int(v + half) + 2, y1)
+        side = 2 * key.half + 1
+        if u1 - u0 < side or v1 - v0 < side:
+            return None
+        window = _levels(image[v0:v1, u0:u1])
+        scores = cv2.matchTemplate(window, key.template, cv2.TM_CCOEFF_NORMED, mask=key.core)
+        # a masked correlation is not finite where the window under the mask is flat
+        np.nan_to_num(scores, copy=False, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        _, peak, _, (iu, iv) = cv2.minMaxLoc(scores)
+        if not peak >= TOL.surface_match_score:
+            return None
+        du, dv = _parabolic_peak(scores, iu, iv)
+        centre = (u0 + iu + du + key.half, v0 + iv + dv + key.half)
+        found = self._align(image, centre, matched=True)
+        if found is None:
+            return None
+        return self._found(self._crop(image, found[0]), *found)
 
     def _redetect(self, image: np.ndarray, prediction: tuple[float, float]):
         """Template matching around the prediction, aligned; the frame is lost without a peak."""
@@ -847,28 +897,28 @@ class MarkerlessTracker:
 class _Surface:
     """The tip's surface in a key frame, ready to be aligned to other frames.
 
-    Holds the template (the key frame's grey levels about the tip, ``2·half + 1`` square with
-    ``half`` = ``scale · TOL.surface_half_px``), the weight of each of its pixels, and what
-    inverse-compositional Gauss–Newton precomputes from them: the steepest-descent images of
-    the rotation about the tip, the translation and the gain and offset of the grey levels,
-    and the solve that turns a residual into a step of all five.
+    Holds the template (the key frame's levels about the tip, :func:`_levels`, ``2·half + 1``
+    square with ``half`` = ``scale · TOL.surface_half_px``), the weight of each of its
+    pixels, and what inverse-compositional Gauss–Newton precomputes from them: the
+    steepest-descent images of the rotation about the tip, the translation and the gain and
+    offset of the levels, and the solve that turns a residual into a step of all five.
 
     Parameters
     ----------
     grey : (H, W) float32
-        Grey crop of the key frame.
+        Levels (:func:`_levels`) of a crop of the key frame.
     origin : (2,) int
         The crop's top-left pixel in the frame.
     tip : (2,) float, px
         The tip in the frame.
     scale : float
         Of the surface's sizes in ``TOL`` (for 640×480): the frame's size over that.
-    level : float, grey levels, optional
-        The grey level of the tip's surface in the key frame; by default the median of the
+    level : float, levels, optional
+        The level of the tip's surface in the key frame; by default the median of the
         smoothed 3×3 pixels at the tip.
     """
 
-    __slots__ = ("_descent", "_half", "_outline", "_solve", "level", "template", "weights")
+    __slots__ = ("_descent", "_outline", "_solve", "core", "half", "level", "template", "weights")
 
     def __init__(
         self, grey: np.ndarray, origin, tip, scale: float, level: float | None = None
@@ -901,7 +951,10 @@ class _Surface:
         self.level = float(level)
         self.template = template
         self.weights = weights
-        self._half = half
+        #: the weights of the tip's own pixels (not its outline), float32
+        self.core = (weights * (1.0 - self._outline)).astype(np.float32)
+        #: the template's half-size, px
+        self.half = half
 
     def align(self, grey: np.ndarray, angle: float, tip, still: np.ndarray | None = None):
         """Align the surface to a crop of another frame, from a turn and a tip position.
@@ -909,7 +962,7 @@ class _Surface:
         Parameters
         ----------
         grey : (H, W) float32
-            Grey crop of the frame.
+            Levels (:func:`_levels`) of a crop of the frame.
         angle : float, rad
             The surface's turn to start from.
         tip : (2,) float, px
@@ -961,7 +1014,7 @@ class _Surface:
 
     def _sample(self, grey: np.ndarray, angle: float, u: float, v: float) -> np.ndarray:
         """The crop seen through the warp: template pixel (x, y) from R(angle)·(x, y) + tip."""
-        half = self._half
+        half = self.half
         c, s = math.cos(angle), math.sin(angle)
         warp = np.array([[c, -s, u - half * (c - s)], [s, c, v - half * (s + c)]], dtype=np.float64)
         side = 2 * half + 1
@@ -972,6 +1025,18 @@ class _Surface:
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,
         )
+
+
+def _levels(bgr: np.ndarray) -> np.ndarray:
+    """The levels the markerless surface is chosen and aligned on: grey plus
+    ``TOL.surface_chroma_weight`` times the chroma (max − min of B, G, R), float32.
+
+    A grey strip over a green cutting mat or a blue cable of its own grey level differs
+    from them in chroma only; both terms scale with the light, so a flicker stays a gain.
+    """
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    chroma = cv2.subtract(bgr.max(axis=2), bgr.min(axis=2))
+    return cv2.scaleAdd(chroma.astype(np.float32), TOL.surface_chroma_weight, grey)
 
 
 def _weighted_ncc(a: np.ndarray, b: np.ndarray, weights: np.ndarray) -> float:

@@ -25,7 +25,10 @@ DIAMETER = 17.0
 CONDITIONS = ("red-lead", "clutter", "shadow", "motion-blur", "flicker", "specular", "all")
 #: (method, condition) pairs that do not meet the target yet, and why
 OPEN = {
-    ("markerless", "clutter"): "a cable touching the tip on a cutting mat of the strip's grey",
+    ("markerless", "all"): (
+        "the voltage step inside a blurred exposure, with flicker and shine, leaves no match"
+        " of the tip's surface past the onset"
+    ),
 }
 
 
@@ -59,8 +62,8 @@ def accuracy(folder, tracked: dict) -> tuple[float, float]:
 def cases():
     for method in ("marker", "markerless"):
         for condition in CONDITIONS:
-            if method == "markerless" and condition in ("all", "red-lead"):
-                continue  # all: its clutter is still open (OPEN); a lead is the marker's test
+            if method == "markerless" and condition == "red-lead":
+                continue  # a lead of the marker's colour is the marker's test
             marks = ()
             if (method, condition) in OPEN:
                 marks = pytest.mark.xfail(reason=OPEN[method, condition], strict=True)
@@ -99,10 +102,6 @@ def test_marker_through_h264_at_720p60_with_everything_within_the_target(clips):
     assert rms <= TARGET["marker"], f"3D RMS {100 * rms:.2f} % of OD"
 
 
-@pytest.mark.xfail(
-    reason="the marker is lost in 5-10 % of the iso frames where H.264 and the lead blur it",
-    strict=True,
-)
 def test_marker_through_h264_at_720p60_loses_at_most_5_percent(clips):
     folder, tracked = clips("marker", "all", *H264)
     _, lost = accuracy(folder, tracked)
