@@ -11,8 +11,9 @@ same ``services.stages.track_camera``). Each track is triangulated as ``helixlab
 does, and compared with the renderer's truth (``truth.json``'s ``tip_mm``).
 
 Printed, one row per clip and tracker: the condition, the method, the 3D tip RMS as a share
-of the outer diameter, the lost frames (no 3D tip), and the triangulated track's quality
-(reprojection RMS, passed, reasons). Targets (issue 10): marker ≤ 0.5 % of OD, markerless
+of the outer diameter, the lost frames (no 3D tip), and the triangulate stage's quality: each
+gate's value against its threshold (reprojection RMS, lost fraction, the rest tip in each
+view), passed or failed, and the reasons. Targets (issue 10): marker ≤ 0.5 % of OD, markerless
 ≤ 2 %, lost ≤ 5 %.
 """
 
@@ -29,8 +30,7 @@ from pathlib import Path
 import numpy as np
 
 import services.stages
-from pipeline.calibration import cameras_from_metadata
-from pipeline.stereo import track_document
+from pipeline.stages import triangulate_document
 from services.metadata import parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
 
@@ -108,15 +108,9 @@ def track(folder: Path) -> dict:
         camera: track_camera(folder / f"{camera}.mp4", camera, params["track"], lambda f: None)
         for camera in ("side", "iso")
     }
-    triangulate = params["triangulate"]
-    return track_document(
-        documents["side"],
-        documents["iso"],
-        cameras_from_metadata(cameras),
-        iso_offset_s=triangulate.iso_offset_s,
-        max_rms_px=triangulate.max_rms_px,
-        max_lost_fraction=triangulate.max_lost_fraction,
-    )
+    # the triangulate stage itself: its calibration refinement and its gates, per method and
+    # scaled to the image
+    return triangulate_document(documents["side"], documents["iso"], params["triangulate"])
 
 
 def accuracy(folder: Path, document: dict) -> tuple[float, float]:
@@ -159,7 +153,12 @@ def main() -> None:
                     document = track(folder)
                     rms, lost = accuracy(folder, document)
                     quality = document["quality"]
-                    verdict = "passed" if quality["passed"] else "failed"
+                    gates = " ".join(
+                        f"{g['name']}={g['value'] if g['value'] is None else round(g['value'], 3)}"
+                        f"/{g['threshold']:.3g}{'' if g['passed'] else '!'}"
+                        for g in quality.get("gates", [])
+                    )
+                    verdict = ("passed" if quality["passed"] else "failed") + f" [{gates}]"
                     if quality["reasons"]:
                         verdict += ": " + "; ".join(quality["reasons"])
                     meets = rms <= TARGET_PCT[method] and lost <= TARGET_LOST_PCT
