@@ -1,7 +1,8 @@
-"""The ``helixlab`` command line (SPEC §6b).
+"""The ``helixlab`` command line (the README's "The command line").
 
 Bad input to any command is one line on stderr naming the problem, exit status 2, and nothing
-half-written in the output folder.
+half-written in the output folder. ``track`` (and ``submit --wait``) exit 3 when the track
+failed the quality gates, with every output still written.
 """
 
 from __future__ import annotations
@@ -19,15 +20,31 @@ from pipeline.kinematics import MODELS
 from pipeline.model import export_meshes, reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
-from services import service_cli, synth
+from services import client_cli, service_cli, synth
 from services.files import InputError, read_json, read_tip_csv, write_folder
 from services.metadata import parse_metadata, stage_defaults
 from services.stages import stage_params, track_camera
 
 EXIT_BAD_INPUT = 2
+#: the track was written but failed the quality gates (reprojection error, lost frames)
+EXIT_QUALITY_FAILED = client_cli.EXIT_QUALITY_FAILED
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in ``--help``, except the ones that mean "not given"."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        unset = action.default is None or action.default is False or action.default == ""
+        if unset or action.required:
+            return action.help
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> NoReturn:
         # one line, like every other refusal of this command
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
@@ -55,6 +72,15 @@ def _finite_float(text: str) -> float:
 
 def run_model(args: argparse.Namespace) -> None:
     """Fit, reconstruct and mesh a measured tip trajectory."""
+    from services.progress import Bar
+
+    with Bar("model: fit") as bar:
+        files = _model_files(args, bar)
+    write_folder(args.out, files)
+    print(f"wrote {', '.join(files)} to {args.out}")
+
+
+def _model_files(args: argparse.Namespace, bar) -> dict[str, bytes]:
     data = read_json(args.actuator, "actuator")
     try:
         actuator = Actuator.from_dict(data)
@@ -68,21 +94,24 @@ def run_model(args: argparse.Namespace) -> None:
     fit = fit_trajectory(t_s, tip, onset_s=args.onset_s, voltage_v=args.voltage_v)
     if isinstance(fit, FailedFit):
         raise InputError(f"tip track {args.tip}: the quintic cannot be fitted: {fit.reason}")
+    bar.update(0.2, "model: reconstruct")
     rec = reconstruct(tip, actuator, model=args.model)
+    bar.update(0.4, "model: meshes")
     meshes = export_meshes(rec, t_s, actuator)
-    files = {
+    bar.update(0.9, "model: documents")
+    return {
         "fit.json": canonical_json(fit.to_dict()),
         "reconstruction.json": canonical_json(
             reconstruction_document(rec, t_s, actuator, links=args.links)
         ),
         **meshes.files,
     }
-    write_folder(args.out, files)
-    print(f"wrote {', '.join(files)} to {args.out}")
 
 
-def run_track(args: argparse.Namespace) -> None:
-    """Track the tip in both videos and triangulate it (SPEC §6b ``helixlab track``)."""
+def run_track(args: argparse.Namespace) -> int:
+    """Track the tip in both videos and triangulate it; exit 3 when the quality gates fail."""
+    from services.progress import Bar
+
     try:
         text = Path(args.metadata).read_bytes()
     except OSError as e:
@@ -98,10 +127,16 @@ def run_track(args: argparse.Namespace) -> None:
         )
     cameras = metadata.cameras.model_dump()
     params = stage_params(stage_defaults(metadata, cameras))
-    documents = {
-        camera: track_camera(Path(path), camera, params["track"], lambda fraction: None)
-        for camera, path in (("side", args.side), ("iso", args.iso))
-    }
+    documents = {}
+    with Bar("track side") as bar:
+        for view, (camera, path) in enumerate((("side", args.side), ("iso", args.iso))):
+            bar.update(view / 2, f"track {camera}")
+            documents[camera] = track_camera(
+                Path(path),
+                camera,
+                params["track"],
+                lambda fraction, view=view: bar.update((view + fraction) / 2),
+            )
     triangulate = params["triangulate"]
     document = track_document(
         documents["side"],
@@ -117,10 +152,31 @@ def run_track(args: argparse.Namespace) -> None:
     quality = document["quality"]
     verdict = "passed" if quality["passed"] else "failed: " + "; ".join(quality["reasons"])
     print(f"wrote track.csv, track.json to {args.out} (quality {verdict})")
+    return 0 if quality["passed"] else EXIT_QUALITY_FAILED
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: what ``services.version`` says, read only when asked (it runs git)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, *_args: object) -> None:
+        from services.version import version_line
+
+        parser.exit(0, version_line() + "\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="helixlab", description=__doc__.splitlines()[0])
+    parser = _Parser(
+        prog="helixlab",
+        description="Kinematic models of helix-forming actuators from two-camera videos.",
+    )
+    parser.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="the package version and the git commit it was built from",
+    )
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     model = commands.add_parser(
@@ -129,12 +185,18 @@ def build_parser() -> argparse.ArgumentParser:
         description="From a tip trajectory (CSV t_s,x_mm,y_mm,z_mm in the base frame) write "
         "fit.json, reconstruction.json, final.stl, final.glb, animated.glb and rest.stl.",
     )
-    model.add_argument("--actuator", type=Path, required=True, help="actuator.json (SPEC §5)")
+    model.add_argument(
+        "--actuator", type=Path, required=True, help="actuator.json (docs/rig-and-metadata.md)"
+    )
     model.add_argument("--tip", type=Path, required=True, help="tip trajectory CSV")
     model.add_argument("--out", type=Path, required=True, help="output folder")
-    model.add_argument("--model", choices=MODELS, default="fixed-length")
+    model.add_argument(
+        "--model", choices=MODELS, default="fixed-length", help="inverse kinematics (docs/model.md)"
+    )
     model.add_argument("--links", type=_positive_int, default=60, help="kinematic links")
-    model.add_argument("--voltage-v", type=_finite_float, default=None)
+    model.add_argument(
+        "--voltage-v", type=_finite_float, default=None, help="the step's voltage, for fit.json"
+    )
     model.add_argument(
         "--onset-s",
         type=_finite_float,
@@ -147,16 +209,22 @@ def build_parser() -> argparse.ArgumentParser:
         "track",
         help="3D tip track from the side and iso videos",
         description="Track the tip in both videos, put them on one clock and triangulate: "
-        "DIR/track.csv (t_s,x_mm,y_mm,z_mm, pixels, error, confidence) and DIR/track.json.",
+        "DIR/track.csv (t_s,x_mm,y_mm,z_mm, pixels, error, confidence) and DIR/track.json. "
+        "Exit status 3 when the track fails the quality gates (reprojection error, lost "
+        "frames; the reasons are printed and in track.json): the outputs are written all the "
+        "same.",
     )
     track.add_argument("--side", type=Path, required=True, help="the side camera's video")
     track.add_argument("--iso", type=Path, required=True, help="the iso camera's video")
-    track.add_argument("--metadata", type=Path, required=True, help="metadata.json (SPEC §5)")
+    track.add_argument(
+        "--metadata", type=Path, required=True, help="metadata.json (docs/rig-and-metadata.md)"
+    )
     track.add_argument("--out", type=Path, required=True, help="output folder")
     track.set_defaults(run=run_track)
 
     synth.add_parser(commands)
     service_cli.add_parsers(commands, _Parser, _positive_int, _finite_float)
+    client_cli.add_parsers(commands)
     return parser
 
 
@@ -167,12 +235,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as e:  # --help, or a usage error already printed on one line
         return int(e.code or 0)
     try:
-        args.run(args)
+        status = args.run(args)
     except (InputError, ValueError) as e:
         message = " ".join(str(e).split())  # one line, whatever the message held
         print(f"helixlab {args.command}: error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    return 0
+    return status or 0
 
 
 if __name__ == "__main__":

@@ -105,6 +105,31 @@ def format_tip_csv(t_s: np.ndarray, tip_mm: np.ndarray) -> bytes:
     return out.getvalue().encode()
 
 
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back: there is no getter)."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
+
+
+def make_staging(folder: Path) -> Path:
+    """An empty folder beside ``folder`` to write into, then rename to it.
+
+    ``tempfile.mkdtemp`` makes it mode 0700; an output folder is chmodded to what ``mkdir``
+    would have made (0777 less the umask), so colleagues on a shared server read it as they
+    read any other folder.
+    """
+    folder = Path(folder)
+    parent = folder.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
+        staging.chmod(0o777 & ~current_umask())
+    except OSError as e:
+        raise InputError(f"cannot write to {parent}: {e.strerror}") from None
+    return staging
+
+
 def write_folder(folder: Path, files: Mapping[str, bytes]) -> None:
     """Write ``files`` into ``folder`` all or nothing.
 
@@ -112,12 +137,7 @@ def write_folder(folder: Path, files: Mapping[str, bytes]) -> None:
     is complete, so a failure leaves no half-written output (and no new folder).
     """
     folder = Path(folder)
-    parent = folder.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
-    except OSError as e:
-        raise InputError(f"cannot write to {parent}: {e.strerror}") from None
+    staging = make_staging(folder)
     try:
         for name, data in files.items():
             with open(staging / name, "wb") as f:

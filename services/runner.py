@@ -27,6 +27,7 @@ from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
 from services.stages import PIPELINE, stage_params
+from services.version import commit
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
 PROGRESS_EVERY_S = 0.5
@@ -39,6 +40,8 @@ def library_versions() -> dict[str, str]:
             versions[name] = package_metadata.version(name)
         except package_metadata.PackageNotFoundError:
             versions[name] = "not installed"
+    # the code itself, as ``helixlab --version`` prints it
+    versions["helixlab commit"] = commit()
     return versions
 
 

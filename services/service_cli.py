@@ -1,4 +1,4 @@
-"""The service's commands: serve, worker, token create, migrate, demo (SPEC §6b)."""
+"""The service's commands: serve, worker, token create, migrate, demo."""
 
 from __future__ import annotations
 
@@ -161,8 +161,8 @@ def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -
         )
 
     serve = commands.add_parser("serve", help="the service: API and a worker")
-    serve.add_argument("--host", default="127.0.0.1")
-    serve.add_argument("--port", type=positive_int, default=8000)
+    serve.add_argument("--host", default="127.0.0.1", help="the address to listen on")
+    serve.add_argument("--port", type=positive_int, default=8000, help="the port to listen on")
     serve.add_argument("--no-worker", action="store_true", help="the API alone (scale-out)")
     data_dir(serve)
     serve.set_defaults(run=run_serve)
@@ -176,8 +176,10 @@ def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -
         dest="token_command", required=True, parser_class=parser_class
     )
     create = token_commands.add_parser("create", help="print a new token")
-    create.add_argument("--scope", choices=("read", "write"), required=True)
-    create.add_argument("--name", default=None)
+    create.add_argument(
+        "--scope", choices=("read", "write"), required=True, help="write also posts runs"
+    )
+    create.add_argument("--name", default=None, help="a note on whose token it is")
     data_dir(create)
     create.set_defaults(run=run_token)
 
@@ -186,9 +188,11 @@ def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -
     migration.set_defaults(run=run_migrate)
 
     demo = commands.add_parser("demo", help="submit the paper's diameters at two voltages")
-    demo.add_argument("--url", default="http://127.0.0.1:8000")
+    demo.add_argument("--url", default="http://127.0.0.1:8000", help="the service's URL")
     demo.add_argument("--token", default=None, help="a write token")
-    demo.add_argument("--duration-s", type=finite_float, default=6.0)
+    demo.add_argument(
+        "--duration-s", type=finite_float, default=6.0, help="length of each demo video"
+    )
     demo.add_argument(
         "--wait",
         type=finite_float,

@@ -1,7 +1,8 @@
-"""``helixlab synth``: render a synthetic dual-camera experiment (SPEC §6b).
+"""``helixlab synth``: render a synthetic dual-camera experiment.
 
 Writes ``side.mp4`` and ``iso.mp4`` (the forward model of ``pipeline.synthetic`` imaged by
-``pipeline.render``), ``metadata.json`` (SPEC §5, with the true cameras) and ``truth.json``:
+``pipeline.render``), ``metadata.json`` (``docs/rig-and-metadata.md``, with the true cameras)
+and ``truth.json``:
 
 - ``frames``: per side frame ``k``, at ``t_s = k/fps`` on the side clock, the true tip
   ``tip_mm`` (base frame), its pixels ``side_px`` in side frame ``k`` and ``iso_px`` in the
@@ -24,8 +25,7 @@ import dataclasses
 import math
 import os
 import shutil
-import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -44,7 +44,8 @@ from pipeline.render import (
 from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 from pipeline.tolerances import TOL
-from services.files import InputError
+from services.files import InputError, make_staging
+from services.progress import Bar
 from services.video import write_video
 
 OUTPUTS = ("side.mp4", "iso.mp4", "metadata.json", "truth.json")
@@ -104,7 +105,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "synth",
         help="render a synthetic dual-camera experiment",
         description="Render side.mp4 and iso.mp4 of a simulated actuation with metadata.json "
-        "(SPEC §5) and truth.json (the true tip, pixels and helix of every frame).",
+        "(docs/rig-and-metadata.md) and truth.json (the true tip, pixels and helix of every "
+        "frame).",
     )
     _add_options(parser)
     parser.set_defaults(run=run)
@@ -305,16 +307,14 @@ def run(args: argparse.Namespace) -> None:
     }
 
     s = render_stations(response.helix(actuator, np.concatenate([side_t, iso_t])))
-    parent = out.parent
+    staging = make_staging(out)
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
-    except OSError as e:
-        raise InputError(f"cannot write to {parent}: {e.strerror}") from None
-    try:
-        for name, camera, helix in (("side", side, side_helix), ("iso", iso, iso_helix)):
-            renderer = ViewRenderer(camera, actuator, s, plan.style, seed=args.seed)
-            write_video(staging / f"{name}.mp4", renderer.frames(helix, plan.hidden), plan.fps)
+        with Bar("synth") as bar:
+            views = (("side", side, side_helix), ("iso", iso, iso_helix))
+            for view, (name, camera, helix) in enumerate(views):
+                renderer = ViewRenderer(camera, actuator, s, plan.style, seed=args.seed)
+                frames = _counted(renderer.frames(helix, plan.hidden), plan.frame_count, view, bar)
+                write_video(staging / f"{name}.mp4", frames, plan.fps)
         (staging / "metadata.json").write_bytes(canonical_json(metadata))
         (staging / "truth.json").write_bytes(canonical_json(truth))
         if not out.exists():
@@ -327,6 +327,13 @@ def run(args: argparse.Namespace) -> None:
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     print(f"wrote {', '.join(OUTPUTS)} to {out}")
+
+
+def _counted(frames: Iterator[np.ndarray], count: int, view: int, bar: Bar) -> Iterator:
+    """``frames``, moving ``bar`` along: the side view is its first half, the iso its second."""
+    for k, frame in enumerate(frames):
+        bar.update((view + k / count) / 2, f"synth {('side', 'iso')[view]}")
+        yield frame
 
 
 class _Parser(argparse.ArgumentParser):
