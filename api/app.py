@@ -44,13 +44,20 @@ from services import experiments as ex
 from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
-from services.figures import comparison_figure_bytes
+from services.figures import comparison_figure_bytes, experiment_figure
 from services.uploads import UploadError, read_multipart
 
 V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+FigureWidth = Annotated[
+    str,
+    Query(
+        pattern="^(single|double)$",
+        description="a journal's single column (3.5 in) or double column (7.16 in), at 300 dpi",
+    ),
+]
 RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
 
 
@@ -264,12 +271,20 @@ def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Re
     response_class=Response,
     responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}, **READ_ONE},
 )
-def get_figure(experiment_id: str, name: str, session: SessionDep, _token: ReadToken) -> Response:
-    """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``."""
+def get_figure(
+    experiment_id: str,
+    name: str,
+    session: SessionDep,
+    _token: ReadToken,
+    width: FigureWidth = "double",
+) -> Response:
+    """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``, for a journal's
+    single or double column."""
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
-    artifact = ex.result(session, experiment_id, name)
-    return Response(artifact.data, media_type=artifact.media_type)
+    return Response(
+        experiment_figure(session, experiment_id, name, width), media_type=media_type(name)
+    )
 
 
 @router.get(
@@ -425,9 +440,10 @@ def get_comparison_figure(
     _token: ReadToken,
     fmt: Annotated[str, Path(pattern="^(png|svg)$")],
     outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    width: FigureWidth = "double",
 ) -> Response:
     """The diameters side by side: tip displacement against time, and the final shapes."""
-    data = comparison_figure_bytes(session, outer_diameter_mm, fmt)
+    data = comparison_figure_bytes(session, outer_diameter_mm, fmt, width)
     return Response(data, media_type=media_type(f"figure.{fmt}"))
 
 

@@ -29,19 +29,24 @@ random). PNGs carry no ``Software`` entry and SVGs no ``Creator`` or ``Date``: t
 give the same bytes, as ``POST /reproduce`` checks. SVG text stays text (``svg.fonttype``
 ``none``), so labels can be searched and read.
 
-Sizes are fixed: :data:`FIGURE_SIZES_PX` at :data:`DPI`. The SVG's width and height are in
-points (:data:`FIGURE_SIZES_PT`); at 96 dpi a browser, which shows 96 CSS pixels per inch,
-draws the SVG at the PNG's pixel size.
+Print-ready: each figure comes in two widths (:data:`WIDTHS_IN`), a journal's single column
+(3.5 in) and its double column (7.16 in), drawn at that size, so its text is 7 pt or more
+on paper; PNGs are :data:`DPI` (300) dots per inch and say so (a ``pHYs`` chunk), SVGs are
+sized in points. Colours are Okabe and Ito's palette (:data:`OKABE_ITO`), told apart with
+every common colour-vision deficiency; the ``sequence`` figure's times are viridis shades, a
+sequential map made to stay readable for them too.
 
->>> FIGURE_SIZES_PX["trajectory"], FIGURE_SIZES_PT["trajectory"]
-((1200, 800), (900.0, 600.0))
+>>> FIGURE_SIZES_PX["double"]["trajectory"], FIGURE_SIZES_PT["single"]["trajectory"]
+((2148, 1440), (252.0, 345.6))
 """
 
 from __future__ import annotations
 
 import io
 import math
+import struct
 import threading
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -54,6 +59,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.gridspec import GridSpec
+from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
 from pipeline.actuator import Actuator
@@ -68,19 +74,46 @@ FIGURE_NAMES = ("trajectory", "shape", "sequence")
 #: the formats a figure is written in
 FORMATS = ("png", "svg")
 
-#: pixels per inch of the PNGs; 96 makes an SVG's points come out at the PNG's size in a browser
-DPI = 96
+#: dots per inch of the PNGs: what journals ask of line art with text, at print size
+DPI = 300
+
+#: a journal's column widths, inches (Elsevier, IEEE, Springer: 3.5 and 7.16 or close)
+WIDTHS_IN = {"single": 3.5, "double": 7.16}
+WIDTHS = tuple(WIDTHS_IN)
+#: the width the export stage draws and the routes answer unless asked
+DEFAULT_WIDTH = "double"
+
+#: width and height of each figure at each width, inches (heights a whole number of dots);
+#: a single column stacks the two views the double column sets side by side
+FIGURE_SIZES_IN = {
+    "double": {
+        "trajectory": (7.16, 4.8),
+        "shape": (7.16, 3.6),
+        "sequence": (7.16, 3.4),
+        "comparison": (7.16, 4.8),
+    },
+    "single": {
+        "trajectory": (3.5, 4.8),
+        "shape": (3.5, 5.6),
+        "sequence": (3.5, 5.8),
+        "comparison": (3.5, 4.4),
+    },
+}
 
 #: width and height of each figure's PNG, pixels
 FIGURE_SIZES_PX = {
-    "trajectory": (1200, 800),
-    "shape": (1200, 600),
-    "sequence": (1200, 600),
-    "comparison": (1400, 800),
+    width: {name: (round(w * DPI), round(h * DPI)) for name, (w, h) in sizes.items()}
+    for width, sizes in FIGURE_SIZES_IN.items()
 }
 
 #: width and height of each figure's SVG, points (1/72 inch)
-FIGURE_SIZES_PT = {name: (w * 72 / DPI, h * 72 / DPI) for name, (w, h) in FIGURE_SIZES_PX.items()}
+FIGURE_SIZES_PT = {
+    width: {name: (round(w * 72, 3), round(h * 72, 3)) for name, (w, h) in sizes.items()}
+    for width, sizes in FIGURE_SIZES_IN.items()
+}
+
+#: the smallest text, points at print size (journals ask for 6–8 pt at least)
+MIN_FONT_PT = 7.0
 
 #: most intervals between the numbered ticks of an axis; fewer ticks are fewer texts to draw
 TICKS = 6
@@ -101,10 +134,34 @@ FIT_SAMPLES = 300
 #: chords are shorter than a line is wide
 CURVE_LINKS = 360
 
-AXIS_COLOURS = {"x": "#1f77b4", "y": "#2ca02c", "z": "#9467bd"}
-REST_COLOUR = "black"
-FINAL_COLOUR = "red"
-MEASURED_COLOUR = "blue"
+#: Okabe & Ito (2008), "Color Universal Design": eight colours told apart with protanopia,
+#: deuteranopia and tritanopia
+OKABE_ITO = {
+    "black": "#000000",
+    "orange": "#E69F00",
+    "sky blue": "#56B4E9",
+    "bluish green": "#009E73",
+    "yellow": "#F0E442",
+    "blue": "#0072B2",
+    "vermillion": "#D55E00",
+    "reddish purple": "#CC79A7",
+}
+AXIS_COLOURS = {
+    "x": OKABE_ITO["blue"],
+    "y": OKABE_ITO["vermillion"],
+    "z": OKABE_ITO["bluish green"],
+}
+REST_COLOUR = OKABE_ITO["black"]
+FINAL_COLOUR = OKABE_ITO["vermillion"]
+MEASURED_COLOUR = OKABE_ITO["blue"]
+#: marks that are not data (the onset line, legend keys standing for every axis)
+NEUTRAL_COLOUR = "#666666"
+#: one colour per diameter in the comparison, in this order (black is the rest shape's;
+#: yellow is too faint on white for a thin line)
+DIAMETER_COLOURS = tuple(
+    OKABE_ITO[name]
+    for name in ("blue", "orange", "bluish green", "vermillion", "reddish purple", "sky blue")
+)
 
 # matplotlib's defaults, then these; "none" writes SVG text as <text>, not as glyph outlines
 _STYLE = (
@@ -112,10 +169,27 @@ _STYLE = (
     {
         "svg.hashsalt": "helixlab",
         "svg.fonttype": "none",
-        "font.size": 11.0,
+        "font.size": 8.0,
+        "axes.titlesize": 8.0,
+        "axes.labelsize": 8.0,
+        "xtick.labelsize": MIN_FONT_PT,
+        "ytick.labelsize": MIN_FONT_PT,
+        "legend.fontsize": MIN_FONT_PT,
+        "legend.title_fontsize": MIN_FONT_PT,
+        "figure.titlesize": 8.5,
+        "axes.linewidth": 0.6,
+        "xtick.major.width": 0.6,
+        "ytick.major.width": 0.6,
+        "xtick.major.size": 2.5,
+        "ytick.major.size": 2.5,
+        "lines.linewidth": 1.0,
+        "lines.markersize": 3.0,
         "axes.grid": True,
         "grid.alpha": 0.35,
-        "legend.fontsize": 10.0,
+        "grid.linewidth": 0.5,
+        "legend.frameon": False,
+        "legend.handlelength": 1.6,
+        "legend.columnspacing": 1.0,
         "figure.dpi": DPI,
         "savefig.dpi": DPI,
     },
@@ -247,20 +321,20 @@ def _grid(
     rows: int,
     columns: int,
     *,
-    margins_px: tuple[float, float, float, float],
-    gaps_px: tuple[float, float] = (0.0, 0.0),
+    margins_pt: tuple[float, float, float, float],
+    gaps_pt: tuple[float, float] = (0.0, 0.0),
     **ratios: Sequence[float],
 ) -> GridSpec:
-    """A grid of axes placed by fixed margins and gaps in pixels, not by measuring texts.
+    """A grid of axes placed by fixed margins and gaps in points, not by measuring texts.
 
-    ``margins_px`` is (left, right, top, bottom), ``gaps_px`` (between columns, between
-    rows). Every figure has one fixed size and fixed fonts, so the room its labels, titles and
+    ``margins_pt`` is (left, right, top, bottom), ``gaps_pt`` (between columns, between
+    rows). Every figure has fixed sizes and fixed fonts, so the room its labels, titles and
     legends need is known; a layout engine would measure every text again for each format,
     and cost more than drawing does.
     """
-    width, height = figure.bbox.width, figure.bbox.height
-    left, right, top, bottom = margins_px
-    column_gap, row_gap = gaps_px
+    width, height = _size_pt(figure)
+    left, right, top, bottom = margins_pt
+    column_gap, row_gap = gaps_pt
     column = (width - left - right - (columns - 1) * column_gap) / columns
     row = (height - top - bottom - (rows - 1) * row_gap) / rows
     return figure.add_gridspec(
@@ -276,15 +350,39 @@ def _grid(
     )
 
 
+def _size_pt(figure: Figure) -> tuple[float, float]:
+    width_in, height_in = figure.get_size_inches()
+    return width_in * 72.0, height_in * 72.0
+
+
 def _png(figure: Figure) -> bytes:
-    """The figure drawn by Agg, as PNG bytes: RGB, no text chunks (no software, no date)."""
+    """The figure drawn by Agg, as PNG bytes: RGB, its dpi in a ``pHYs`` chunk, no text chunks
+    (no software, no date)."""
     canvas = figure.canvas
     canvas.draw()
     bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
     ok, encoded = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
     if not ok:  # pragma: no cover - cv2 fails to encode only without memory
         raise RuntimeError("cv2 could not encode the figure as PNG")
-    return encoded.tobytes()
+    return with_dpi(encoded.tobytes(), DPI)
+
+
+def with_dpi(png: bytes, dpi: float) -> bytes:
+    """``png`` with a ``pHYs`` chunk saying ``dpi`` (cv2 writes none), right after ``IHDR``.
+
+    >>> import cv2, numpy as np
+    >>> data = with_dpi(cv2.imencode(".png", np.zeros((2, 2, 3), np.uint8))[1].tobytes(), 300)
+    >>> data[33:54].hex()  # length 9, "pHYs", 11811 dots per metre twice, unit metre, CRC
+    '000000097048597300002e2300002e230178a53f76'
+    """
+    # the signature (8 bytes), then IHDR: length (4), type (4), 13 bytes of data, CRC (4)
+    ihdr_end = 8 + 4 + 4 + 13 + 4
+    if png[12:16] != b"IHDR" or b"pHYs" in png[: ihdr_end + 8]:
+        raise ValueError("not a PNG without pHYs")
+    per_metre = round(dpi / 0.0254)
+    body = b"pHYs" + struct.pack(">IIB", per_metre, per_metre, 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body))
+    return png[:ihdr_end] + chunk + png[ihdr_end:]
 
 
 def _svg(figure: Figure) -> bytes:
@@ -293,13 +391,14 @@ def _svg(figure: Figure) -> bytes:
     return buffer.getvalue()
 
 
-def _render(name: str, draw: Callable[[Figure], None], formats: tuple[str, ...]) -> dict:
+def _render(
+    name: str, draw: Callable[[Figure], None], formats: tuple[str, ...], width: str
+) -> dict:
     """``{"<name>.<format>": bytes}`` of the figure ``draw`` makes on a blank one of its size."""
-    width, height = FIGURE_SIZES_PX[name]
     write = {"png": _png, "svg": _svg}
     with _RENDER_LOCK, matplotlib.rc_context():
         matplotlib.style.use(_STYLE)
-        figure = Figure(figsize=(width / DPI, height / DPI), dpi=DPI)
+        figure = Figure(figsize=FIGURE_SIZES_IN[width][name], dpi=DPI)
         FigureCanvasAgg(figure)
         draw(figure)
         for axes in figure.axes:
@@ -310,7 +409,19 @@ def _render(name: str, draw: Callable[[Figure], None], formats: tuple[str, ...])
 
 def _title(figure: Figure, text: str) -> None:
     """The figure's title, in the top margin every figure keeps for it."""
-    figure.suptitle(text, y=1.0 - 10 / figure.bbox.height, verticalalignment="top")
+    figure.suptitle(text, y=1.0 - 5 / _size_pt(figure)[1], verticalalignment="top")
+
+
+def _single(figure: Figure) -> bool:
+    """Whether ``figure`` is a single column's (views stacked, not side by side)."""
+    return _size_pt(figure)[0] < 72 * WIDTHS_IN["double"] - 1
+
+
+def _views(figure: Figure, margins_pt: tuple[float, float, float, float]) -> list[Axes]:
+    """The front and the top view: side by side on a double column, stacked on a single."""
+    if _single(figure):
+        return list(_grid(figure, 2, 1, margins_pt=margins_pt, gaps_pt=(0, 46)).subplots())
+    return list(_grid(figure, 1, 2, margins_pt=margins_pt, gaps_pt=(42, 0)).subplots())
 
 
 def _view(axes: Axes, j: int, title: str) -> None:
@@ -324,7 +435,7 @@ def _view(axes: Axes, j: int, title: str) -> None:
 def _draw_trajectory(
     figure: Figure, t_s: np.ndarray, tip_mm: np.ndarray, fit: TrajectoryFit
 ) -> None:
-    grid = _grid(figure, 3, 1, margins_px=(80, 260, 45, 55), gaps_px=(0, 18))
+    grid = _grid(figure, 3, 1, margins_pt=(40, 8, 40, 28), gaps_pt=(0, 8))
     panels = grid.subplots(sharex=True)
     t_fit = fit.onset_s + np.linspace(0.0, fit.window_s, FIT_SAMPLES)
     p_fit = fit.evaluate(t_fit)
@@ -338,33 +449,50 @@ def _draw_trajectory(
             p[keep],
             linestyle="none",
             marker="o",
-            markersize=4,
+            markersize=2.5,
+            markeredgewidth=0.6,
             markerfacecolor="none",
             color=colour,
-            label=f"measured {axis}",
         )
-        axes.plot(
-            t_fit,
-            p_fit[:, i],
-            color=colour,
-            linewidth=2.0,
-            label=f"fitted {axis}, RMSE {fit.rmse_mm[i]:.3g} mm",
-        )
-        axes.axvline(
-            fit.onset_s,
-            color="0.45",
-            linestyle="--",
-            linewidth=1.0,
-            label=f"onset, {fit.onset_s:.2f} s",
+        axes.plot(t_fit, p_fit[:, i], color=colour, linewidth=1.2)
+        axes.axvline(fit.onset_s, color=NEUTRAL_COLOUR, linestyle="--", linewidth=0.8)
+        # on a white box in a corner the motion rarely reaches: it leaves the rest value
+        axes.text(
+            0.99,
+            0.94,
+            f"RMSE {fit.rmse_mm[i]:.3g} mm",
+            transform=axes.transAxes,
+            horizontalalignment="right",
+            verticalalignment="top",
+            fontsize=MIN_FONT_PT,
+            bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.85, "pad": 1.5},
         )
         axes.set_ylabel(f"tip {axis} (mm)")
-        axes.legend(loc="center left", bbox_to_anchor=(1.01, 0.5))
     panels[-1].set_xlabel("time t (s)")
-    voltage = "" if fit.voltage_v is None else f", {fit.voltage_v:g} V step"
-    _title(
-        figure,
-        f"Tip position: measured and fitted (degree-{fit.degree} polynomial, Eq. 18){voltage}",
+    # one key for the three panels, in grey: each panel's colour is its axis
+    keys = [
+        Line2D(
+            [],
+            [],
+            linestyle="none",
+            marker="o",
+            markerfacecolor="none",
+            markersize=2.5,
+            markeredgewidth=0.6,
+            color=NEUTRAL_COLOUR,
+        ),
+        Line2D([], [], color=NEUTRAL_COLOUR, linewidth=1.2),
+        Line2D([], [], color=NEUTRAL_COLOUR, linestyle="--", linewidth=0.8),
+    ]
+    figure.legend(
+        keys,
+        ["measured", "fitted", f"onset, {fit.onset_s:.2f} s"],
+        loc="upper center",
+        ncols=3,
+        bbox_to_anchor=(0.5, 1.0 - 17 / _size_pt(figure)[1]),
     )
+    voltage = "" if fit.voltage_v is None else f", {fit.voltage_v:g} V step"
+    _title(figure, f"Tip: measured and fitted, Eq. 18 (degree {fit.degree}){voltage}")
 
 
 def _draw_shape(
@@ -375,18 +503,18 @@ def _draw_shape(
     tip_mm: np.ndarray,
     outer_diameter_mm: float,
 ) -> None:
-    grid = _grid(figure, 1, 2, margins_px=(75, 20, 65, 100), gaps_px=(90, 0))
-    front, top = grid.subplots()
+    single = _single(figure)
+    front, top = _views(figure, (40, 8, 30, 56 if single else 48))
     for axes, j, title in ((front, 2, "front view (x–z)"), (top, 1, "top view (x–y)")):
         axes.plot(
-            rest_mm[:, 0], rest_mm[:, j], color=REST_COLOUR, linewidth=1.5, label="rest shape"
+            rest_mm[:, 0], rest_mm[:, j], color=REST_COLOUR, linewidth=1.0, label="rest shape"
         )
         axes.plot(
             final_mm[:, 0],
             final_mm[:, j],
             color=FINAL_COLOUR,
             linestyle=":",
-            linewidth=2.0,
+            linewidth=1.4,
             label=f"final shape, t = {final_t_s:.2f} s",
         )
         seen = np.isfinite(tip_mm[:, 0]) & np.isfinite(tip_mm[:, j])
@@ -396,7 +524,7 @@ def _draw_shape(
             tips[:, j],
             linestyle="none",
             marker="*",
-            markersize=7,
+            markersize=4,
             color=MEASURED_COLOUR,
             label="measured tip",
         )
@@ -404,13 +532,10 @@ def _draw_shape(
     figure.legend(
         *front.get_legend_handles_labels(),
         loc="lower center",
-        ncols=3,
-        bbox_to_anchor=(0.5, 8 / figure.bbox.height),
+        ncols=2 if single else 3,
+        bbox_to_anchor=(0.5, 2 / _size_pt(figure)[1]),
     )
-    _title(
-        figure,
-        f"Backbone at rest and in the final frame, {outer_diameter_mm:g} mm actuator",
-    )
+    _title(figure, f"Backbone at rest and in the last frame, {outer_diameter_mm:g} mm")
 
 
 def _draw_sequence(
@@ -421,19 +546,27 @@ def _draw_sequence(
     curves = _curve(reconstruction, index)
     # viridis without its last tenth, whose yellow is faint on white
     shades = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, len(index)))
-    grid = _grid(figure, 1, 2, margins_px=(75, 150, 65, 55), gaps_px=(90, 0))
-    front, top = grid.subplots()
+    single = _single(figure)
+    front, top = _views(figure, (40, 8, 30, 62) if single else (40, 64, 30, 30))
     for axes, j, title in ((front, 2, "front view (x–z)"), (top, 1, "top view (x–y)")):
         for curve, k, shade in zip(curves, index, shades, strict=True):
             axes.plot(
-                curve[:, 0], curve[:, j], color=shade, linewidth=1.6, label=f"t = {t_s[k]:.2f} s"
+                curve[:, 0], curve[:, j], color=shade, linewidth=1.0, label=f"t = {t_s[k]:.2f} s"
             )
         _view(axes, j, title)
-    top.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), title="time")
+    if single:
+        figure.legend(
+            *top.get_legend_handles_labels(),
+            loc="lower center",
+            ncols=4,
+            bbox_to_anchor=(0.5, 2 / _size_pt(figure)[1]),
+        )
+    else:
+        top.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), title="time")
     _title(
         figure,
-        f"Backbone sequence at {len(index)} instants from t = {t_s[index[0]]:.2f} s to "
-        f"{t_s[index[-1]]:.2f} s, {outer_diameter_mm:g} mm actuator",
+        f"Backbone at {len(index)} instants, t = {t_s[index[0]]:.2f}–{t_s[index[-1]]:.2f} s, "
+        f"{outer_diameter_mm:g} mm",
     )
 
 
@@ -443,8 +576,10 @@ def experiment_figures(
     fit: Mapping[str, Any],
     reconstruction: Mapping[str, Any],
     formats: str | Sequence[str] = FORMATS,
+    width: str = DEFAULT_WIDTH,
+    names: Sequence[str] = FIGURE_NAMES,
 ) -> dict[str, bytes]:
-    """The figures of :data:`FIGURE_NAMES` of one run, in each of ``formats``.
+    """The figures ``names`` (all of :data:`FIGURE_NAMES`) of one run, in each of ``formats``.
 
     Parameters
     ----------
@@ -457,12 +592,16 @@ def experiment_figures(
         last frame is the final shape.
     formats : str or sequence of str
         Out of :data:`FORMATS`.
+    width : {"double", "single"}
+        The column width drawn for (:data:`WIDTHS_IN`).
+    names : sequence of str
+        Out of :data:`FIGURE_NAMES`.
 
     Returns
     -------
     dict of str to bytes
         ``{"trajectory.png": ..., "trajectory.svg": ..., "shape.png": ..., ...}``: each figure
-        of :data:`FIGURE_NAMES` in each format, of the size :data:`FIGURE_SIZES_PX` gives.
+        of ``names`` in each format, of the size :data:`FIGURE_SIZES_PX` gives.
 
     Raises
     ------
@@ -471,6 +610,10 @@ def experiment_figures(
         is unknown.
     """
     chosen = _formats(formats)
+    _check_width(width)
+    unknown = [n for n in names if n not in FIGURE_NAMES]
+    if unknown or not names:
+        raise ValueError(f"names must be out of {', '.join(FIGURE_NAMES)}, got {list(names)}")
     trajectory = fit_from_document(fit)
     t_measured, tip_measured = measured_tips(track)
     rec, t_s, actuator = _reconstruction(reconstruction)
@@ -485,8 +628,14 @@ def experiment_figures(
         "sequence": lambda f: _draw_sequence(f, rec, t_s, diameter),
     }
     for name in FIGURE_NAMES:
-        files.update(_render(name, draws[name], chosen))
+        if name in names:
+            files.update(_render(name, draws[name], chosen, width))
     return files
+
+
+def _check_width(width: str) -> None:
+    if width not in WIDTHS_IN:
+        raise ValueError(f"width must be one of {', '.join(WIDTHS)}, got {width!r}")
 
 
 # -- across diameters -----------------------------------------------------------------------
@@ -611,15 +760,14 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
         figure,
         2,
         len(runs),
-        margins_px=(75, 20, 65, 55),
-        gaps_px=(80, 85),
+        margins_pt=(40, 8, 36, 28),
+        gaps_pt=(34 if _single(figure) else 44, 44),
         height_ratios=(1.2, 1.0),
     )
     trend = figure.add_subplot(grid[0, :])
     views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
-    palette = matplotlib.colormaps["tab10"]
     for k, (diameter, diameter_runs) in enumerate(runs):
-        colour = palette(k % 10)
+        colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
         volts = sorted({r.voltage_v for r in diameter_runs if r.voltage_v is not None})
         at = f" at {', '.join(f'{v:g}' for v in volts)} V" if volts else ""
         plural = "s" if len(diameter_runs) > 1 else ""
@@ -629,7 +777,7 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
                 run.tau_s,
                 run.displacement_mm,
                 color=colour,
-                linewidth=1.6,
+                linewidth=1.0,
                 label=label if j == 0 else "_nolegend_",
             )
             keep = _thin(len(run.measured_tau_s))
@@ -638,7 +786,7 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
                 run.measured_displacement_mm[keep],
                 linestyle="none",
                 marker=".",
-                markersize=3,
+                markersize=2,
                 color=colour,
                 alpha=0.5,
                 label="_nolegend_",
@@ -647,17 +795,17 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
                 run.final_backbone_mm[:, 0],
                 run.final_backbone_mm[:, 2],
                 color=colour,
-                linewidth=1.4,
+                linewidth=1.0,
             )
         rest = diameter_runs[0].rest_backbone_mm
-        views[k].plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=1.0)
-        views[k].set_title(f"{diameter:g} mm: final shape{plural}, rest in black")
+        views[k].plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=0.7)
+        views[k].set_title(f"{diameter:g} mm")
         views[k].set_xlabel("x (mm)")
         views[k].set_ylabel("z (mm)")
     trend.set_xlabel("time since onset τ (s)")
     trend.set_ylabel("tip displacement |Δp| (mm)")
     measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
-    trend.set_title("Fitted tip displacement per run" + (" (measured as dots)" if measured else ""))
+    trend.set_title("Fitted tip displacement per run" + (", measured as dots" if measured else ""))
     trend.legend(loc="lower right")
 
     # one scale for every diameter's view, so that their sizes compare: limits that span
@@ -673,24 +821,24 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
         axes.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
         axes.set_ylim(centre[1] - span[1] / 2, centre[1] + span[1] / 2)
         axes.set_aspect("equal", adjustable="box")
-    _title(
-        figure,
-        "Runs across diameters: tip displacement, and final shapes in front view (x–z)",
-    )
+    _title(figure, "Runs across diameters (rest shapes in black)")
 
 
 def comparison_figure(
-    runs_by_diameter: Mapping[float, Sequence[ComparisonRun]], fmt: str = "png"
+    runs_by_diameter: Mapping[float, Sequence[ComparisonRun]],
+    fmt: str = "png",
+    width: str = DEFAULT_WIDTH,
 ) -> bytes:
     """The comparison figure of ``GET /comparisons/figure.png``, of size
-    ``FIGURE_SIZES_PX["comparison"]``.
+    ``FIGURE_SIZES_PX[width]["comparison"]``.
 
     Parameters
     ----------
     runs_by_diameter : mapping of float to sequence of ComparisonRun
         Outer diameter (mm) → its runs; drawn in ascending diameter, coloured in the order of
-        matplotlib's ``tab10`` palette.
+        :data:`DIAMETER_COLOURS`.
     fmt : {"png", "svg"}
+    width : {"double", "single"}
 
     Returns
     -------
@@ -704,6 +852,7 @@ def comparison_figure(
     """
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    _check_width(width)
     if not runs_by_diameter:
         raise ValueError("no diameters to compare")
     runs = []
@@ -714,5 +863,5 @@ def comparison_figure(
         if not diameter_runs:
             raise ValueError(f"no runs for outer_diameter_mm = {d:g}")
         runs.append((d, list(diameter_runs)))
-    files = _render("comparison", lambda f: _draw_comparison(f, runs), (fmt,))
+    files = _render("comparison", lambda f: _draw_comparison(f, runs), (fmt,), width)
     return files[f"comparison.{fmt}"]

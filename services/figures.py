@@ -2,15 +2,40 @@
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 
 from sqlalchemy.orm import Session
 
 from pipeline import figures
-from services.experiments import Invalid, NotFound, _document, _latest_parameter_sets
+from services.experiments import Invalid, NotFound, _document, _latest_parameter_sets, result
 
 
-def comparison_figure_bytes(session: Session, diameters: list[float], fmt: str = "png") -> bytes:
+def experiment_figure(
+    session: Session, experiment_id: str, file_name: str, width: str = figures.DEFAULT_WIDTH
+) -> bytes:
+    """A figure of the experiment's newest run (``trajectory.png`` …) at a column ``width``.
+
+    The export stage stored the default width; another is drawn from the run's documents when
+    asked (a second or two: figures are not worth a cache of their own).
+    """
+    if width == figures.DEFAULT_WIDTH:
+        return result(session, experiment_id, file_name).data
+    name, fmt = file_name.rsplit(".", 1)
+    documents = {
+        key: json.loads(result(session, experiment_id, f"{key}.json").data)
+        for key in ("track", "fit", "reconstruction")
+    }
+    try:
+        drawn = figures.experiment_figures(**documents, formats=(fmt,), width=width, names=(name,))
+    except ValueError as e:
+        raise Invalid(str(e)) from None
+    return drawn[file_name]
+
+
+def comparison_figure_bytes(
+    session: Session, diameters: list[float], fmt: str = "png", width: str = "double"
+) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
     Every experiment counts once, with its newest run's parameter set; ``diameters`` empty
@@ -42,4 +67,7 @@ def comparison_figure_bytes(session: Session, diameters: list[float], fmt: str =
         raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")
     if not by_diameter:
         raise NotFound("no fitted runs to compare yet")
-    return figures.comparison_figure(by_diameter, fmt)
+    try:
+        return figures.comparison_figure(by_diameter, fmt, width)
+    except ValueError as e:  # a width the route let through
+        raise Invalid(str(e)) from None

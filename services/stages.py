@@ -126,7 +126,8 @@ def run_export(inputs: Mapping[str, Any], params: ExportParams, progress: Progre
         raise StageFailed(f"export: {e}") from None
 
 
-EXPORT = Stage("export", 2, ExportParams, EXPORT_INPUTS, EXPORT_OUTPUTS, run_export)
+# 3: print-ready figures (7.16 in at 300 dpi, pHYs, Okabe–Ito colours, text at 7 pt or more)
+EXPORT = Stage("export", 3, ExportParams, EXPORT_INPUTS, EXPORT_OUTPUTS, run_export)
 
 #: the job's stages, in order
 PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXPORT)

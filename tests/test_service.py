@@ -126,7 +126,7 @@ def test_record_and_figures_download_with_their_media_types(service):
     assert {topics[i]: n for i, n in counts.items()}["/side/image"] == frames
     links = server.client.get(f"/experiments/{experiment}").json()["links"]
     for name in FIGURE_NAMES:
-        size = FIGURE_SIZES_PX[name]
+        size = FIGURE_SIZES_PX["double"][name]
         png = server.client.get(links[f"figure {name}.png"].removeprefix("/api/v1"))
         assert png.headers["content-type"] == "image/png"
         image = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_COLOR)
@@ -134,6 +134,13 @@ def test_record_and_figures_download_with_their_media_types(service):
         svg = server.client.get(links[f"figure {name}.svg"].removeprefix("/api/v1"))
         assert svg.headers["content-type"].startswith("image/svg+xml")
         assert b"<svg" in svg.content[:2000]
+        single = server.client.get(
+            links[f"figure {name}.png"].removeprefix("/api/v1"), params={"width": "single"}
+        )
+        image = cv2.imdecode(np.frombuffer(single.content, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape[1::-1] == FIGURE_SIZES_PX["single"][name], name
+    wrong = server.client.get(f"/experiments/{experiment}/figures/shape.svg?width=a4")
+    assert wrong.status_code == 422 and "width" in wrong.text
     missing = server.client.get(f"/experiments/{experiment}/figures/nothing.png")
     assert missing.status_code == 404 and "trajectory.png" in missing.json()["detail"]
     both = server.client.get(
@@ -141,7 +148,10 @@ def test_record_and_figures_download_with_their_media_types(service):
     )
     assert both.status_code == 200 and both.headers["content-type"] == "image/png"
     image = cv2.imdecode(np.frombuffer(both.content, np.uint8), cv2.IMREAD_COLOR)
-    assert image.shape[1::-1] == FIGURE_SIZES_PX["comparison"]
+    assert image.shape[1::-1] == FIGURE_SIZES_PX["double"]["comparison"]
+    single = server.client.get("/comparisons/figure.png", params={"width": "single"})
+    image = cv2.imdecode(np.frombuffer(single.content, np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape[1::-1] == FIGURE_SIZES_PX["single"]["comparison"]
     one = server.client.get("/comparisons/figure.png", params={"outer_diameter_mm": 17})
     assert one.content != both.content
     unknown = server.client.get("/comparisons/figure.png", params={"outer_diameter_mm": 3})

@@ -7,10 +7,12 @@ import hashlib
 import json
 import os
 import re
+import struct
 import subprocess
 import sys
 import threading
 import xml.etree.ElementTree as ET
+import zlib
 from pathlib import Path
 
 import cv2
@@ -22,10 +24,20 @@ from pipeline.actuator import Actuator
 from pipeline.compare import run_summary
 from pipeline.figures import (
     AXIS_COLOURS,
+    DIAMETER_COLOURS,
+    DPI,
     FIGURE_NAMES,
+    FIGURE_SIZES_IN,
     FIGURE_SIZES_PT,
     FIGURE_SIZES_PX,
+    FINAL_COLOUR,
     FORMATS,
+    MEASURED_COLOUR,
+    MIN_FONT_PT,
+    OKABE_ITO,
+    REST_COLOUR,
+    WIDTHS,
+    WIDTHS_IN,
     ComparisonRun,
     comparison_figure,
     experiment_figures,
@@ -75,9 +87,9 @@ def example(folder: str, frames: int | None = None) -> tuple[dict, dict, dict]:
 
 
 @functools.cache
-def figures_of(folder: str) -> dict[str, bytes]:
+def figures_of(folder: str, width: str = "double") -> dict[str, bytes]:
     track, fit, rec = example(folder)
-    return experiment_figures(track=track, fit=fit, reconstruction=rec)
+    return experiment_figures(track=track, fit=fit, reconstruction=rec, width=width)
 
 
 def png_pixels(data: bytes) -> np.ndarray:
@@ -138,20 +150,94 @@ def test_every_figure_in_every_format():
     )
 
 
-@pytest.mark.parametrize("name", FIGURE_NAMES)
-def test_png_is_an_image_of_the_stated_size(name):
-    width, height = FIGURE_SIZES_PX[name]
-    assert png_pixels(figures_of("17mm")[f"{name}.png"]).shape == (height, width, 3)
+def png_dpi(data: bytes) -> tuple[float, float]:
+    """The dots per inch a PNG's ``pHYs`` chunk says (it must have one, in metres)."""
+    position = 8
+    while position < len(data):
+        (length,) = struct.unpack(">I", data[position : position + 4])
+        kind = data[position + 4 : position + 8]
+        body = data[position + 8 : position + 8 + length]
+        if kind == b"pHYs":
+            x, y, unit = struct.unpack(">IIB", body)
+            assert unit == 1, "pHYs not in metres"
+            crc = struct.unpack(">I", data[position + 8 + length : position + 12 + length])[0]
+            assert crc == zlib.crc32(kind + body)
+            return x * 0.0254, y * 0.0254
+        if kind == b"IDAT":
+            break  # pHYs must come before the image data
+        position += 12 + length
+    raise AssertionError("no pHYs chunk before IDAT")
 
 
+@pytest.mark.parametrize("width", WIDTHS)
 @pytest.mark.parametrize("name", FIGURE_NAMES)
-def test_svg_is_xml_of_the_stated_size(name):
-    root = ET.fromstring(figures_of("17mm")[f"{name}.svg"])
-    width, height = FIGURE_SIZES_PT[name]
+def test_png_is_an_image_of_the_stated_size_at_300_dpi(name, width):
+    data = figures_of("17mm", width)[f"{name}.png"]
+    w_px, h_px = FIGURE_SIZES_PX[width][name]
+    assert png_pixels(data).shape == (h_px, w_px, 3)
+    assert w_px == round(WIDTHS_IN[width] * 300)
+    assert png_dpi(data) == pytest.approx((300, 300), abs=0.01)
+    assert (w_px / DPI, h_px / DPI) == pytest.approx(FIGURE_SIZES_IN[width][name])
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+@pytest.mark.parametrize("name", FIGURE_NAMES)
+def test_svg_is_xml_of_the_stated_print_size(name, width):
+    root = ET.fromstring(figures_of("17mm", width)[f"{name}.svg"])
+    w_pt, h_pt = FIGURE_SIZES_PT[width][name]
     assert root.tag == f"{SVG}svg"
-    assert (root.get("width"), root.get("height")) == (f"{width:g}pt", f"{height:g}pt")
-    # 96 px per inch: a browser shows the SVG at the PNG's size in CSS pixels
-    assert (width * 96 / 72, height * 96 / 72) == FIGURE_SIZES_PX[name]
+    assert (root.get("width"), root.get("height")) == (f"{w_pt:g}pt", f"{h_pt:g}pt")
+    assert w_pt == pytest.approx(72 * WIDTHS_IN[width])
+
+
+def font_sizes_pt(svg: bytes) -> list[float]:
+    """Every text's size in an SVG figure: its user unit is the point (its viewBox is in pt)."""
+    root = ET.fromstring(svg)
+    assert root.get("viewBox").split()[2:] == [
+        f"{float(v):g}" for v in (root.get("width")[:-2], root.get("height")[:-2])
+    ]
+    sizes = []
+    for text in root.iter(f"{SVG}text"):
+        style = text.get("style", "")
+        match = re.search(r"font-size:\s*([\d.]+)px", style)
+        assert match, style
+        sizes.append(float(match[1]))
+    return sizes
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+def test_every_text_is_7_pt_or_more_at_print_size(width, comparison_runs):
+    svgs = {name: figures_of("17mm", width)[f"{name}.svg"] for name in FIGURE_NAMES}
+    svgs["comparison"] = comparison_figure(comparison_runs, "svg", width)
+    for name, svg in svgs.items():
+        sizes = font_sizes_pt(svg)
+        assert len(sizes) > 10, name
+        assert min(sizes) >= MIN_FONT_PT >= 7, (name, min(sizes))
+
+
+def svg_colours(svg: bytes) -> set[str]:
+    """Every stroke and fill colour an SVG figure draws with, lower-case ``#rrggbb``."""
+    return {c.decode().lower() for c in re.findall(rb"(?:stroke|fill):\s*(#[0-9a-fA-F]{6})", svg)}
+
+
+def grey(colour: str) -> bool:
+    return colour[1:3] == colour[3:5] == colour[5:7]
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+def test_colours_are_okabe_ito_or_greys(width, comparison_runs):
+    safe = {c.lower() for c in OKABE_ITO.values()}
+    svgs = {name: figures_of("17mm", width)[f"{name}.svg"] for name in ("trajectory", "shape")}
+    svgs["comparison"] = comparison_figure(comparison_runs, "svg", width)
+    for name, svg in svgs.items():
+        colours = {c for c in svg_colours(svg) if not grey(c)}
+        assert colours and colours <= safe, (name, colours - safe)
+    # the sequence's times: shades of viridis, a colour-blind-safe sequential map
+    viridis = matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3]
+    for colour in svg_colours(figures_of("17mm", width)["sequence.svg"]):
+        if not grey(colour):
+            rgb = np.array(matplotlib.colors.to_rgb(colour))
+            assert np.abs(viridis - rgb).max(axis=1).min() < 2.5 / 255, colour
 
 
 @pytest.mark.parametrize("name", FIGURE_NAMES)
@@ -169,9 +255,9 @@ def test_trajectory_draws_each_axis_in_its_colour():
         assert pixels_of(image, colour) > 1000, axis
 
 
-def test_shape_draws_rest_black_final_red_tips_blue():
+def test_shape_draws_rest_final_and_tips_each_in_its_colour():
     image = png_pixels(figures_of("17mm")["shape.png"])
-    for colour in ("black", "red", "blue"):
+    for colour in (REST_COLOUR, FINAL_COLOUR, MEASURED_COLOUR):
         assert pixels_of(image, colour) > 500, colour
 
 
@@ -334,14 +420,14 @@ def test_comparison_run_checks_its_shapes():
 
 
 def test_comparison_figure_of_the_stated_size_in_both_formats(comparison_runs):
-    width, height = FIGURE_SIZES_PX["comparison"]
+    width, height = FIGURE_SIZES_PX["double"]["comparison"]
     image = png_pixels(comparison_figure(comparison_runs))
     assert image.shape == (height, width, 3)
     assert colour_count(image) > 100
     svg = comparison_figure(comparison_runs, "svg")
     root = ET.fromstring(svg)
     assert (root.get("width"), root.get("height")) == tuple(
-        f"{v:g}pt" for v in FIGURE_SIZES_PT["comparison"]
+        f"{v:g}pt" for v in FIGURE_SIZES_PT["double"]["comparison"]
     )
     texts = svg_texts(svg)
     assert {"8.5 mm, 1 run at 1.5 V", "10.5 mm, 1 run at 1.5 V", "17 mm, 1 run at 1.5 V"} <= set(
@@ -355,9 +441,8 @@ def test_comparison_figure_of_the_stated_size_in_both_formats(comparison_runs):
 
 def test_comparison_figure_colours_by_diameter_and_changes_with_the_runs(comparison_runs):
     image = png_pixels(comparison_figure(comparison_runs))
-    palette = matplotlib.colormaps["tab10"]
     for k in range(len(comparison_runs)):
-        assert pixels_of(image, palette(k)) > 500, k
+        assert pixels_of(image, DIAMETER_COLOURS[k]) > 500, k
     fewer = {d: runs for d, runs in comparison_runs.items() if d != 10.5}
     assert not np.array_equal(png_pixels(comparison_figure(fewer)), image)
     assert comparison_figure(comparison_runs) == comparison_figure(
