@@ -10,8 +10,12 @@ camera's ``offset_s`` refers to (SPEC §5).
 Only where the container has no timestamp does a time come from elsewhere:
 
 - a raw elementary stream (MJPEG, MPEG-4 Part 2, H.264/HEVC Annex B, Y4M) has none at all,
-  so every time is ``index / fps`` with the rate the stream declares (FFmpeg assumes 25 fps
-  where it declares none); ``timestamps_source`` is then ``"frame-rate"``, as it is for a
+  so every time is ``index / fps`` with the rate the stream itself states: Y4M's header, or
+  an H.264 stream's sequence parameter set (its VUI timing information, which FFmpeg's raw
+  reader ignores for a 25 fps guess). A raw stream that states no rate (MJPEG, H.264 without
+  timing information, HEVC and MPEG-4 Part 2, whose headers are not read here) is refused,
+  asking for a container: a guessed rate would give wrong times, and velocities, that still
+  pass every quality gate. ``timestamps_source`` is then ``"frame-rate"``, as it is for a
   container none of whose frames after the first has a timestamp;
 - a frame of a container whose timestamp is missing or does not come after the previous
   frame's (MPEG-PS leaves the last frame without one; some muxers repeat a timestamp) is
@@ -40,6 +44,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -295,9 +300,12 @@ class _Decoder:
             if claimed is not None:
                 self.limits.check_frames(path, claimed, f"the container lists {claimed} frames")
             declared_fps = capture.get(cv2.CAP_PROP_FPS)
-            if not (math.isfinite(declared_fps) and declared_fps > 0):
-                declared_fps = 25.0  # FFmpeg's own assumption for a stream that declares none
-            timeline = _Timeline(declared_fps, raw=_is_raw_stream(head))
+            raw = _is_raw_stream(head)
+            if raw:
+                declared_fps = raw_stream_fps(path, head, declared_fps)
+            elif not (math.isfinite(declared_fps) and declared_fps > 0):
+                declared_fps = 25.0  # FFmpeg's own assumption; only untimed frames use it
+            timeline = _Timeline(declared_fps, raw=raw)
             first_shape: tuple[int, ...] | None = None
             while True:
                 if self.images or first_shape is None:
@@ -486,6 +494,154 @@ def _is_raw_stream(head: bytes) -> bool:
         if head.startswith(code) and len(head) > len(code):
             return head[len(code)] != _PROGRAM_STREAM_PACK
     return False
+
+
+#: bytes of a raw stream searched for its H.264 sequence parameter set
+SPS_SEARCH_BYTES = 1 << 16
+_ASK_FOR_A_CONTAINER = (
+    "give it in a container with its timestamps (MP4, MKV, AVI; e.g. "
+    "ffmpeg -framerate FPS -i IN -c copy OUT.mp4)"
+)
+
+
+def raw_stream_fps(path: Path, head: bytes, ffmpeg_fps: float) -> float:
+    """The frame rate a raw elementary stream states, fps; :class:`VideoError` if none.
+
+    Y4M states it in its header, which FFmpeg reads (``ffmpeg_fps``); H.264 in its sequence
+    parameter set's VUI timing information, which FFmpeg's raw reader ignores. No other raw
+    stream's rate is read: MJPEG has none, and FFmpeg's 25 fps for it is a guess.
+    """
+    if head.startswith(b"YUV4MPEG2"):
+        if math.isfinite(ffmpeg_fps) and ffmpeg_fps > 0:
+            return ffmpeg_fps
+        raise VideoError(path, f"a Y4M stream without a frame rate; {_ASK_FOR_A_CONTAINER}")
+    if head.startswith(b"\xff\xd8\xff"):
+        raise VideoError(path, f"a raw MJPEG stream states no frame rate; {_ASK_FOR_A_CONTAINER}")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(SPS_SEARCH_BYTES)
+    except OSError as e:
+        raise VideoError(path, f"cannot be read: {e.strerror}") from None
+    kind, fps = _annex_b_rate(data)
+    if fps is not None:
+        return fps
+    if kind == "h264":
+        reason = "a raw H.264 stream whose SPS states no frame rate (no VUI timing information)"
+    else:
+        reason = f"a raw {kind} elementary stream: its frame rate is not read"
+    raise VideoError(path, f"{reason}; {_ASK_FOR_A_CONTAINER}")
+
+
+def _annex_b_rate(data: bytes) -> tuple[str, float | None]:
+    """What an Annex B / MPEG start-code stream is, and the rate its H.264 SPS states.
+
+    >>> sps = "6764000cacd942847e5840000003004000001903c50a6580"  # x264's, at 50 fps
+    >>> _annex_b_rate(bytes.fromhex("00000001" + sps))
+    ('h264', 50.0)
+    """
+    # a 4-byte start code leaves its leading zero on the unit before: trailing zeros go
+    units = [u.rstrip(b"\x00") for u in re.split(b"\x00\x00\x01", data)]
+    units = [u for u in units if u]
+    first = units[0] if units else b""
+    # HEVC's NAL header: forbidden bit, 6-bit type, then a layer id and temporal id of 1
+    if len(first) > 1 and (first[0] >> 1) & 0x3F in (32, 33, 34, 35) and first[1] == 0x01:
+        return "HEVC", None
+    if first and first[0] & 0x80 == 0 and first[0] & 0x1F in (1, 5, 6, 7, 8, 9):
+        for unit in units:
+            if unit[0] & 0x1F == 7 and unit[0] & 0x80 == 0:
+                return "h264", h264_sps_fps(unit[1:])
+        return "h264", None
+    return "MPEG-4 Part 2 or MPEG-1/2", None
+
+
+class _Bits:
+    """An RBSP read bit by bit, with H.264's Exp-Golomb codes (ITU-T H.264 §9.1)."""
+
+    def __init__(self, rbsp: bytes) -> None:
+        self.value, self.left = int.from_bytes(rbsp, "big"), 8 * len(rbsp)
+
+    def u(self, n: int) -> int:
+        if n > self.left:
+            raise ValueError("SPS ends early")
+        self.left -= n
+        return (self.value >> self.left) & ((1 << n) - 1)
+
+    def ue(self) -> int:
+        zeros = 0
+        while self.u(1) == 0:
+            zeros += 1
+            if zeros > 31:
+                raise ValueError("bad Exp-Golomb code")
+        return (1 << zeros) - 1 + self.u(zeros)
+
+    def se(self) -> int:
+        k = self.ue()
+        return (k + 1) // 2 if k % 2 else -(k // 2)
+
+
+# profiles whose SPS carries chroma format, bit depths and scaling matrices (H.264 §7.3.2.1.1)
+_HIGH_PROFILES = {100, 110, 122, 244, 44, 83, 86, 118, 128, 138, 139, 134, 135}
+
+
+def h264_sps_fps(payload: bytes) -> float | None:
+    """The frame rate an H.264 SPS (its payload after the NAL header) states, fps, or None
+    when it has no VUI timing information or cannot be read.
+
+    fps = time_scale / (2 · num_units_in_tick): a tick is a field (H.264 §E.2.1).
+    """
+    rbsp = re.sub(b"\x00\x00\x03", b"\x00\x00", payload)  # emulation prevention
+    try:
+        bits = _Bits(rbsp)
+        profile = bits.u(8)
+        bits.u(16)  # constraint flags, level
+        bits.ue()  # seq_parameter_set_id
+        if profile in _HIGH_PROFILES:
+            chroma = bits.ue()
+            if chroma == 3:
+                bits.u(1)
+            bits.ue(), bits.ue(), bits.u(1)  # bit depths, qpprime_y_zero_transform_bypass
+            if bits.u(1):  # seq_scaling_matrix_present
+                for i in range(12 if chroma == 3 else 8):
+                    if bits.u(1):
+                        last = next_ = 8
+                        for _ in range(16 if i < 6 else 64):
+                            if next_:
+                                next_ = (last + bits.se() + 256) % 256
+                            last = next_ or last
+        bits.ue()  # log2_max_frame_num_minus4
+        order = bits.ue()
+        if order == 0:
+            bits.ue()
+        elif order == 1:
+            bits.u(1), bits.se(), bits.se()
+            for _ in range(bits.ue()):
+                bits.se()
+        bits.ue(), bits.u(1), bits.ue(), bits.ue()  # refs, gaps, width and height
+        if not bits.u(1):  # frame_mbs_only
+            bits.u(1)
+        bits.u(1)  # direct_8x8_inference
+        if bits.u(1):  # frame cropping
+            bits.ue(), bits.ue(), bits.ue(), bits.ue()
+        if not bits.u(1):  # vui_parameters_present
+            return None
+        if bits.u(1) and bits.u(8) == 255:  # aspect ratio, extended SAR
+            bits.u(32)
+        if bits.u(1):  # overscan
+            bits.u(1)
+        if bits.u(1):  # video signal type
+            bits.u(4)
+            if bits.u(1):
+                bits.u(24)
+        if bits.u(1):  # chroma sample location
+            bits.ue(), bits.ue()
+        if not bits.u(1):  # timing_info_present
+            return None
+        units, scale = bits.u(32), bits.u(32)
+    except ValueError:
+        return None
+    if units == 0 or scale == 0:
+        return None
+    return scale / (2 * units)
 
 
 def _is_iso_media(head: bytes) -> bool:

@@ -88,13 +88,90 @@ def test_frames_come_one_at_a_time(tmp_path):
     assert peak < 4 * frame_bytes  # a held frame or two, never the video
 
 
-def test_a_raw_stream_has_no_timestamps_and_is_timed_by_its_frame_rate(tmp_path):
-    # raw MJPEG stores no rate either: FFmpeg reads it at its default 25 fps
+def test_a_raw_stream_without_a_stated_rate_is_refused_asking_for_a_container(tmp_path):
+    # raw MJPEG stores no rate: FFmpeg would read it at a guessed 25 fps, whatever it was
     path = write_cv2(tmp_path / "run.mjpeg", "MJPG", 10)
-    info = probe_video(path)
-    assert info.timestamps_source == "frame-rate"
-    assert info.frame_count == 10 and info.fps == 25.0
-    np.testing.assert_allclose([f.t_s for f in read_frames(path)], np.arange(10) / 25.0)
+    with pytest.raises(VideoError, match=r"run\.mjpeg: a raw MJPEG stream states no frame rate"):
+        probe_video(path)
+    with pytest.raises(VideoError, match="in a container with its timestamps"):
+        next(read_frames(path))
+
+
+def write_raw_h264(path, fps: int, count: int = 12):
+    """A raw H.264 Annex B stream (no container) by x264, which states ``fps`` in its SPS."""
+    av = pytest.importorskip("av")
+    with av.open(str(path), "w", format="h264") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        for image in frames(count):
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+@pytest.mark.parametrize("fps", [50, 30, 12])
+def test_a_raw_h264_stream_is_timed_by_the_rate_its_sps_states(tmp_path, fps):
+    # FFmpeg's raw reader says 25 fps for each of them
+    path = write_raw_h264(tmp_path / "run.h264", fps)
+    assert cv2.VideoCapture(str(path), cv2.CAP_FFMPEG).get(cv2.CAP_PROP_FPS) == 25.0
+    info = probe_video(path, expected_size=[WIDTH, HEIGHT])
+    assert info.timestamps_source == "frame-rate" and info.fps == fps
+    np.testing.assert_allclose([f.t_s for f in read_frames(path)], np.arange(12) / fps)
+
+
+class BitWriter:
+    """Bits of an H.264 RBSP, with its Exp-Golomb codes, to build parameter sets with."""
+
+    def __init__(self) -> None:
+        self.bits = ""
+
+    def u(self, n: int, value: int) -> BitWriter:
+        self.bits += format(value, f"0{n}b") if n else ""
+        return self
+
+    def ue(self, value: int) -> BitWriter:
+        code = format(value + 1, "b")
+        self.bits += "0" * (len(code) - 1) + code
+        return self
+
+    def rbsp(self) -> bytes:
+        bits = self.bits + "1"  # rbsp_stop_one_bit, then zeros to a byte
+        bits += "0" * (-len(bits) % 8)
+        return int(bits, 2).to_bytes(len(bits) // 8, "big")
+
+
+def baseline_sps(timing: tuple[int, int] | None) -> bytes:
+    """A baseline-profile SPS of 160 × 128 px, with VUI timing (units, scale) if given."""
+    w = BitWriter().u(8, 66).u(8, 0).u(8, 30).ue(0)  # profile, constraints, level, id
+    w.ue(0).ue(0).ue(0)  # log2_max_frame_num − 4, POC type 0, log2_max_poc_lsb − 4
+    w.ue(1).u(1, 0).ue(9).ue(7)  # one reference frame, no gaps, 10 × 8 macroblocks
+    w.u(1, 1).u(1, 1).u(1, 0)  # frames only, direct 8×8, no cropping
+    w.u(1, timing is not None)
+    if timing is not None:
+        w.u(1, 0).u(1, 0).u(1, 0).u(1, 0)  # no SAR, overscan, signal type, chroma location
+        w.u(1, 1).u(32, timing[0]).u(32, timing[1]).u(1, 1)
+    return w.rbsp()
+
+
+def test_the_sps_rate_is_time_scale_over_two_ticks():
+    from services.video import h264_sps_fps
+
+    assert h264_sps_fps(baseline_sps((1001, 60000))) == pytest.approx(29.97, abs=0.001)
+    assert h264_sps_fps(baseline_sps((1, 50))) == 25.0
+    assert h264_sps_fps(baseline_sps(None)) is None
+    assert h264_sps_fps(baseline_sps((0, 50))) is None
+    assert h264_sps_fps(b"\x42") is None  # cut short: no rate, not an exception
+
+
+def test_a_raw_h264_stream_without_timing_is_refused(tmp_path):
+    # x264 always states a rate: a stream of its slices behind an SPS that states none
+    x264 = write_raw_h264(tmp_path / "x264.h264", 30).read_bytes()
+    path = tmp_path / "untimed.h264"
+    path.write_bytes(b"\x00\x00\x00\x01\x67" + baseline_sps(None) + x264)
+    with pytest.raises(VideoError, match=r"a raw H\.264 stream whose SPS states no frame rate"):
+        probe_video(path)
 
 
 def test_an_avi_is_timed_by_its_container(tmp_path):
