@@ -212,3 +212,36 @@ def look_at(
     return Camera(
         K=K, dist=np.zeros(5), R=R, t=-R @ eye, image_size=(w, h), name=name, offset_s=offset_s
     )
+
+
+def check_distances(cameras: Mapping[str, Camera]) -> None:
+    """Refuse cameras whose distance from the actuator says their ``t`` is not in millimetres.
+
+    The actuator is at the base frame's origin; a camera's optical centre is −Rᵀt, so its
+    distance is |t|, mm. A bench camera is some centimetres to metres away: nearer than
+    ``TOL.camera_min_distance_mm`` or farther than ``TOL.camera_max_distance_mm`` is a
+    calibration in other units (anipose writes whatever the board's square size was given in,
+    often metres). Call it on cameras in the base frame, after any ``base_frame`` is applied.
+
+    Raises
+    ------
+    CalibrationError
+        Naming the camera, its distance and the units asked for.
+
+    Examples
+    --------
+    >>> metres = look_at([0, -0.15, 0], [0, 0, 0], [0, 0, 1], focal_px=900, image_size=(640, 480))
+    >>> check_distances({"side": metres})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    pipeline.camera.CalibrationError: cameras.side: 0.15 mm from the actuator ... millimetres ...
+    """
+    low, high = TOL.camera_min_distance_mm, TOL.camera_max_distance_mm
+    for name, camera in cameras.items():
+        distance = float(np.linalg.norm(camera.centre_mm))
+        if not low <= distance <= high:
+            raise CalibrationError(
+                f"cameras.{name}: {distance:.3g} mm from the actuator (the base frame's "
+                f"origin), outside {low:g} mm – {high / 1000:g} m: give t in millimetres "
+                "(a calibration in metres needs t × 1000)"
+            )

@@ -83,6 +83,11 @@ class Tolerances:
     # a DLT solution whose homogeneous weight is below this (relative) is at infinity:
     # parallel rays, nothing to triangulate
     triangulation_min_weight: float = 1e-12
+    # a camera nearer the actuator (the base frame's origin) than the first or farther than
+    # the second is in other units: a lens 10 mm from a 17 mm spiral cannot see it whole,
+    # and 10 m is past any bench; a calibration in metres puts cameras 0.1–1 "mm" away
+    camera_min_distance_mm: float = 10.0
+    camera_max_distance_mm: float = 10_000.0
     # quality gates of a triangulated track (SPEC §6 `quality`)
     quality_max_rms_px: float = 2.0
     quality_max_lost_fraction: float = 0.10

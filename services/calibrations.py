@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from sqlalchemy.orm import Session
 
 from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
-from pipeline.camera import CalibrationError, Camera
+from pipeline.camera import CalibrationError, Camera, check_distances
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
 from services.metadata import check_in_front
@@ -339,6 +339,7 @@ def create_calibration(
         raise Invalid(f"calibration: {_named(str(e), names)}") from None
     try:  # the board's origin may put the base frame anywhere
         check_in_front(result.cameras)
+        check_distances(result.cameras)
     except CalibrationError as e:
         raise Invalid(f"calibration: {e}") from None
     report = {key: value for key, value in result.to_dict().items() if key != "cameras"}
@@ -367,6 +368,7 @@ def import_anipose(session: Session, toml_text: str, side: str, iso: str) -> Cal
     try:
         cameras = cameras_from_anipose_toml(toml_text, side=side, iso=iso)
         check_in_front(cameras)
+        check_distances(cameras)
     except CalibrationError as e:
         raise Invalid(f"anipose_toml: {e}") from None
     return _store(session, cameras, {"source": "anipose", "side": side, "iso": iso})

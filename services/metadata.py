@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
-from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
+from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera, check_distances
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Channel = Annotated[int, Field(ge=0, le=255)]
@@ -72,7 +72,9 @@ class CamerasModel(Strict):
     @model_validator(mode="after")
     def _valid(self) -> CamerasModel:
         try:
-            check_in_front(cameras_from_metadata(self.model_dump()))
+            cameras = cameras_from_metadata(self.model_dump())
+            check_in_front(cameras)
+            check_distances(cameras)
         except CalibrationError as e:
             raise ValueError(str(e)) from None
         return self

@@ -219,6 +219,11 @@ def split_recording(path: Path, topics: Mapping[str, str], store: BlobStore) -> 
         chosen = {
             camera: _find(found, topic, f"{camera}_topic") for camera, topic in topics.items()
         }
+        for camera, topic in chosen.items():  # here, where the upload part is the recording
+            try:
+                _decoder(topic)
+            except RecordingError as e:
+                raise RecordingError(f"{camera}_topic: {e}") from None
         blobs = {camera: store.writer() for camera in topics}
         with contextlib.ExitStack() as stack:
             for blob in blobs.values():
@@ -356,8 +361,17 @@ def read_images(path: Path) -> Iterator[EncodedImage]:
 
 
 def _decoder(topic: _Topic) -> Any:
+    """The topic's message decoder; a schema the libraries cannot parse is named as such, not
+    taken for a corrupt file (their errors are not one type either)."""
     for factory in (Ros2DecoderFactory(), ProtobufDecoderFactory()):
-        decode = factory.decoder_for(topic.channel.message_encoding, topic.schema)
+        try:
+            decode = factory.decoder_for(topic.channel.message_encoding, topic.schema)
+        except Exception as e:
+            encoding = topic.schema.encoding if topic.schema is not None else "no"
+            raise RecordingError(
+                f"topic {topic.channel.topic}: its schema {topic.kind} ({encoding}) cannot be "
+                f"read: {type(e).__name__}: {e}"
+            ) from None
         if decode is not None:
             return decode
     raise RecordingError(f"topic {topic.channel.topic}: no decoder for {topic.kind}")

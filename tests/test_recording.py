@@ -20,6 +20,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.reader import make_reader
+from mcap.writer import Writer as McapWriter
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
@@ -256,6 +257,40 @@ def test_uploads_that_are_not_a_usable_recording_are_refused(server, late_iso, s
     ]
     single = ros2_recording(tmp_path / "single.mcap", sorted(one_frame))
     refusal(post(server, single, metadata), 422, f"topic {TOPICS['iso']} has 1 frame(s)")
+
+
+def unreadable_schema_recording(path: Path, kept: list[tuple[int, str, bytes]]) -> Path:
+    """The recording's messages behind an image schema whose definition is not ROS 2's."""
+    with open(path, "wb") as f:
+        writer = McapWriter(f)
+        writer.start()
+        schema = writer.register_schema(
+            "sensor_msgs/msg/CompressedImage", "ros2msg", b"\xff\xfe not [a] msgdef\n"
+        )
+        channels = {
+            topic: writer.register_channel(topic, "cdr", schema) for topic in TOPICS.values()
+        }
+        for ns, topic, jpeg in kept:
+            writer.add_message(channels[topic], ns, jpeg, ns)
+        writer.finish()
+    return path
+
+
+def test_a_recording_whose_schema_cannot_be_read_is_refused_naming_the_schema(
+    server, late_iso, small, tmp_path
+):
+    _, kept = small
+    path = unreadable_schema_recording(tmp_path / "schema.mcap", kept)
+    response = post(server, path, recording_metadata(late_iso))
+    refusal(
+        response,
+        422,
+        f"recording: side_topic: topic {TOPICS['side']}: its schema "
+        "sensor_msgs/msg/CompressedImage (ros2msg) cannot be read",
+    )
+    assert "corrupt or truncated" not in response.json()["detail"]
+    with pytest.raises(RecordingError, match=r"iso_topic: .* cannot be read"):
+        split_recording(path, {"iso": TOPICS["iso"]}, BlobStore(tmp_path / "blobs"))
 
 
 def test_a_recording_needs_its_topics_and_no_videos_beside_it(server, late_iso, small):
