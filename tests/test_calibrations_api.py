@@ -4,6 +4,7 @@ and checked against the renderer's truth; the refusals; anipose import."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import zipfile
@@ -235,6 +236,17 @@ def test_anipose_import_round_trip(service, rig):
         np.testing.assert_allclose(imported[name].K, cameras[name].K)
         np.testing.assert_allclose(imported[name].R, cameras[name].R, atol=1e-9)
         np.testing.assert_allclose(imported[name].t, cameras[name].t, atol=1e-9)
+
+    # the same calibration in metres: cameras some centimetres "mm" from the actuator
+    in_metres = {
+        name: dataclasses.replace(camera, t=camera.t / 1000) for name, camera in cameras.items()
+    }
+    metres = server.client.post(
+        "/calibrations/anipose", json={"anipose_toml": anipose_toml(in_metres)}
+    )
+    assert metres.status_code == 422, metres.text
+    detail = metres.json()["detail"]
+    assert detail.startswith("anipose_toml: cameras.side: ") and "millimetres" in detail
 
     bad = server.client.post("/calibrations/anipose", json={"anipose_toml": "[cam_0\n"})
     assert bad.status_code == 422 and bad.json()["detail"].startswith("anipose_toml: ")

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import pytest
 import trimesh
 
@@ -178,6 +179,34 @@ def test_refusals_are_one_line_and_exit_2(server, run, tmp_path, case, message):
     assert result.returncode == 2, result.stderr
     assert len(result.stderr.splitlines()) == 1 and message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_uploads_refused_at_once_name_the_part_and_the_cause(server, run, tmp_path):
+    _, folder = run
+    metadata = json.loads((folder / "metadata.json").read_text())
+    for camera in metadata["cameras"].values():  # an anipose calibration in metres
+        camera["t"] = [v / 1000 for v in camera["t"]]
+    (tmp_path / "metres.json").write_text(json.dumps(metadata))
+    with Client(server.url, server.token) as client:
+        with pytest.raises(HelixlabError) as metres:
+            client.submit(folder / "side.mp4", folder / "iso.mp4", tmp_path / "metres.json")
+        assert metres.value.status == 422
+        assert "cameras.side" in metres.value.detail and "millimetres" in metres.value.detail
+
+        capture, images = cv2.VideoCapture(str(folder / "side.mp4")), []
+        while (frame := capture.read())[0]:
+            images.append(frame[1])
+        capture.release()
+        writer = cv2.VideoWriter(
+            str(tmp_path / "side.mjpeg"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240)
+        )
+        for image in images:
+            writer.write(image)
+        writer.release()
+        with pytest.raises(HelixlabError) as raw:
+            client.submit(tmp_path / "side.mjpeg", folder / "iso.mp4", folder / "metadata.json")
+        assert raw.value.status == 422
+        assert raw.value.detail.startswith("side: a raw MJPEG stream states no frame rate")
 
 
 def test_the_client_imports_without_numpy_or_opencv():
