@@ -42,15 +42,20 @@ def run(tmp_path_factory) -> Path:
     return synth(tmp_path_factory.mktemp("limits") / "run", 17.0, 1.5, "--duration-s", "2")
 
 
-def raw_mjpeg(video: Path) -> bytes:
-    """The video's frames as a raw MJPEG stream: JPEGs back to back, no frame count anywhere."""
+def raw_y4m(video: Path) -> bytes:
+    """The video's frames as a raw Y4M stream: a header with the size and rate, then the
+    frames back to back, no frame count anywhere."""
     capture = cv2.VideoCapture(str(video))
-    stream = []
+    width, height = (
+        int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+        int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+    )
+    stream = [f"YUV4MPEG2 W{width} H{height} F30:1 Ip A1:1 C420jpeg\n".encode()]
     while True:
         ok, image = capture.read()
         if not ok:
             break
-        stream.append(cv2.imencode(".jpg", image)[1].tobytes())
+        stream.append(b"FRAME\n" + cv2.cvtColor(image, cv2.COLOR_BGR2YUV_I420).tobytes())
     capture.release()
     return b"".join(stream)
 
@@ -179,8 +184,8 @@ def test_frames_past_the_limit_are_refused_from_the_count_or_as_they_decode(
     monkeypatch.setenv("HELIXLAB_MAX_VIDEO_FRAMES", "30")
     with pytest.raises(VideoError, match="the container lists 60 frames, more than the 30"):
         probe_video(run / "side.mp4")
-    stream = tmp_path / "side.mjpeg"
-    stream.write_bytes(raw_mjpeg(run / "side.mp4"))
+    stream = tmp_path / "side.y4m"
+    stream.write_bytes(raw_y4m(run / "side.mp4"))
     read = []
     with pytest.raises(VideoError, match="frame 31 decodes, more than the 30 frames"):
         for frame in read_frames(stream):
@@ -226,8 +231,8 @@ def test_frames_per_video(run, tmp_path):
         side, iso = (run / "side.mp4").read_bytes(), (run / "iso.mp4").read_bytes()
         detail = refused(post(server, side, iso, metadata), 422, "HELIXLAB_MAX_VIDEO_FRAMES")
         assert "the container lists 60 frames" in detail
-        # a raw MJPEG stream lists no count: the upload's two frames pass, the job fails
-        streams = [raw_mjpeg(run / f"{camera}.mp4") for camera in ("side", "iso")]
+        # a raw Y4M stream lists no count: the upload's two frames pass, the job fails
+        streams = [raw_y4m(run / f"{camera}.mp4") for camera in ("side", "iso")]
         posted = post(server, *streams, metadata)
         assert posted.status_code == 202, posted.text
         job = server.wait(posted.json()["job_id"], timeout=120)
