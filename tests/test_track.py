@@ -59,7 +59,10 @@ def track(folder: Path, side: str = "side.mp4", iso: str = "iso.mp4") -> dict:
         "--out",
         out,
     )
-    assert result.returncode == 0, result.stderr
+    # 3: written, but the quality gates failed; the tests that need them passed say so
+    assert result.returncode in (0, 3), result.stderr
+    quality = json.loads((out / "track.json").read_text())["quality"]
+    assert (result.returncode == 0) == quality["passed"], quality
     return json.loads((out / "track.json").read_text())
 
 
