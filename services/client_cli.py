@@ -10,11 +10,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.files import InputError
-
 EXIT_JOB_FAILED = 1
 #: the job succeeded but its track failed the quality gates (the same as ``helixlab track``)
 EXIT_QUALITY_FAILED = 3
+
+
+class Refused(ValueError):
+    """Bad input or a refusal of the service: ``helixlab``'s one line on stderr, exit 2.
+
+    A ValueError, which the command line reports as it does ``services.files.InputError``;
+    not that class itself, whose module loads numpy, so that ``helixlab --help`` stays quick.
+    """
 
 
 def _client(args: argparse.Namespace):
@@ -24,9 +30,9 @@ def _client(args: argparse.Namespace):
     url = args.url or os.environ.get("HELIXLAB_URL")
     token = args.token or os.environ.get("HELIXLAB_TOKEN")
     if not url:
-        raise InputError("no service: --url URL or HELIXLAB_URL")
+        raise Refused("no service: --url URL or HELIXLAB_URL")
     if not token:
-        raise InputError("no token: --token T or HELIXLAB_TOKEN (helixlab token create)")
+        raise Refused("no token: --token T or HELIXLAB_TOKEN (helixlab token create)")
     return Client(url, token)
 
 
@@ -63,16 +69,16 @@ def run_submit(args: argparse.Namespace) -> int:
 
     videos = args.side is not None or args.iso is not None
     if videos == (args.recording is not None) or (videos and None in (args.side, args.iso)):
-        raise InputError("give --side and --iso (two videos) or --recording (one MCAP)")
+        raise Refused("give --side and --iso (two videos) or --recording (one MCAP)")
     for part, path in (("side", args.side), ("iso", args.iso), ("recording", args.recording)):
         if path is not None and not path.is_file():
-            raise InputError(f"{part} {path}: no such file")
+            raise Refused(f"{part} {path}: no such file")
     try:
         metadata = json.loads(args.metadata.read_text(encoding="utf-8"))
     except OSError as e:
-        raise InputError(f"cannot read metadata {args.metadata}: {e.strerror}") from None
+        raise Refused(f"cannot read metadata {args.metadata}: {e.strerror}") from None
     except ValueError as e:
-        raise InputError(f"metadata {args.metadata} is not valid JSON: {e}") from None
+        raise Refused(f"metadata {args.metadata} is not valid JSON: {e}") from None
     with _client(args) as client:
         try:
             submitted = client.submit(
@@ -111,7 +117,7 @@ def run_submit(args: argparse.Namespace) -> int:
                 return EXIT_QUALITY_FAILED
             return 0
         except HelixlabError as e:
-            raise InputError(str(e)) from None
+            raise Refused(str(e)) from None
 
 
 def run_get(args: argparse.Namespace) -> int:
@@ -122,9 +128,9 @@ def run_get(args: argparse.Namespace) -> int:
         try:
             written = client.get_all(args.experiment, args.out)
         except HelixlabError as e:
-            raise InputError(str(e)) from None
+            raise Refused(str(e)) from None
         except OSError as e:
-            raise InputError(f"cannot write to {args.out}: {e.strerror}") from None
+            raise Refused(f"cannot write to {args.out}: {e.strerror}") from None
     for path in written.values():
         print(path)
     return 0
