@@ -18,7 +18,7 @@ a JSON round trip:
 Across diameters (:func:`comparison_figure`, ``GET /comparisons/figure.png``): the fitted tip
 displacement |Δp| (mm) against the time since the onset (s), one line per run and one colour
 per diameter, over the final shapes of each diameter's runs in front view, side by side on
-one scale.
+one scale; a footnote under them may list the runs left out (the caller's lines).
 
 The figures are drawn on :class:`matplotlib.figure.Figure` with an explicit
 :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`, never through pyplot. matplotlib's
@@ -45,6 +45,7 @@ from __future__ import annotations
 import io
 import math
 import struct
+import textwrap
 import threading
 import zlib
 from collections.abc import Callable, Mapping, Sequence
@@ -105,6 +106,14 @@ FIGURE_SIZES_PX = {
     width: {name: (round(w * DPI), round(h * DPI)) for name, (w, h) in sizes.items()}
     for width, sizes in FIGURE_SIZES_IN.items()
 }
+
+#: the comparison figure's footnote: its most lines, their font size and the height each
+#: line takes (points), and a character's mean width (em) to wrap them by; eight lines keep
+#: more than half of the double-column figure for the plots
+FOOTNOTE_MAX_LINES = 8
+FOOTNOTE_FONT_SIZE = 7.0
+FOOTNOTE_LINE_PT = 8.5
+FOOTNOTE_CHAR_EM = 0.55
 
 #: width and height of each figure's SVG, points (1/72 inch)
 FIGURE_SIZES_PT = {
@@ -755,15 +764,33 @@ class ComparisonRun:
         )
 
 
-def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[ComparisonRun]]]) -> None:
+def _draw_comparison(
+    figure: Figure, runs: list[tuple[float, Sequence[ComparisonRun]]], footnote: Sequence[str]
+) -> None:
+    # the footnote's lines, wrapped to the figure's width, take room from the plots below the
+    # x axis' label
+    width_pt, height_pt = _size_pt(figure)
+    columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
+    lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
+    note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
     grid = _grid(
         figure,
         2,
         len(runs),
-        margins_pt=(40, 8, 36, 28),
+        margins_pt=(40, 8, 36, 28 + note_pt),
         gaps_pt=(34 if _single(figure) else 44, 44),
         height_ratios=(1.2, 1.0),
     )
+    if lines:
+        figure.text(
+            8 / width_pt,
+            4 / height_pt,
+            "\n".join(lines),
+            fontsize=FOOTNOTE_FONT_SIZE,
+            linespacing=1.2,
+            color=NEUTRAL_COLOUR,
+            verticalalignment="bottom",
+        )
     trend = figure.add_subplot(grid[0, :])
     views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
     for k, (diameter, diameter_runs) in enumerate(runs):
@@ -827,6 +854,7 @@ def _draw_comparison(figure: Figure, runs: list[tuple[float, Sequence[Comparison
 def comparison_figure(
     runs_by_diameter: Mapping[float, Sequence[ComparisonRun]],
     fmt: str = "png",
+    footnote: Sequence[str] = (),
     width: str = DEFAULT_WIDTH,
 ) -> bytes:
     """The comparison figure of ``GET /comparisons/figure.png``, of size
@@ -838,6 +866,9 @@ def comparison_figure(
         Outer diameter (mm) → its runs; drawn in ascending diameter, coloured in the order of
         :data:`DIAMETER_COLOURS`.
     fmt : {"png", "svg"}
+    footnote : sequence of str
+        Lines written under the plots (the runs left out, say), at most
+        :data:`FOOTNOTE_MAX_LINES`, wrapped to the width; the plots give up the room they take.
     width : {"double", "single"}
 
     Returns
@@ -847,12 +878,16 @@ def comparison_figure(
     Raises
     ------
     ValueError
-        If there are no diameters, a diameter is not positive and finite or has no runs, or
-        the format is unknown.
+        If there are no diameters, a diameter is not positive and finite or has no runs, the
+        format is unknown, or the footnote is not a sequence of at most
+        :data:`FOOTNOTE_MAX_LINES` strings.
     """
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {', '.join(FORMATS)}, got {fmt!r}")
     _check_width(width)
+    footnote = list(footnote)
+    if len(footnote) > FOOTNOTE_MAX_LINES or not all(isinstance(x, str) for x in footnote):
+        raise ValueError(f"footnote must be at most {FOOTNOTE_MAX_LINES} strings")
     if not runs_by_diameter:
         raise ValueError("no diameters to compare")
     runs = []
@@ -863,5 +898,5 @@ def comparison_figure(
         if not diameter_runs:
             raise ValueError(f"no runs for outer_diameter_mm = {d:g}")
         runs.append((d, list(diameter_runs)))
-    files = _render("comparison", lambda f: _draw_comparison(f, runs), (fmt,), width)
+    files = _render("comparison", lambda f: _draw_comparison(f, runs, footnote), (fmt,), width)
     return files[f"comparison.{fmt}"]

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.metadata import parse_metadata
+from services.metadata import cameras_in_base_frame, parse_metadata
 
 HELIXLAB = Path(sys.executable).with_name("helixlab")
 FPS = 20
@@ -122,6 +122,12 @@ def test_a_raw_stream_stating_no_rate_is_one_line_asking_for_a_container(run, tm
     assert "container" in line and not (tmp_path / "out").exists()
 
 
+def placed(text: bytes) -> dict:
+    """The metadata's cameras in the base frame, as a run takes them (and checks them)."""
+    metadata = parse_metadata(text)
+    return cameras_in_base_frame(metadata, metadata.cameras.model_dump())[0]
+
+
 def metres(metadata: dict) -> dict:
     """The metadata as an anipose calibration in metres would give it."""
     for camera in metadata["cameras"].values():
@@ -132,7 +138,7 @@ def metres(metadata: dict) -> dict:
 def test_cameras_in_metres_are_refused_asking_for_millimetres(run, tmp_path):
     metadata = metres(json.loads((run / "metadata.json").read_text()))
     with pytest.raises(ValueError, match=r"cameras\.side: 0\.0\d+ mm from the actuator"):
-        parse_metadata(json.dumps(metadata).encode())
+        placed(json.dumps(metadata).encode())
     (tmp_path / "metres.json").write_text(json.dumps(metadata))
     result = track(
         run, run / "side.mp4", run / "iso.mp4", tmp_path / "out", tmp_path / "metres.json"
@@ -151,6 +157,6 @@ def test_the_distance_bounds(run, distance_mm, refused):
     text = json.dumps(metadata).encode()
     if refused:
         with pytest.raises(ValueError, match="give t in millimetres"):
-            parse_metadata(text)
+            placed(text)
     else:
-        parse_metadata(text)
+        placed(text)
