@@ -285,21 +285,38 @@ def test_anipose_import_round_trip(service, rig):
         np.testing.assert_allclose(imported[name].R, cameras[name].R, atol=1e-9)
         np.testing.assert_allclose(imported[name].t, cameras[name].t, atol=1e-9)
 
-    # the same calibration in metres: cameras some centimetres "mm" from the actuator
-    in_metres = {
-        name: dataclasses.replace(camera, t=camera.t / 1000) for name, camera in cameras.items()
-    }
-    metres = server.client.post(
-        "/calibrations/anipose", json={"anipose_toml": anipose_toml(in_metres)}
-    )
-    assert metres.status_code == 422, metres.text
-    detail = metres.json()["detail"]
-    assert detail.startswith("anipose_toml: cameras.side: ") and "millimetres" in detail
-
     bad = server.client.post("/calibrations/anipose", json={"anipose_toml": "[cam_0\n"})
     assert bad.status_code == 422 and bad.json()["detail"].startswith("anipose_toml: ")
     unnamed = server.client.post("/calibrations/anipose", json={"side": "cam_0"})
     assert unnamed.status_code == 422 and "anipose_toml" in unnamed.json()["detail"]
+
+
+def test_an_anipose_file_in_metres_is_refused_once_placed(service, rig):
+    server, folder = service
+    cameras, _, _ = rig
+    # the run's cameras in metres: some hundredths of a "mm" from the actuator
+    in_metres = {
+        name: dataclasses.replace(camera, t=camera.t / 1000) for name, camera in cameras.items()
+    }
+    text = anipose_toml(in_metres)
+    identity = {"R": np.eye(3).tolist(), "t_mm": [0.0, 0.0, 0.0]}
+    placed = server.client.post(
+        "/calibrations/anipose", json={"anipose_toml": text, "base_frame": identity}
+    )
+    assert placed.status_code == 422, placed.text
+    detail = placed.json()["detail"]
+    assert detail.startswith("base_frame: placed by it, cameras.side: ") and "millimetres" in detail
+
+    # without a base frame the file's world is its own: the run that places it is refused
+    imported = server.client.post("/calibrations/anipose", json={"anipose_toml": text})
+    assert imported.status_code == 201, imported.text
+    metadata = json.loads((folder / "metadata.json").read_text())
+    del metadata["cameras"]
+    metadata["calibration_id"] = imported.json()["calibration_id"]
+    metadata["base_frame"] = identity
+    run = server.post_experiment(folder, metadata=json.dumps(metadata))
+    assert run.status_code == 422, run.text
+    assert "cameras.side: " in run.json()["detail"] and "millimetres" in run.json()["detail"]
 
 
 def test_openapi_documents_the_calibration_routes(service):
