@@ -88,9 +88,88 @@ class Tolerances:
     # and 10 m is past any bench; a calibration in metres puts cameras 0.1–1 "mm" away
     camera_min_distance_mm: float = 10.0
     camera_max_distance_mm: float = 10_000.0
-    # quality gates of a triangulated track (SPEC §6 `quality`)
+    # quality gates of a triangulated track (SPEC §6 `quality`), which decide what enters
+    # the science. The reprojection gate scales with the image: a fraction of the strip's
+    # width at the tip's rest in pixels (25–30 px at 640×480 for the paper's spirals, twice
+    # that at 1280×720), per method. Marker: a centroid is good to 0.1–0.3 px, a third of a
+    # pixel through a codec, so 0.08 of the width (2 px at 640×480) leaves several times the
+    # noise and still fails a marker captured by a same-coloured lead (rays tens of px
+    # apart). Markerless: surfaces tracked within 1 % of the diameter reproject at 2.1–2.4 px
+    # on blurred, flickering or shiny footage at 640×480 (issue 10); 0.16 of the width
+    # (4 px) passes them, while a 2 % error (the target's limit) is 8–9 px of disagreement
+    quality_rms_strip_fraction_marker: float = 0.08
+    quality_rms_strip_fraction_markerless: float = 0.16
+    # never below this, px: under a pixel the gate would measure the codec, not the tracker
+    quality_rms_floor_px: float = 1.0
+    # the fixed gate, px, where the image scale is not known (no actuator given)
     quality_max_rms_px: float = 2.0
-    quality_max_lost_fraction: float = 0.10
+    # issue 10's target for lost frames
+    quality_max_lost_fraction: float = 0.05
+    # the rig's sanity check: the track's first found tip may be this fraction of the outer
+    # diameter (in pixels, at the rest tip) from where the rig puts the tip at rest. A strip
+    # sagging a millimetre or two under its own weight stays well inside (6–12 % of 17 mm);
+    # cameras in another world frame, or a base frame off by several millimetres, do not
+    quality_rest_max_fraction_of_diameter: float = 0.25
+
+    # -- calibration refinement (pipeline.refine) --------------------------------------------
+    # σ of a tracked tip pixel, px: the marker tracker's 0.2–0.3 px, the markerless one's
+    # 0.5–1 px; every residual is divided by its σ so that pixels, millimetres and priors
+    # weigh alike
+    refine_pixel_sigma_px: float = 0.5
+    # robust loss on the pixel residuals (in σ), not on the priors: Cauchy is quadratic
+    # within f_scale σ and its pull fades beyond, so a stretch of frames the tracker got
+    # wrong does not drag the cameras (soft L1, whose pull stays, took a correct calibration
+    # to its bounds around a quarter of the frames on a far blob)
+    refine_loss: str = "cauchy"
+    refine_loss_scale: float = 3.0
+    # the tip at rest triangulates to the rest geometry within this, mm: x and y are the cut
+    # spiral's and the clamp's (a tenth of a millimetre); z is loose, since a real strip sags
+    # under its own weight at rest (the paper's Fig. 13: a millimetre or so)
+    refine_rest_sigma_xy_mm: float = 0.1
+    refine_rest_sigma_z_mm: float = 1.0
+    # clicked clamp pixels (SPEC §5 base_points_px) are good to a couple of pixels, and the
+    # clamp centre is the origin to a couple of tenths of a millimetre
+    refine_click_sigma_px: float = 2.0
+    refine_clamp_sigma_mm: float = 0.2
+    # the weak prior on each camera parameter: a few times what a decent checkerboard
+    # calibration gets wrong (0.3°, 0.15 mm, 0.4 %), so the run, not the prior, decides
+    # wherever it can; the prior only fixes what reprojection cannot see (the whole rig
+    # turned, shifted or scaled)
+    refine_prior_rotation_deg: float = 1.0
+    refine_prior_translation_mm: float = 1.0
+    refine_prior_focal: float = 0.02
+    # bounds on the changes: past these the calibration is not slightly wrong but wrong, and
+    # the rig wants calibrating again (or base_frame / base_points_px), not refining
+    refine_max_rotation_deg: float = 3.0
+    refine_max_translation_mm: float = 3.0
+    refine_max_focal: float = 0.05
+    # a focal length is refined only when the run determines it to this (1σ, relative) with
+    # the poses marginalised: otherwise it trades against the camera's distance and the
+    # fit moves it along noise
+    refine_focal_max_sigma: float = 0.002
+    # a direction of the cameras' parameters is determined by the run when its information
+    # is this many times the prior's (its σ a third of the prior's or better); the
+    # refinement is applied only when the relative pose's 5 directions (and each freed
+    # focal's) are
+    refine_min_information: float = 9.0
+    # the prior on the directions the run does not determine is this many times the weak
+    # prior's information: they stay where the given cameras put them
+    refine_hold_weight: float = 1e4
+    # applied only when the reprojection RMS improves by this much, px, and this fraction:
+    # on a right calibration the fit of the noise takes off a few hundredths of a pixel
+    refine_min_gain_px: float = 0.2
+    refine_min_gain: float = 0.2
+    # a frame whose reprojection error stays over this with the refined cameras (6 σ of a
+    # tracked pixel) is one the tracker got wrong; past this share of such frames the
+    # refinement is not applied, so that the reprojection gate still sees them
+    refine_outlier_px: float = 3.0
+    refine_max_outlier_fraction: float = 0.02
+    # frames needed, at rest and in all; frames used at most (evenly spaced over the motion;
+    # more add nothing but time)
+    refine_min_frames: int = 20
+    refine_min_rest_frames: int = 5
+    refine_max_frames: int = 400
+    refine_max_evaluations: int = 200
 
     # -- tracking --------------------------------------------------------------------------
     # marker: half-size of the search window around the predicted position once locked on,
@@ -154,10 +233,12 @@ class Tolerances:
     template_window_px: int = 32
 
     # -- placing the rig (SPEC §5 base_points_px) ------------------------------------------
-    # a point clicked in both views by hand is good to a pixel or two, a calibration to about
-    # one; when the 3D point nearest both rays reprojects further than this from either
-    # click, the two clicks are of different points (or in swapped views)
-    base_points_max_reprojection_px: float = 5.0
+    # a point clicked in both views by hand is good to a pixel or two, but a slightly wrong
+    # calibration (0.3°, 0.15 mm, 0.4 % of focal: what the triangulate stage's refinement is
+    # for) makes the rays of one point miss each other by 5–15 px at 640×480; when the 3D
+    # point nearest both rays reprojects further than this from either click, the two clicks
+    # are of different points (or in swapped views), which are 100 px and more apart
+    base_points_max_reprojection_px: float = 25.0
     # clamp and tip nearer each other than this share of the actuator's rest-tip distance
     # are one point clicked twice
     base_points_min_span: float = 0.02

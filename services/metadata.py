@@ -414,7 +414,16 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
         },
         "triangulate": {
             "cameras": cameras,
+            "actuator": actuator,
+            "method": tracking.method,
             "iso_offset_s": None if iso_offset is None else float(iso_offset),
+            # the clicked clamp pins the refinement's placement (pixels are the same in any
+            # world frame, so the clicks hold for the cameras moved into the base frame)
+            "base_points_px": (
+                None
+                if metadata.base_points_px is None
+                else metadata.base_points_px.model_dump(mode="json")
+            ),
         },
         "fit": {"voltage_v": metadata.voltage_v, "onset_s": metadata.onset_s},
         "reconstruct": {"actuator": actuator, **metadata.reconstruct.model_dump()},
