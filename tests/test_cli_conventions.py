@@ -162,8 +162,8 @@ def test_synth_draws_a_bar_on_a_terminal_only(run):
 def test_track_exits_3_when_the_gates_fail_and_writes_its_outputs(run, tmp_path):
     folder, _ = run
     metadata = json.loads((folder / "metadata.json").read_text())
-    # the iso camera 3 mm from where it was: the rays miss each other by pixels
-    metadata["cameras"]["iso"]["t"][0] += 3.0
+    # the iso camera 10 mm from where it was: tens of pixels, more than the run can refine away
+    metadata["cameras"]["iso"]["t"][0] += 10.0
     (tmp_path / "moved.json").write_text(json.dumps(metadata))
     code, stdout, terminal = on_a_terminal(
         "track",

@@ -23,8 +23,9 @@ def run(tmp_path_factory):
     metadata = json.loads((folder / "metadata.json").read_text())
     metadata["label"] = "17mm run 3/ok?"
     (folder / "metadata.json").write_text(json.dumps(metadata))
-    # the iso camera 3 mm off where it was: the track fails the reprojection gate
-    metadata["cameras"]["iso"]["t"][0] += 3.0
+    # the iso camera 10 mm off where it was: the track fails the reprojection gate (tens of
+    # pixels, more than the run can refine away)
+    metadata["cameras"]["iso"]["t"][0] += 10.0
     (root / "moved-camera.json").write_text(json.dumps(metadata))
     # a marker colour nothing in the videos has: no tip anywhere, the fit cannot be made
     metadata = json.loads((folder / "metadata.json").read_text())
