@@ -1,4 +1,4 @@
-"""The REST API of SPEC §6: thin routes over ``services``; every error is JSON ``detail``."""
+"""The REST API of docs/rest.md: thin routes over ``services``; every error is JSON ``detail``."""
 
 from __future__ import annotations
 
@@ -50,6 +50,7 @@ from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
 from services.figures import comparison_figure_bytes, experiment_figure
+from services.metadata import json_schema as metadata_json_schema
 from services.previews import first_frame_png
 from services.uploads import UploadError, read_multipart
 
@@ -73,6 +74,10 @@ IncludeFailed = Annotated[
     ),
 ]
 RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
+METADATA_SCHEMA_TYPE = "application/schema+json"
+ExperimentId = Annotated[str, Path(description="the experiment's id (from POST /experiments)")]
+JobId = Annotated[str, Path(description="the job's id (from a post, its Location header)")]
+Format = Annotated[str, Query(pattern="^(json|csv)$", description="json, or csv for a table")]
 
 
 def _json(artifact) -> Response:
@@ -113,6 +118,18 @@ def health(services: ServicesDep) -> JSONResponse:
     )
 
 
+@router.get(
+    "/schemas/metadata.json",
+    tags=["service"],
+    response_class=Response,
+    responses={200: {"content": {METADATA_SCHEMA_TYPE: {"schema": {"type": "object"}}}}},
+)
+def get_metadata_schema() -> Response:
+    """The upload's ``metadata`` as a JSON Schema (draft 2020-12) with two examples; no token
+    needed (like ``/openapi.json``), so an editor can fetch it by its URL."""
+    return JSONResponse(metadata_json_schema(), media_type=METADATA_SCHEMA_TYPE)
+
+
 @router.post(
     "/experiments",
     status_code=202,
@@ -126,7 +143,14 @@ async def post_experiment(
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            max_length=200,
+            description="a key of the client's: the same key again answers with the first "
+            "post's experiment and job instead of a new one",
+        ),
+    ] = None,
 ) -> JSONResponse:
     """Upload the side and iso videos, or one MCAP recording of both, with their metadata
     (multipart); queue the job."""
@@ -196,9 +220,13 @@ async def post_preview(request: Request, services: ServicesDep, _token: WriteTok
 def get_experiments(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    voltage_v: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    label: Annotated[str | None, Query(max_length=500)] = None,
+    outer_diameter_mm: Annotated[
+        float | None, Query(allow_inf_nan=False, description="only this outer diameter, mm")
+    ] = None,
+    voltage_v: Annotated[
+        float | None, Query(allow_inf_nan=False, description="only this step voltage, V")
+    ] = None,
+    label: Annotated[str | None, Query(max_length=500, description="only this label")] = None,
 ) -> list[dict[str, Any]]:
     """Experiments, filtered by diameter, voltage or label."""
     experiments = ex.list_experiments(session, outer_diameter_mm, voltage_v, label)
@@ -212,7 +240,7 @@ def get_experiments(
     tags=["experiments"],
     responses=READ_ONE,
 )
-def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -> dict:
+def get_experiment(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
     experiment = ex.get_experiment(session, experiment_id)
     quality = ex.experiment_qualities(session, [experiment.id])[experiment.id]
@@ -225,12 +253,12 @@ def get_experiment(experiment_id: str, session: SessionDep, _token: ReadToken) -
     responses={200: {"model": TrackOut, "content": {"text/csv": {}}}, **READ_ONE},
 )
 def get_track(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     session: SessionDep,
     _token: ReadToken,
-    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+    format: Format = "json",
 ) -> Response:
-    """The 3D tip track (SPEC §6 shape); ``?format=csv`` for the CSV of ``helixlab track``."""
+    """The 3D tip track (docs/rest.md shape); ``?format=csv`` for the CSV of ``helixlab track``."""
     if format == "csv":
         return Response(ex.result(session, experiment_id, "track.csv").data, media_type="text/csv")
     return _json(ex.result(session, experiment_id, "track.json"))
@@ -241,8 +269,8 @@ def get_track(
     tags=["results"],
     responses={200: {"model": FitOut}, **READ_ONE},
 )
-def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
-    """The quintic parameter set (SPEC §4)."""
+def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
+    """The quintic parameter set (docs/model.md)."""
     return _json(ex.result(session, experiment_id, "fit.json"))
 
 
@@ -251,8 +279,10 @@ def get_fit(experiment_id: str, session: SessionDep, _token: ReadToken) -> Respo
     tags=["results"],
     responses={200: {"model": ReconstructionOut}, **READ_ONE},
 )
-def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
-    """Per-frame helix parameters (SPEC §3)."""
+def get_reconstruction(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+) -> Response:
+    """Per-frame helix parameters (docs/model.md)."""
     return _json(ex.result(session, experiment_id, "reconstruction.json"))
 
 
@@ -263,14 +293,37 @@ def get_reconstruction(experiment_id: str, session: SessionDep, _token: ReadToke
     responses={200: {"content": {"model/stl": {}, "model/gltf-binary": {}}}, **READ_ONE},
 )
 def get_mesh(
-    experiment_id: str,
-    name: Annotated[str, Path(examples=list(ex.MESH_NAMES))],
+    experiment_id: ExperimentId,
+    name: Annotated[
+        str,
+        Path(
+            examples=list(ex.MESH_NAMES),
+            description="final.stl, final.glb, animated.glb or rest.stl",
+        ),
+    ],
     session: SessionDep,
     _token: ReadToken,
-    time_s: Annotated[float | None, Query(allow_inf_nan=False)] = None,
-    links: Annotated[int | None, Query(ge=1, le=10_000)] = None,
-    thickness_scale: Annotated[float | None, Query(gt=0, le=100, allow_inf_nan=False)] = None,
-    min_thickness_mm: Annotated[float | None, Query(ge=0, le=100, allow_inf_nan=False)] = None,
+    time_s: Annotated[
+        float | None,
+        Query(allow_inf_nan=False, description="the shape at this time instead of the last, s"),
+    ] = None,
+    links: Annotated[
+        int | None,
+        Query(ge=1, le=10_000, description="stations along the strip (default: 2° apart)"),
+    ] = None,
+    thickness_scale: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=100,
+            allow_inf_nan=False,
+            description="multiply the strip's thickness, for printing (default 1)",
+        ),
+    ] = None,
+    min_thickness_mm: Annotated[
+        float | None,
+        Query(ge=0, le=100, allow_inf_nan=False, description="thicken the strip to at least, mm"),
+    ] = None,
 ) -> Response:
     """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
     experiment = ex.get_experiment(session, experiment_id)
@@ -294,7 +347,7 @@ def get_mesh(
     response_class=Response,
     responses={200: {"content": {RECORD_MEDIA_TYPE: {}}}, **READ_ONE},
 )
-def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Response:
+def get_record(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
     artifact = ex.result(session, experiment_id, RECORD_NAME)
     return _download(artifact, f"{experiment_id}.mcap")
@@ -307,8 +360,11 @@ def get_record(experiment_id: str, session: SessionDep, _token: ReadToken) -> Re
     responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}, **READ_ONE},
 )
 def get_figure(
-    experiment_id: str,
-    name: str,
+    experiment_id: ExperimentId,
+    name: Annotated[
+        str,
+        Path(description="trajectory, shape or sequence, with .png or .svg: trajectory.png"),
+    ],
     session: SessionDep,
     _token: ReadToken,
     width: FigureWidth = "double",
@@ -328,7 +384,9 @@ def get_figure(
     response_model=list[ProvenanceRun],
     responses=READ_ONE,
 )
-def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -> list[dict]:
+def get_provenance(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+) -> list[dict]:
     """Every stage run behind the results: version, params, digests, libraries, timings."""
     return ex.provenance(session, experiment_id)
 
@@ -341,7 +399,7 @@ def get_provenance(experiment_id: str, session: SessionDep, _token: ReadToken) -
     responses=errors(400, 401, 403, 404, 422, 429),
 )
 def post_run(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
@@ -372,11 +430,19 @@ def post_run(
     },
 )
 async def post_reproduce(
-    experiment_id: str,
+    experiment_id: ExperimentId,
     services: ServicesDep,
     _token: WriteToken,
     slot: JobSlotDep,
-    wait_s: Annotated[float, Query(ge=0, le=3600, allow_inf_nan=False)] = 600.0,
+    wait_s: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=3600,
+            allow_inf_nan=False,
+            description="how long to wait for the rerun before answering 202, s",
+        ),
+    ] = 600.0,
 ) -> JSONResponse:
     """Run every stage again ignoring the cache, and report per artifact whether the digest
     matched. Waits up to ``wait_s`` for the job; past that, 202 with the job to poll."""
@@ -414,7 +480,7 @@ async def post_reproduce(
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"], responses=READ_ONE)
-def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
+def get_job(job_id: JobId, session: SessionDep, _token: ReadToken) -> dict:
     """A job's status and, per stage: version, status, progress, cache hit, times, error."""
     return job_out(session, ex.get_job(session, job_id))
 
@@ -425,8 +491,13 @@ def get_job(job_id: str, session: SessionDep, _token: ReadToken) -> dict:
 def get_models(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
-    voltage_v: Annotated[float | None, Query(gt=0, allow_inf_nan=False)] = None,
+    outer_diameter_mm: Annotated[
+        float | None,
+        Query(gt=0, allow_inf_nan=False, description="the outer diameter, mm; absent: list them"),
+    ] = None,
+    voltage_v: Annotated[
+        float | None, Query(gt=0, allow_inf_nan=False, description="only this voltage, V")
+    ] = None,
     include_failed: IncludeFailed = False,
 ) -> dict:
     """Fitted parameter sets of a diameter; without ``outer_diameter_mm``, the diameters."""
@@ -440,9 +511,24 @@ def get_prediction(
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[
-        float, Query(gt=0, allow_inf_nan=False, examples=[8.5, 10.5, 17.0])
+        float,
+        Query(
+            gt=0,
+            allow_inf_nan=False,
+            examples=[8.5, 10.5, 17.0],
+            description="a diameter with fitted runs, mm",
+        ),
     ],
-    voltage_v: Annotated[float, Query(gt=0, le=100, allow_inf_nan=False, examples=[1.5])],
+    voltage_v: Annotated[
+        float,
+        Query(
+            gt=0,
+            le=100,
+            allow_inf_nan=False,
+            examples=[1.5],
+            description="the voltage to predict, V",
+        ),
+    ],
     include_failed: IncludeFailed = False,
 ) -> dict:
     """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
@@ -469,8 +555,10 @@ def _excluded_csv(excluded: list[dict[str, Any]]) -> dict[float, list[str]]:
 def get_comparisons(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
-    format: Annotated[str, Query(pattern="^(json|csv)$")] = "json",
+    outer_diameter_mm: Annotated[
+        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
+    ] = [],  # noqa: B006 (FastAPI's idiom)
+    format: Format = "json",
     include_failed: IncludeFailed = False,
 ) -> Response:
     """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
@@ -492,8 +580,10 @@ def get_comparisons(
 def get_comparison_figure(
     session: SessionDep,
     _token: ReadToken,
-    fmt: Annotated[str, Path(pattern="^(png|svg)$")],
-    outer_diameter_mm: Annotated[list[Finite], Query()] = [],  # noqa: B006 (FastAPI's idiom)
+    fmt: Annotated[str, Path(pattern="^(png|svg)$", description="png or svg")],
+    outer_diameter_mm: Annotated[
+        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
+    ] = [],  # noqa: B006 (FastAPI's idiom)
     include_failed: IncludeFailed = False,
     width: FigureWidth = "double",
 ) -> Response:
@@ -532,7 +622,9 @@ def create_app(services: Services) -> FastAPI:
         version="1",
         summary="Dual-camera videos of helix-forming EAP actuators in, kinematic models out.",
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        # api/web.py serves /docs and /redoc from the service's own files, not a CDN
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.services = services
     app.state.limits = Limits.from_settings(services.settings, services.sessions)

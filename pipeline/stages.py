@@ -1,4 +1,4 @@
-"""The job's versioned stages (SPEC §1): each a name, a version, a params model and a pure run.
+"""The job's versioned stages (README): each a name, a version, a params model and a pure run.
 
 A stage reads named artifacts (bytes, or the path of a video it is handed) and returns named
 artifacts as bytes, serialised canonically so that a rerun is byte-identical. Its cache key
@@ -207,6 +207,14 @@ class TrackParams:
     initial_tip_px_side: tuple[float, ...] | None = None
     initial_tip_px_iso: tuple[float, ...] | None = None
     interpolate_max_gap: int = 0
+    #: where the actuator moves in each view, [u0, v0, u1, v1] px (metadata ``roi_px``): the
+    #: trackers look nowhere else
+    roi_px_side: tuple[float, ...] | None = None
+    roi_px_iso: tuple[float, ...] | None = None
+    #: where the tip rests in each view, [u, v] px (``pipeline.rig.rest_tip_px`` through the
+    #: cameras): the marker's first search, before the whole view
+    rest_tip_px_side: tuple[float, ...] | None = None
+    rest_tip_px_iso: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.method == "markerless" and (
@@ -215,6 +223,30 @@ class TrackParams:
             raise ValueError("params.track: markerless tracking needs initial_tip_px for both")
         if not 0 <= self.interpolate_max_gap <= 30:
             raise ValueError("params.track.interpolate_max_gap must be 0 to 30 frames")
+        for camera, size in (("side", self.side_size), ("iso", self.iso_size)):
+            box = getattr(self, f"roi_px_{camera}")
+            if box is not None and not _box_within(box, size):
+                raise ValueError(
+                    f"params.track.roi_px_{camera} (roi_px.{camera}) must be [u0, v0, u1, v1] "
+                    f"with 0 <= u0 < u1 <= {size[0]} and 0 <= v0 < v1 <= {size[1]}, the "
+                    f"{size[0]}x{size[1]} image, got {list(box)}"
+                )
+            rest = getattr(self, f"rest_tip_px_{camera}")
+            if rest is not None and len(rest) != 2:
+                raise ValueError(f"params.track.rest_tip_px_{camera} must be [u, v] px")
+
+    def roi(self, camera: str) -> tuple[float, float, float, float] | None:
+        """The camera's region of interest, [u0, v0, u1, v1] px, or None for the whole view."""
+        box = getattr(self, f"roi_px_{camera}")
+        return None if box is None else tuple(box)
+
+
+def _box_within(box: tuple[float, ...], size: tuple[int, ...]) -> bool:
+    """``box`` is [u0, v0, u1, v1] inside an image of ``size`` (width, height) px."""
+    if len(box) != 4 or len(size) != 2:
+        return False
+    u0, v0, u1, v1 = box
+    return 0 <= u0 < u1 <= size[0] and 0 <= v0 < v1 <= size[1]
 
 
 # -- triangulate ----------------------------------------------------------------------------
@@ -236,6 +268,9 @@ class TriangulateParams:
     #: a fixed reprojection gate, px; None scales it to the image (TOL, per method)
     max_rms_px: float | None = None
     max_lost_fraction: float = TOL.quality_max_lost_fraction
+    #: the rig's sanity check: how far, as a share of the outer diameter, the first tracked
+    #: tip may be from where the rig puts the tip at rest
+    max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter
 
     def __post_init__(self) -> None:
         cameras_from_metadata(self.cameras)
@@ -255,6 +290,8 @@ class TriangulateParams:
             raise ValueError("params.triangulate.max_rms_px must be positive")
         if not 0 <= self.max_lost_fraction <= 1:
             raise ValueError("params.triangulate.max_lost_fraction must be 0 to 1")
+        if not 0 < self.max_rest_fraction <= 100:
+            raise ValueError("params.triangulate.max_rest_fraction must be in (0, 100]")
 
 
 def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
@@ -282,6 +319,7 @@ def triangulate_document(
         base_points_px=_clamp_points(params.base_points_px),
         max_rms_px=params.max_rms_px,
         max_lost_fraction=params.max_lost_fraction,
+        max_rest_fraction=params.max_rest_fraction,
     )
 
 
@@ -428,7 +466,7 @@ class ExportParams:
     thickness_scale: float = 1.0
     min_thickness_mm: float = 0.0
     time_s: float | None = None
-    #: SPEC §5 cameras, for the record's calibrations, transforms and reprojected model tip
+    #: the metadata's cameras, for the record's calibrations, transforms and reprojected model tip
     cameras: dict[str, Any] | None = None
     #: leave the camera images out of record.mcap to keep it small
     record_images: bool = True

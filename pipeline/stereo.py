@@ -1,4 +1,4 @@
-"""From the two cameras' pixel tracks to the 3D tip track of SPEC §6 (``GET .../track``).
+"""From the two cameras' pixel tracks to the 3D tip track of docs/rest.md (``GET .../track``).
 
 The iso track is put on the side camera's clock (by the iso camera's ``offset_s``, or by the
 offset the motion onsets in both views give), both views are triangulated frame by frame,
@@ -96,8 +96,9 @@ def track_document(
     base_points_px: Mapping[str, Any] | None = None,
     max_rms_px: float | None = None,
     max_lost_fraction: float = TOL.quality_max_lost_fraction,
+    max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter,
 ) -> dict[str, Any]:
-    """SPEC §6's track document from the two cameras' pixel tracks.
+    """The track document (docs/rest.md) from the two cameras' pixel tracks.
 
     ``iso_offset_s`` None estimates the offset from the motion onsets (``iso_offset_estimated``
     says so). Frames are the side camera's; ``lost`` is a frame with no 3D tip at all;
@@ -160,6 +161,7 @@ def track_document(
         max_rms_px,
         max_lost_fraction,
         {"side": _first_found(side_track), "iso": _first_found(iso_track)},
+        max_rest_fraction,
     )
 
     frames = []
@@ -218,6 +220,7 @@ def _quality(
     max_rms_px: float | None,
     max_lost_fraction: float,
     first_px: Mapping[str, np.ndarray | None],
+    max_rest_fraction: float,
 ) -> Quality:
     """The quality gates: scaled to the image by the actuator's rest geometry when it is
     known, with the rig's sanity check on the cameras as given."""
@@ -232,12 +235,14 @@ def _quality(
         basis = f"{fraction:.2g} of the strip's {strip_px:.3g} px width, {method} tracking"
     else:
         threshold, basis = max_rms_px, "set by params.triangulate.max_rms_px"
-    more = rest_gates(actuator, {"side": given["side"], "iso": given["iso"]}, first_px)
+    more = rest_gates(
+        actuator, {"side": given["side"], "iso": given["iso"]}, first_px, max_rest_fraction
+    )
     return assess(tri, lost_fraction, threshold, max_lost_fraction, rms_basis=basis, more=more)
 
 
 def track_csv(document: Mapping[str, Any]) -> bytes:
-    """SPEC §6b's ``track.csv``: one row per frame, empty cells where a frame was lost."""
+    """The ``track.csv`` of ``helixlab track``: a row per frame, empty cells where one was lost."""
 
     def cell(value: Any, digits: int = 6) -> str:
         return "" if value is None else f"{value:.{digits}f}"

@@ -1,4 +1,4 @@
-"""The ``helixlab`` command line (the README's "The command line").
+"""The ``helixlab`` command line (the README's command line).
 
 Bad input to any command is one line on stderr naming the problem, exit status 2, and nothing
 half-written in the output folder. ``track`` (and ``submit --wait``) exit 3 when the track

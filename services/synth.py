@@ -1,4 +1,4 @@
-"""``helixlab synth``: render a synthetic dual-camera experiment.
+"""``helixlab synth``: render a synthetic dual-camera experiment (the README's command line).
 
 Writes ``side.mp4`` and ``iso.mp4`` (the forward model of ``pipeline.synthetic`` imaged by
 ``pipeline.render``), ``metadata.json`` (``docs/rig-and-metadata.md``, with the true cameras)

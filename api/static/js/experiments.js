@@ -297,7 +297,7 @@ function uploadForm(uploaded) {
   return form;
 }
 
-/** The SPEC §5 metadata document from the form's fields (left empty: the API's default). */
+/** The metadata document (docs/rig-and-metadata.md) from the form's fields (left empty: the API's default). */
 async function buildMetadata(form, fromCalibration) {
   const value = (name) => form.elements[name].value.trim();
   const number = (name) => (value(name) === "" ? undefined : Number(value(name)));
