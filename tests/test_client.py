@@ -13,7 +13,8 @@ import trimesh
 from helixlab.client import RESULTS, Client, HelixlabError, run_prefix
 from tests.service import helixlab, serve, synth
 
-SHORT = ("--duration-s", "2", "--size", "320x240", "--noise", "2")
+# 640×480: at smaller sizes the tip is lost in more frames than the quality gate allows
+SHORT = ("--duration-s", "2", "--noise", "2")
 
 
 @pytest.fixture(scope="module")
@@ -198,8 +199,9 @@ def test_uploads_refused_at_once_name_the_part_and_the_cause(server, run, tmp_pa
         while (frame := capture.read())[0]:
             images.append(frame[1])
         capture.release()
+        size = images[0].shape[1::-1]
         writer = cv2.VideoWriter(
-            str(tmp_path / "side.mjpeg"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240)
+            str(tmp_path / "side.mjpeg"), cv2.VideoWriter_fourcc(*"MJPG"), 30, size
         )
         for image in images:
             writer.write(image)

@@ -65,6 +65,7 @@ def raw_mjpeg(source: Path, path: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
+    # 640×480: smaller frames at 20 fps lose the tip in more frames than the gate allows
     root = tmp_path_factory.mktemp("inputs")
     result = helixlab(
         "synth",
@@ -76,8 +77,6 @@ def run(tmp_path_factory):
         root / "run",
         "--duration-s",
         "2",
-        "--size",
-        "320x240",
         "--fps",
         FPS,
     )
