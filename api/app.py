@@ -49,7 +49,7 @@ from services import experiments as ex
 from services.blobs import BlobStoreError
 from services.context import Services
 from services.db import session_scope
-from services.figures import comparison_figure_bytes
+from services.figures import comparison_figure_bytes, experiment_figure
 from services.metadata import json_schema as metadata_json_schema
 from services.previews import first_frame_png
 from services.uploads import UploadError, read_multipart
@@ -58,6 +58,13 @@ V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+FigureWidth = Annotated[
+    str,
+    Query(
+        pattern="^(single|double)$",
+        description="a journal's single column (3.5 in) or double column (7.16 in), at 300 dpi",
+    ),
+]
 #: SPEC §5: runs whose track failed the quality gates enter the science only when asked for
 IncludeFailed = Annotated[
     bool,
@@ -360,12 +367,15 @@ def get_figure(
     ],
     session: SessionDep,
     _token: ReadToken,
+    width: FigureWidth = "double",
 ) -> Response:
-    """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``."""
+    """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``, for a journal's
+    single or double column."""
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
-    artifact = ex.result(session, experiment_id, name)
-    return Response(artifact.data, media_type=artifact.media_type)
+    return Response(
+        experiment_figure(session, experiment_id, name, width), media_type=media_type(name)
+    )
 
 
 @router.get(
@@ -575,10 +585,11 @@ def get_comparison_figure(
         list[Finite], Query(description="repeat for each diameter, mm; absent: all")
     ] = [],  # noqa: B006 (FastAPI's idiom)
     include_failed: IncludeFailed = False,
+    width: FigureWidth = "double",
 ) -> Response:
     """The diameters side by side: tip displacement against time, and the final shapes; the
     runs left out for failing the quality gates named under them."""
-    data = comparison_figure_bytes(session, outer_diameter_mm, fmt, include_failed)
+    data = comparison_figure_bytes(session, outer_diameter_mm, fmt, include_failed, width)
     return Response(data, media_type=media_type(f"figure.{fmt}"))
 
 

@@ -46,7 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from sqlalchemy.orm import Session
 
 from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
-from pipeline.camera import CalibrationError, Camera
+from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
 from services.experiments import Invalid, NotFound, ServiceError
@@ -304,10 +304,13 @@ def parse_base_frame(text: str | None) -> BaseFrame | None:
 
 
 def _check_placed(cameras: Mapping[str, Camera], base_frame: BaseFrame | None, field: str) -> None:
-    """Refuse a calibration that puts the clamp, its base frame's origin, behind a camera;
-    ``field`` names what made the cameras (their world is the base frame without one)."""
+    """Refuse a calibration that puts the clamp, its base frame's origin, behind a camera or
+    at a distance no bench has (a calibration in metres); ``field`` names what made the
+    cameras (their world is the base frame without one)."""
+    placed = cameras if base_frame is None else base_frame.place(cameras)
     try:
-        check_in_front(cameras if base_frame is None else base_frame.place(cameras))
+        check_in_front(placed)
+        check_distances(placed)
     except CalibrationError as e:
         if base_frame is None:
             raise Invalid(f"{field}: {e}; {another_world('base_frame')}") from None

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from typing import Any
 
 from sqlalchemy.orm import Session
 
 from pipeline import figures
-from services.experiments import Invalid, NotFound, _document, comparison_selection
+from services.experiments import Invalid, NotFound, _document, comparison_selection, result
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2
-#: characters of a footnote line: the figure's width at its font size
-FOOTNOTE_LINE_CHARS = 220
+#: characters of a footnote line: about the double column's width at its font size (the
+#: figure wraps longer lines, a single column's too)
+FOOTNOTE_LINE_CHARS = 125
 
 
 def _line(text: str) -> str:
@@ -35,8 +37,34 @@ def excluded_footnote(excluded: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def experiment_figure(
+    session: Session, experiment_id: str, file_name: str, width: str = figures.DEFAULT_WIDTH
+) -> bytes:
+    """A figure of the experiment's newest run (``trajectory.png`` …) at a column ``width``.
+
+    The export stage stored the default width; another is drawn from the run's documents when
+    asked (a second or two: figures are not worth a cache of their own).
+    """
+    if width == figures.DEFAULT_WIDTH:
+        return result(session, experiment_id, file_name).data
+    name, fmt = file_name.rsplit(".", 1)
+    documents = {
+        key: json.loads(result(session, experiment_id, f"{key}.json").data)
+        for key in ("track", "fit", "reconstruction")
+    }
+    try:
+        drawn = figures.experiment_figures(**documents, formats=(fmt,), width=width, names=(name,))
+    except ValueError as e:
+        raise Invalid(str(e)) from None
+    return drawn[file_name]
+
+
 def comparison_figure_bytes(
-    session: Session, diameters: list[float], fmt: str = "png", include_failed: bool = False
+    session: Session,
+    diameters: list[float],
+    fmt: str = "png",
+    include_failed: bool = False,
+    width: str = figures.DEFAULT_WIDTH,
 ) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
@@ -68,4 +96,8 @@ def comparison_figure_bytes(
         raise chosen.none_left()
     if not by_diameter:
         raise NotFound("no fitted runs to compare yet")
-    return figures.comparison_figure(by_diameter, fmt, excluded_footnote(chosen.excluded))
+    footnote = excluded_footnote(chosen.excluded)
+    try:
+        return figures.comparison_figure(by_diameter, fmt, footnote, width)
+    except ValueError as e:  # a width the route let through
+        raise Invalid(str(e)) from None

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
-from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
+from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera, check_distances
 from pipeline.rig import BaseFrame, base_frame_from_points, rest_tip_mm, rest_tip_px
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -332,7 +332,8 @@ def cameras_in_base_frame(
     The base frame is the metadata's ``base_points_px`` (triangulated with ``cameras``) or
     ``base_frame``, else the calibration's ``base_frame``, else none: the cameras are in the
     base frame already (SPEC §5). Then the clamp, the base frame's origin, must be in front of
-    both cameras (:func:`check_in_front`).
+    both cameras (:func:`check_in_front`), at a distance that says they are in millimetres
+    (:func:`pipeline.camera.check_distances`).
 
     Parameters
     ----------
@@ -379,10 +380,15 @@ def cameras_in_base_frame(
             check_in_front(world)
         except CalibrationError as e:
             raise ValueError(f"{e}; {another_world('base_frame or base_points_px')}") from None
+        try:
+            check_distances(world)
+        except CalibrationError as e:
+            raise ValueError(str(e)) from None
         return dict(cameras), None
     placed = frame.place(world)
     try:
         check_in_front(placed)
+        check_distances(placed)
     except CalibrationError as e:
         raise ValueError(f"{field}: placed by it, {e}") from None
     moved = {
