@@ -633,7 +633,7 @@ def create_app(services: Services) -> FastAPI:
     app.include_router(
         calibrations_router, responses=errors(400, 401, 403, 404, 413, 415, 422, 429, 503, 507)
     )
-    app.include_router(foxglove_router, responses=errors(401, 429, 503))
+    app.include_router(foxglove_router, responses=errors(401, 422, 429, 503))
     app.include_router(web_router)
 
     @app.exception_handler(ex.ServiceError)

@@ -193,6 +193,16 @@ def server(installed, tmp_path_factory):
             running.stop()
 
 
+def test_the_installed_wheel_names_the_commit_it_was_built_from(installed, tmp_path):
+    """Outside any checkout, --version (and so the provenance) still names the commit: the
+    sdist carries it in services/_commit.txt, and the wheel built from it too."""
+    from services.version import commit
+
+    shown = run(installed / "helixlab", "--version", cwd=tmp_path).stdout.strip()
+    assert commit() != "unknown"
+    assert shown.endswith(f"(commit {commit()})"), shown
+
+
 def test_the_installed_wheel_serves_a_run_the_page_and_the_docs(installed, server, tmp_path):
     run(
         installed / "helixlab", "synth", "--outer-diameter-mm", "17", "--voltage-v", "1.5",
