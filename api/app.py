@@ -65,7 +65,8 @@ FigureWidth = Annotated[
         description="a journal's single column (3.5 in) or double column (7.16 in), at 300 dpi",
     ),
 ]
-#: SPEC §5: runs whose track failed the quality gates enter the science only when asked for
+#: docs/rig-and-metadata.md: runs whose track failed the quality gates enter the science only when
+#: asked for
 IncludeFailed = Annotated[
     bool,
     Query(
@@ -199,7 +200,7 @@ async def post_experiment(
         200: {
             "content": {"image/png": {}},
             "description": "The video's first frame as the pipeline decodes it, at the "
-            "video's own size (u = column, v = row: SPEC §5's pixels)",
+            "video's own size (u = column, v = row: the pixels (docs/rig-and-metadata.md))",
         },
         **errors(400, 401, 403, 413, 415, 422, 429, 503, 507),
     },
@@ -531,7 +532,8 @@ def get_prediction(
     ],
     include_failed: IncludeFailed = False,
 ) -> dict:
-    """Predicted tip trajectory and final helix at a voltage, from a diameter's runs (§4)."""
+    """Predicted tip trajectory and final helix at a voltage, from a diameter's runs
+    (docs/model.md)."""
     return ex.predict(session, outer_diameter_mm, voltage_v, include_failed)
 
 

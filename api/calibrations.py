@@ -23,10 +23,11 @@ router = APIRouter(prefix=V1, tags=["calibrations"])
 
 
 BASE_FRAME = (
-    "where the actuator stands in the calibration's world (SPEC §5): X_world = R·X_base + "
-    "t_mm; runs on the calibration inherit it unless their metadata gives base_frame or "
-    "base_points_px; without it a checkerboard's world is the base frame, and the runs on an "
-    "anipose file give base_frame or base_points_px unless its world is the base frame"
+    "where the actuator stands in the calibration's world (docs/rig-and-metadata.md): "
+    "X_world = R·X_base + t_mm; runs on the calibration inherit it unless their metadata "
+    "gives base_frame or base_points_px; without it a checkerboard's world is the base "
+    "frame, and the runs on an anipose file give base_frame or base_points_px unless its "
+    "world is the base frame"
 )
 #: why a calibration takes no clicked points (services.calibrations' docstring)
 NO_POINTS = (

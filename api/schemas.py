@@ -122,7 +122,8 @@ class JobOut(BaseModel):
 
 
 class RunQuality(BaseModel):
-    """A run's verdict on its track's quality gates (the track's ``quality``, SPEC §5)."""
+    """A run's verdict on its track's quality gates (the track's ``quality``,
+    docs/rig-and-metadata.md)."""
 
     passed: bool = Field(
         description="whether the track passed every quality gate; a failed run keeps its "
@@ -384,7 +385,7 @@ class ReconstructionOut(BaseModel):
     )
 
 
-# -- the science: models, predictions, comparisons (SPEC §5 "Quality in the science") ------
+# -- the science: models, predictions, comparisons (quality: docs/rig-and-metadata.md) ----
 
 
 class ExcludedRun(BaseModel):
@@ -408,7 +409,7 @@ class ModelOut(BaseModel):
     experiment_id: str = Field(description="the experiment the parameter set is of")
     job_id: str = Field(description="the run that made this parameter set")
     voltage_v: float = Field(description="its step voltage, V")
-    fit: FitOut = Field(description="the parameter set (SPEC §4), as GET .../fit gives it")
+    fit: FitOut = Field(description="the parameter set (docs/model.md), as GET .../fit gives it")
     quality: RunQuality | None = Field(
         description="the run's quality verdict; failed only with include_failed=true"
     )
@@ -429,7 +430,7 @@ class ModelsOut(BaseModel):
 
 
 class PredictionOut(BaseModel):
-    """``GET /models/predict``: the predicted trajectory and final helix (SPEC §4)."""
+    """``GET /models/predict``: the predicted trajectory and final helix (docs/model.md)."""
 
     outer_diameter_mm: float = Field(description="the diameter predicted for, mm")
     voltage_v: float = Field(description="the voltage predicted for, V")

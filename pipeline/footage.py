@@ -59,7 +59,7 @@ BENCH_SUPERSAMPLE = 2
 UNDISTORT_STEP_PX = 8
 
 #: the electrode lead: a tube of this diameter, its rim, body and highlight colours (BGR),
-#: every one inside the marker's HSV range of SPEC §5 (H 0–10, S ≥ 120, V ≥ 80)
+#: every one inside the marker's HSV range of docs/rig-and-metadata.md (H 0–10, S ≥ 120, V ≥ 80)
 LEAD_DIAMETER_MM = 1.2
 LEAD_BGR = ((18, 18, 120), (28, 28, 190), (80, 80, 235))
 

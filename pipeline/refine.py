@@ -18,7 +18,8 @@ by its σ so that they are alike:
 - the tip at rest (the frames before the motion's onset), whose mean should triangulate to
   :func:`pipeline.rig.rest_tip_mm` — tight in x and y, loose in z, since a real strip sags
   under its own weight at rest, mostly in z;
-- where clicked clamp pixels are given (SPEC §5 ``base_points_px``), the clamp, seen in both
+- where clicked clamp pixels are given (docs/rig-and-metadata.md ``base_points_px``), the clamp,
+seen in both
   views, at the origin;
 - a weak prior holding each camera parameter near its given value. Reprojection cannot see
   the whole rig turned, shifted or scaled, and a narrow view of a small motion hardly tells
@@ -330,7 +331,8 @@ def refine_cameras(
     actuator : Actuator
         Its rest geometry places the tip before the motion.
     base_points_px : mapping, optional
-        SPEC §5's clicked points, ``{"side": {"clamp": [u, v], ...}, "iso": {...}}``: the
+        the clicked (docs/rig-and-metadata.md) points, ``{"side": {"clamp": [u, v], ...}, "iso":
+        {...}}``: the
         clamp centre, seen in both views, is held at the origin.
 
     Returns

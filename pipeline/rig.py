@@ -7,7 +7,8 @@ search there, and the track's first frames are checked against it, so a rig plac
 reaches the science.
 
 Cameras from anipose, a checkerboard or a lab's own calibration live in *their* world. A
-:class:`BaseFrame` says where the actuator's base frame (SPEC §2) stands in it, given as it
+:class:`BaseFrame` says where the actuator's base frame (docs/rig-and-metadata.md) stands in it,
+given as it
 is (``base_frame``) or found by :func:`base_frame_from_points` from the clamp centre and the
 rest tip clicked in both views (``base_points_px``); :meth:`BaseFrame.place` moves the
 cameras into the base frame, where every stage works.
@@ -50,7 +51,8 @@ def rest_tip_px(actuator: Actuator, cameras: Mapping[str, Camera]) -> dict[str, 
 
 @dataclass(frozen=True, eq=False)
 class BaseFrame:
-    """The pose of the base frame (SPEC §2) in the cameras' world: X_world = R·X_base + t_mm.
+    """The pose of the base frame (docs/rig-and-metadata.md) in the cameras' world: X_world =
+    R·X_base + t_mm.
 
     Parameters
     ----------
@@ -92,7 +94,8 @@ class BaseFrame:
         return rebase_cameras(cameras, u @ vt, self.t_mm)
 
     def to_dict(self) -> dict[str, Any]:
-        """SPEC §5's ``base_frame`` object: ``{"R": 3×3, "t_mm": [x, y, z]}``."""
+        """The ``base_frame`` object (docs/rig-and-metadata.md): ``{"R": 3×3, "t_mm": [x, y,
+        z]}``."""
         return {"R": self.R.tolist(), "t_mm": self.t_mm.tolist()}
 
     @classmethod
@@ -185,7 +188,8 @@ def base_frame_from_points(
     image) made orthogonal to the clamp–tip direction, or with ``up="plane"`` the normal of the
     plane through C, the tip T and the clicked plane point P, turned to agree with that
     image-up. x is then where the tip rests in the base frame: towards T when the actuator's
-    coils are whole (its tip rests on +x, SPEC §2), turned about z by the rest tip's azimuth
+    coils are whole (its tip rests on +x, docs/rig-and-metadata.md), turned about z by the rest
+    tip's azimuth
     otherwise. y = z × x.
 
     Parameters

@@ -263,7 +263,7 @@ class TriangulateParams:
     iso_offset_s: float | None = None
     #: refine the cameras from the run itself (pipeline.refine) where that improves the fit
     refine: bool = True
-    #: SPEC §5's clicked points; the clamp's hold the refinement's origin
+    #: the clicked (docs/rig-and-metadata.md) points; the clamp's hold the refinement's origin
     base_points_px: dict[str, Any] | None = None
     #: a fixed reprojection gate, px; None scales it to the image (TOL, per method)
     max_rms_px: float | None = None
@@ -307,7 +307,7 @@ def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any]
 def triangulate_document(
     side_track: Mapping[str, Any], iso_track: Mapping[str, Any], params: TriangulateParams
 ) -> dict[str, Any]:
-    """SPEC §6's track document of the two cameras' pixel tracks, as the stage makes it."""
+    """The track document (docs/rest.md) of the two cameras' pixel tracks, as the stage makes it."""
     return track_document(
         side_track,
         iso_track,

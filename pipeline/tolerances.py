@@ -127,7 +127,8 @@ class Tolerances:
     # under its own weight at rest (the paper's Fig. 13: a millimetre or so)
     refine_rest_sigma_xy_mm: float = 0.1
     refine_rest_sigma_z_mm: float = 1.0
-    # clicked clamp pixels (SPEC §5 base_points_px) are good to a couple of pixels, and the
+    # clicked clamp pixels (docs/rig-and-metadata.md base_points_px) are good to a couple of
+    # pixels, and the
     # clamp centre is the origin to a couple of tenths of a millimetre
     refine_click_sigma_px: float = 2.0
     refine_clamp_sigma_mm: float = 0.2
@@ -279,7 +280,7 @@ class Tolerances:
     template_min_score: float = 0.7
     template_window_px: int = 32
 
-    # -- placing the rig (SPEC §5 base_points_px) ------------------------------------------
+    # -- placing the rig (base_points_px: docs/rig-and-metadata.md) -------------------------
     # a point clicked in both views by hand is good to a pixel or two, but a slightly wrong
     # calibration (0.3°, 0.15 mm, 0.4 % of focal: what the triangulate stage's refinement is
     # for) makes the rays of one point miss each other by 5–15 px at 640×480; when the 3D

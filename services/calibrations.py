@@ -7,7 +7,8 @@ experiment's metadata then names by ``calibration_id``.
 
 **Placing the rig.** The cameras stay in the calibration's own world: the one the board
 defines (see :mod:`pipeline.calibration`), or anipose's (its first camera's frame). An
-optional ``base_frame`` (SPEC §5: ``{"R", "t_mm"}``, X_world = R·X_base + t_mm) says where the
+optional ``base_frame`` (docs/rig-and-metadata.md: ``{"R", "t_mm"}``, X_world = R·X_base + t_mm)
+says where the
 actuator stands in it; it is stored with the calibration, and every run on it moves the
 cameras by it into the base frame unless the run's metadata gives its own ``base_frame`` or
 ``base_points_px``. Without one, a checkerboard's world is the base frame (the board's
@@ -419,7 +420,8 @@ def import_anipose(
 
     The file's translations are read as mm and its cameras kept in its world frame
     (:func:`pipeline.calibration.cameras_from_anipose_toml`): anipose's is its first camera's.
-    ``base_frame`` (SPEC §5, validated) says where the actuator stands in that world; without
+    ``base_frame`` (docs/rig-and-metadata.md, validated) says where the actuator stands in that
+    world; without
     it, each run on the calibration says so (its metadata's ``base_frame`` or
     ``base_points_px``), or its cameras must have the base frame as their world (checked
     then). ``report`` says it was imported (``source: "anipose"``) and which tables were the

@@ -475,7 +475,7 @@ def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
     )
 
 
-# -- quality in the science (SPEC §5) -------------------------------------------------------
+# -- quality in the science (docs/rig-and-metadata.md) --------------------------------------------
 
 
 def run_qualities(session: Session, job_ids: list[str]) -> dict[str, dict[str, Any]]:

@@ -331,7 +331,8 @@ def cameras_in_base_frame(
 
     The base frame is the metadata's ``base_points_px`` (triangulated with ``cameras``) or
     ``base_frame``, else the calibration's ``base_frame``, else none: the cameras are in the
-    base frame already (SPEC §5). Then the clamp, the base frame's origin, must be in front of
+    base frame already (docs/rig-and-metadata.md). Then the clamp, the base frame's origin, must be
+    in front of
     both cameras (:func:`check_in_front`), at a distance that says they are in millimetres
     (:func:`pipeline.camera.check_distances`).
 
@@ -339,7 +340,8 @@ def cameras_in_base_frame(
     ----------
     metadata : ExperimentMetadata
     cameras : mapping
-        SPEC §5's ``cameras`` object, in the cameras' world: the metadata's or its
+        the ``cameras`` object (docs/rig-and-metadata.md), in the cameras' world: the metadata's or
+        its
         calibration's.
     calibration_base_frame : mapping, optional
         The calibration's ``base_frame`` (``{"R", "t_mm"}``), which the metadata's own
@@ -348,7 +350,8 @@ def cameras_in_base_frame(
     Returns
     -------
     cameras : dict
-        SPEC §5's ``cameras`` in the base frame (only R and t differ from the input's); the
+        the ``cameras`` (docs/rig-and-metadata.md) in the base frame (only R and t differ from the
+        input's); the
         input itself when no base frame applies.
     placement : dict or None
         ``{"source": "base_points_px" | "base_frame" | "calibration", "R", "t_mm"}``: which
@@ -479,7 +482,8 @@ def json_schema() -> dict[str, Any]:
 def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dict[str, dict]:
     """Each stage's params as the metadata sets them (a run's overrides go on top).
 
-    ``cameras`` are the SPEC §5 cameras, from the metadata or from its calibration, in the
+    ``cameras`` are the docs/rig-and-metadata.md cameras, from the metadata or from its
+    calibration, in the
     base frame (:func:`cameras_in_base_frame`).
     """
     actuator = metadata.actuator.model_dump()

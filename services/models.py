@@ -97,10 +97,12 @@ class Calibration(Base):
     __tablename__ = "calibrations"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
-    #: SPEC §5's cameras in the calibration's own world (the board's, anipose's camera 1's)
+    #: the cameras (docs/rig-and-metadata.md) in the calibration's own world (the board's,
+    #: anipose's camera 1's)
     cameras: Mapped[dict[str, Any]] = mapped_column(JSON)
     report: Mapped[dict[str, Any]] = mapped_column(JSON)
-    #: where the actuator stands in that world, ``{"R", "t_mm"}`` (SPEC §5 ``base_frame``):
+    #: where the actuator stands in that world, ``{"R", "t_mm"}`` (docs/rig-and-metadata.md
+    #: ``base_frame``):
     #: the runs on this calibration inherit it; null when the world is the base frame
     base_frame: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=now)
@@ -121,8 +123,9 @@ class Experiment(Base):
     side_upload_id: Mapped[int] = mapped_column(ForeignKey("uploads.id"))
     iso_upload_id: Mapped[int] = mapped_column(ForeignKey("uploads.id"))
     calibration_id: Mapped[str | None] = mapped_column(ForeignKey("calibrations.id"))
-    #: the base frame the cameras were moved by at upload, ``{"source", "R", "t_mm"}`` (SPEC
-    #: §5: the metadata's base_points_px or base_frame, or the calibration's); null when the
+    #: the base frame the cameras were moved by at upload, ``{"source", "R", "t_mm"}``
+    #: (docs/rig-and-metadata.md: the metadata's base_points_px or base_frame, or the
+    #: calibration's); null when the
     #: cameras were in the base frame already. Every stage gets the moved cameras.
     base_frame: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True)

@@ -1,4 +1,5 @@
-"""A video's first frame as a PNG, for the web page's upload form (SPEC §5, placing the rig).
+"""A video's first frame as a PNG, for the web page's upload form (docs/rig-and-metadata.md,
+placing the rig).
 
 The page shows each chosen video's first frame so that the user can click the clamp, the rest
 tip and the start of a markerless track on it. A browser decodes H.264, VP9 and AV1 itself,

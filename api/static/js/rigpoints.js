@@ -1,4 +1,4 @@
-// The upload form's first frames (SPEC §5, placing the rig): each chosen video's first frame,
+// The upload form's first frames (docs/rig-and-metadata.md, placing the rig): each chosen video's first frame,
 // on which the user clicks the clamp centre and the tip at rest (base_points_px), for
 // markerless tracking the tip where tracking starts (tracking.initial_tip_px), and drags a
 // region of interest (roi_px). All of it is optional: cameras already in the base frame need
