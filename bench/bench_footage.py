@@ -52,6 +52,13 @@ CLIPS = (
         ("--conditions", "all", "--codec", "h264", "--size", "1920x1080", "--fps", "60"),
     ),
 )
+#: clutter with one other condition: run only when named in ``--clips``; markerless holds on
+#: every condition alone and on every pair without clutter, and fails with clutter and
+#: shadow, motion blur or shine (issue 10's open case, all together)
+PAIRS = tuple(
+    (f"clutter+{other}", ("--conditions", f"clutter,{other}"))
+    for other in ("shadow", "motion-blur", "flicker", "specular")
+)
 METHODS = ("marker", "markerless")
 TARGET_PCT = {"marker": 0.5, "markerless": 2.0}
 TARGET_LOST_PCT = 5.0
@@ -137,10 +144,13 @@ def accuracy(folder: Path, document: dict) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=4.0)
-    parser.add_argument("--clips", default="", help="comma list of clip names (default: all)")
+    parser.add_argument(
+        "--clips", default="", help="comma list of clip names (default: all but the pairs)"
+    )
     args = parser.parse_args()
     chosen = {c.strip() for c in args.clips.split(",") if c.strip()}
     clips = [clip for clip in CLIPS if not chosen or clip[0] in chosen]
+    clips += [clip for clip in PAIRS if clip[0] in chosen]
     trackers = Trackers()
     print(
         f"17 mm, 1.5 V, noise 2, {args.duration_s:g} s; 3D RMS % of OD (targets: marker <= "

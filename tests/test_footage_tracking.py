@@ -26,8 +26,8 @@ CONDITIONS = ("red-lead", "clutter", "shadow", "motion-blur", "flicker", "specul
 #: (method, condition) pairs that do not meet the target yet, and why
 OPEN = {
     ("markerless", "all"): (
-        "the voltage step inside a blurred exposure, with flicker and shine, leaves no match"
-        " of the tip's surface past the onset"
+        "on the cluttered bench the surface chosen by the level at the end's corner lies"
+        " mostly on the bench; with shadow, blur or shine too it stays there at the onset"
     ),
 }
 
