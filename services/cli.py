@@ -8,26 +8,36 @@ failed the quality gates, with every output still written.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from pipeline.actuator import Actuator
-from pipeline.fit import FailedFit, check_track, fit_trajectory
-from pipeline.kinematics import MODELS
-from pipeline.model import export_meshes, reconstruct, reconstruction_document
-from pipeline.serialize import canonical_json
-from pipeline.stages import triangulate_document
-from pipeline.stereo import track_csv
-from services import client_cli, service_cli, synth
-from services.files import InputError, read_json, read_tip_csv, write_folder
-from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
-from services.stages import stage_params, track_camera
+from services import client_cli
 
 EXIT_BAD_INPUT = 2
 #: the track was written but failed the quality gates (reprojection error, lost frames)
 EXIT_QUALITY_FAILED = client_cli.EXIT_QUALITY_FAILED
+
+#: the inverse-kinematics models of ``pipeline.kinematics.MODELS`` (a test holds them equal),
+#: written out so that building the parser imports no numpy
+MODELS = ("fixed-length", "fixed-radii")
+
+#: the commands other modules define, and the one line ``helixlab --help`` shows for each (a
+#: test holds them to the modules' own). A module is imported only when one of its commands
+#: runs or shows its own help: the science and the database stay unimported for the rest, so
+#: ``helixlab --help`` answers at once.
+LAZY_COMMANDS = {
+    "services.synth": {"synth": "render a synthetic dual-camera experiment"},
+    "services.service_cli": {
+        "serve": "the service: API and a worker",
+        "worker": "a worker alone, for scale-out",
+        "token": "API tokens",
+        "migrate": "bring the database schema up to date",
+        "demo": "submit the paper's diameters at two voltages",
+    },
+}
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -72,6 +82,7 @@ def _finite_float(text: str) -> float:
 
 def run_model(args: argparse.Namespace) -> None:
     """Fit, reconstruct and mesh a measured tip trajectory."""
+    from services.files import write_folder
     from services.progress import Bar
 
     with Bar("model: fit") as bar:
@@ -81,6 +92,12 @@ def run_model(args: argparse.Namespace) -> None:
 
 
 def _model_files(args: argparse.Namespace, bar) -> dict[str, bytes]:
+    from pipeline.actuator import Actuator
+    from pipeline.fit import FailedFit, check_track, fit_trajectory
+    from pipeline.model import export_meshes, reconstruct, reconstruction_document
+    from pipeline.serialize import canonical_json
+    from services.files import InputError, read_json, read_tip_csv
+
     data = read_json(args.actuator, "actuator")
     try:
         actuator = Actuator.from_dict(data)
@@ -110,7 +127,13 @@ def _model_files(args: argparse.Namespace, bar) -> dict[str, bytes]:
 
 def run_track(args: argparse.Namespace) -> int:
     """Track the tip in both videos and triangulate it; exit 3 when the quality gates fail."""
+    from pipeline.serialize import canonical_json
+    from pipeline.stages import triangulate_document
+    from pipeline.stereo import track_csv
+    from services.files import InputError, write_folder
+    from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
     from services.progress import Bar
+    from services.stages import stage_params, track_camera
 
     try:
         text = Path(args.metadata).read_bytes()
@@ -163,7 +186,13 @@ class _VersionAction(argparse.Action):
         parser.exit(0)
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: ``build_parser``'s ``command`` for a parser with every command's options
+EVERY_COMMAND = "*"
+
+
+def build_parser(command: str | None = EVERY_COMMAND) -> argparse.ArgumentParser:
+    """The ``helixlab`` parser; of the other modules' commands, only ``command``'s module is
+    imported to add its options (every module's with ``EVERY_COMMAND``, none with None)."""
     parser = _Parser(
         prog="helixlab",
         description="Kinematic models of helix-forming actuators from two-camera videos.",
@@ -218,18 +247,38 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--out", type=Path, required=True, help="output folder")
     track.set_defaults(run=run_track)
 
-    synth.add_parser(commands)
-    service_cli.add_parsers(commands, _Parser, _positive_int, _finite_float)
+    for module, helps in LAZY_COMMANDS.items():
+        if command == EVERY_COMMAND or command in helps:
+            _add_module_commands(importlib.import_module(module), commands)
+        else:
+            for name, line in helps.items():
+                commands.add_parser(name, help=line)
     client_cli.add_parsers(commands)
     return parser
 
 
+def _add_module_commands(module, commands) -> None:
+    if module.__name__ == "services.synth":
+        module.add_parser(commands)
+    else:
+        module.add_parsers(commands, _Parser, _positive_int, _finite_float)
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` names: its first word that is no option (``helixlab``'s own
+    options, --help and --version, take no value)."""
+    return next((word for word in argv if not word.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command(argv))
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already printed on one line
         return int(e.code or 0)
+    from services.files import InputError
+
     try:
         status = args.run(args)
     except (InputError, ValueError) as e:

@@ -141,6 +141,35 @@ def test_help_is_what_the_command_prints_and_cites_no_spec():
         assert "SPEC" not in sub.format_help(), name
 
 
+def test_help_answers_without_the_science_or_the_database():
+    """``helixlab --help`` imports the command line alone: its other commands' modules (numpy,
+    OpenCV, SQLAlchemy behind them) only when one of theirs runs (issue 14)."""
+    code = (
+        "import sys; from services import cli; code = cli.main(['--help']); "
+        "heavy = [m for m in ('numpy', 'cv2', 'sqlalchemy', 'pydantic', 'services.synth', "
+        "'services.service_cli') if m in sys.modules]; print(code, heavy)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.stdout.strip().splitlines()[-1] == "0 []", result.stdout + result.stderr
+    # a command of a lazy module still has its options and help
+    assert "--conditions" in subcommand_help("synth")
+
+
+def test_the_listed_commands_say_what_their_modules_say():
+    from pipeline.kinematics import MODELS
+    from services import cli
+
+    assert cli.MODELS == MODELS
+    commands = cli.build_parser()._subparsers._group_actions[0]
+    lines = {action.dest: action.help for action in commands._choices_actions}
+    bare = cli.build_parser(None)._subparsers._group_actions[0]
+    listed = {action.dest: action.help for action in bare._choices_actions}
+    assert listed == lines
+    for helps in cli.LAZY_COMMANDS.values():
+        for name, line in helps.items():
+            assert lines[name] == line, name
+
+
 def test_synth_draws_a_bar_on_a_terminal_only(run):
     _, terminal = run
     assert "synth side [" in terminal and "synth iso [" in terminal
