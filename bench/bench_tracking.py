@@ -30,13 +30,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.stages import triangulate_document
-from services.metadata import parse_metadata, stage_defaults
-from services.stages import stage_params, track_camera
 from services.video import probe_video, read_frames
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_footage import Trackers  # a script beside this one
+from bench_footage import Trackers, track  # a script beside this one
 
 HELIXLAB = Path(sys.executable).with_name("helixlab")
 REPEATS = 3
@@ -75,18 +72,6 @@ def decode(folder: Path) -> int:
 def probe(folder: Path) -> None:
     for name in ("side.mp4", "iso.mp4"):
         probe_video(folder / name)
-
-
-def track(folder: Path) -> dict:
-    """What ``helixlab track`` does with the files (``services.cli.run_track``)."""
-    metadata = parse_metadata((folder / "metadata.json").read_bytes())
-    cameras = metadata.cameras.model_dump()
-    params = stage_params(stage_defaults(metadata, cameras))
-    documents = {
-        camera: track_camera(folder / f"{camera}.mp4", camera, params["track"], lambda f: None)
-        for camera in ("side", "iso")
-    }
-    return triangulate_document(documents["side"], documents["iso"], params["triangulate"])
 
 
 def timed(function, *args) -> tuple[float, object]:
