@@ -29,8 +29,10 @@ DATABASE_URL = os.environ.get("DATABASE_URL")
 #: tens of pixels, far over any gate, and past what the triangulate stage's refinement may
 #: change (4 mm it corrects); the rig's sanity check fails with it too
 CAMERA_OFF_MM = 6.0
-#: the rerun's gates, wide enough to admit the misplaced run
-RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100}}
+#: the rerun's gates, wide enough to admit the misplaced run: its reprojection, its rig check,
+#: and the frames its iso view loses (the marker tracker looks for the tip where the misplaced
+#: camera puts it at rest, and learns the still tip as background there)
+RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100, "max_lost_fraction": 1.0}}
 EXCLUDED_KEYS = {"experiment_id", "job_id", "label", "outer_diameter_mm", "voltage_v", "reasons"}
 
 
