@@ -348,9 +348,11 @@ def get_mesh(
     response_class=Response,
     responses={200: {"content": {RECORD_MEDIA_TYPE: {}}}, **READ_ONE},
 )
-def get_record(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
+def get_record(
+    experiment_id: ExperimentId, session: SessionDep, services: ServicesDep, _token: ReadToken
+) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
-    artifact = ex.result(session, experiment_id, RECORD_NAME)
+    artifact = ex.result(session, experiment_id, RECORD_NAME, services.runner)
     return _download(artifact, f"{experiment_id}.mcap")
 
 
@@ -367,6 +369,7 @@ def get_figure(
         Path(description="trajectory, shape or sequence, with .png or .svg: trajectory.png"),
     ],
     session: SessionDep,
+    services: ServicesDep,
     _token: ReadToken,
     width: FigureWidth = "double",
 ) -> Response:
@@ -375,7 +378,8 @@ def get_figure(
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
     return Response(
-        experiment_figure(session, experiment_id, name, width), media_type=media_type(name)
+        experiment_figure(session, experiment_id, name, width, services.runner),
+        media_type=media_type(name),
     )
 
 

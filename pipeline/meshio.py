@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -333,7 +334,7 @@ def _shape_basis(
     while True:
         directions = _principal_directions(flat, min(rank + 8, full))
         coordinates = flat @ directions.T
-        if _basis_error(flat, coordinates, directions) <= max_error_mm or len(directions) == full:
+        if len(directions) == full or _within(flat, coordinates, directions, max_error_mm):
             break
         rank *= 2
     # the fewest leading directions within the bound, by bisection on the count (each count
@@ -341,7 +342,7 @@ def _shape_basis(
     good, bad = len(directions), 0
     while good - bad > 1:
         middle = (good + bad) // 2
-        if _basis_error(flat, coordinates[:, :middle], directions[:middle]) <= max_error_mm:
+        if _within(flat, coordinates[:, :middle], directions[:middle], max_error_mm):
             good = middle
         else:
             bad = middle
@@ -398,10 +399,34 @@ def _principal_directions(flat: np.ndarray, rank: int) -> np.ndarray:
     return directions
 
 
+#: frames whose residual is measured at once: a block of a few MB stays in the cache
+_ERROR_BLOCK_FRAMES = 16
+
+
+def _vertex_errors(
+    flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray
+) -> Iterator[float]:
+    """Per block of frames, the largest squared vertex distance between the rows of ``flat``
+    and ``coordinates @ directions``."""
+    for start in range(0, len(flat), _ERROR_BLOCK_FRAMES):
+        block = slice(start, start + _ERROR_BLOCK_FRAMES)
+        residual = flat[block] - coordinates[block] @ directions
+        residual *= residual
+        yield float(residual.reshape(len(residual), -1, 3).sum(axis=-1).max())
+
+
 def _basis_error(flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray) -> float:
     """Largest vertex distance between the rows of ``flat`` and ``coordinates @ directions``."""
-    residual = (flat - coordinates @ directions).reshape(len(flat), -1, 3)
-    return float(np.sqrt(np.max(np.sum(residual * residual, axis=-1))))
+    return float(np.sqrt(max(_vertex_errors(flat, coordinates, directions))))
+
+
+def _within(
+    flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray, max_error_mm: float
+) -> bool:
+    """Whether ``_basis_error`` is at most ``max_error_mm``, stopping at the first block past it."""
+    return all(
+        np.sqrt(error) <= max_error_mm for error in _vertex_errors(flat, coordinates, directions)
+    )
 
 
 def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:

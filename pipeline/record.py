@@ -57,6 +57,7 @@ import heapq
 import io
 import math
 from collections.abc import Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import cv2
@@ -224,11 +225,19 @@ def record_bytes(
     small += _static_messages(cams, end_ns)
     small.sort(key=lambda m: m[:3])
 
-    streams = [
-        _image_messages(camera, images[camera], offsets[camera], jpeg_quality)
-        for camera in CAMERA_NAMES
-        if images.get(camera) is not None
-    ]
+    # a thread per camera: its frames are read (decoded, in services.stages) and JPEG-encoded
+    # there, both of which let go of the GIL; the encoded messages wait in memory, a few
+    # percent of the frames' size
+    cameras_with_images = [c for c in CAMERA_NAMES if images.get(c) is not None]
+    with ThreadPoolExecutor(max(len(cameras_with_images), 1), "record-images") as pool:
+        streams = list(
+            pool.map(
+                lambda camera: list(
+                    _image_messages(camera, images[camera], offsets[camera], jpeg_quality)
+                ),
+                cameras_with_images,
+            )
+        )
     used = {m[1] for m in small} | {
         TOPICS.index(f"/{camera}/image")
         for camera in CAMERA_NAMES

@@ -16,7 +16,6 @@ import math
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,6 +77,15 @@ class Stage:
         Artifact names read and written.
     run :
         ``run(inputs, params, progress) -> {output name: bytes}``; ``progress(fraction)``.
+        It makes every output but the deferred ones.
+    deferred :
+        Outputs made on first request instead of by the job, then stored by digest like the
+        others (``services.runner.deferred_output``): what only some users read and costs
+        more than the rest of the job (the figures, the record). A reproduction makes them
+        all, so that it compares every output.
+    make :
+        ``make(inputs, params, names) -> {name: bytes}`` for deferred ``names``, from the same
+        inputs and params as ``run``; the bytes do not depend on which names are asked together.
     """
 
     name: str
@@ -86,6 +94,14 @@ class Stage:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     run: Callable[[Mapping[str, Any], Any, Progress], dict[str, bytes]]
+    deferred: tuple[str, ...] = ()
+    make: Callable[[Mapping[str, Any], Any, tuple[str, ...]], dict[str, bytes]] | None = None
+
+    def __post_init__(self) -> None:
+        if not set(self.deferred) <= set(self.outputs):
+            raise ValueError(f"stage {self.name}: deferred outputs must be among its outputs")
+        if self.deferred and self.make is None:
+            raise ValueError(f"stage {self.name}: deferred outputs need a make function")
 
     def cache_key(self, params: Any, input_digests: Mapping[str, str]) -> str:
         """sha256 of the canonical (name, version, params, sorted input digests)."""
@@ -454,6 +470,9 @@ EXPORT_INPUTS = (
 FIGURE_FILES = tuple(f"{name}.{fmt}" for name in FIGURE_NAMES for fmt in ("png", "svg"))
 RECORD_NAME = "record.mcap"
 EXPORT_OUTPUTS = (*MESH_NAMES, *FIGURE_FILES, RECORD_NAME)
+#: made on first request (``Stage.deferred``): together they cost several times the rest of
+#: the job, and many runs are only fitted, compared and meshed
+EXPORT_DEFERRED = (*FIGURE_FILES, RECORD_NAME)
 
 #: per camera, (t_s on that camera's clock, BGR image) in order
 Images = Mapping[str, Iterable[tuple[float, np.ndarray]]]
@@ -495,44 +514,60 @@ def mesh_files(reconstruction_json: bytes, params: ExportParams) -> dict[str, by
 
 
 def export_files(
+    inputs: Mapping[str, Any], params: ExportParams, progress: Progress
+) -> dict[str, bytes]:
+    """What the job's ``export`` makes: the meshes (``MESH_NAMES``) of the reconstruction.
+
+    The figures and record.mcap are its deferred outputs (:func:`deferred_export_files`).
+    """
+    files = mesh_files(inputs["reconstruction.json"], params)
+    progress(1.0)
+    return files
+
+
+def deferred_export_files(
     inputs: Mapping[str, Any],
     params: ExportParams,
-    progress: Progress,
-    images: Images | None = None,
+    names: Iterable[str],
+    images: Callable[[], Images] | None = None,
 ) -> dict[str, bytes]:
-    """Meshes, figures and record.mcap (``EXPORT_OUTPUTS``) from the run's documents.
+    """The figures and record.mcap of ``names`` (``EXPORT_DEFERRED``), from the run's documents.
 
-    ``images`` are the frames for the record's image channels (``services.stages`` decodes
-    them from the videos); without them the record has none.
+    Each figure file is drawn alone (one figure in one format); ``images()`` gives the frames
+    for the record's image channels (``services.stages`` decodes them from the videos) and is
+    called only when the record is asked for; without it the record has none.
     """
+    names = tuple(names)
+    unknown = sorted(set(names) - set(EXPORT_DEFERRED))
+    if unknown:
+        raise ValueError(f"export makes no deferred {', '.join(unknown)}")
     documents = {
         name: json.loads(inputs[name])
         for name in ("side_track.json", "iso_track.json", "track.json", "fit.json")
     }
     reconstruction = json.loads(inputs["reconstruction.json"])
-    # the record's video decoding and JPEG encoding let go of the GIL: it is written in a
-    # thread beside the meshes and the figures, which hold it
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="record") as pool:
-        record = pool.submit(
-            record_bytes,
-            track=documents["track.json"],
-            side_track=documents["side_track.json"],
-            iso_track=documents["iso_track.json"],
-            fit=documents["fit.json"],
-            reconstruction=reconstruction,
-            cameras=params.cameras,
-            images=images,
-            jpeg_quality=params.jpeg_quality,
+    files = {}
+    for file_name in names:
+        if file_name == RECORD_NAME:
+            files[RECORD_NAME] = record_bytes(
+                track=documents["track.json"],
+                side_track=documents["side_track.json"],
+                iso_track=documents["iso_track.json"],
+                fit=documents["fit.json"],
+                reconstruction=reconstruction,
+                cameras=params.cameras,
+                images=None if images is None else images(),
+                jpeg_quality=params.jpeg_quality,
+            )
+            continue
+        figure, fmt = file_name.rsplit(".", 1)
+        files.update(
+            experiment_figures(
+                track=documents["track.json"],
+                fit=documents["fit.json"],
+                reconstruction=reconstruction,
+                formats=(fmt,),
+                names=(figure,),
+            )
         )
-        files = mesh_files(inputs["reconstruction.json"], params)
-        progress(0.3)
-        figures = experiment_figures(
-            track=documents["track.json"],
-            fit=documents["fit.json"],
-            reconstruction=reconstruction,
-        )
-        files.update((name, figures[name]) for name in FIGURE_FILES)
-        progress(0.6)
-        files[RECORD_NAME] = record.result()
-    progress(1.0)
     return files

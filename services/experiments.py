@@ -19,7 +19,13 @@ from sqlalchemy.orm import Session
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.serialize import canonical_json
-from pipeline.stages import TRIANGULATE, ExportParams, mesh_files, params_from_dict
+from pipeline.stages import (
+    TRIANGULATE,
+    ExportParams,
+    StageFailed,
+    mesh_files,
+    params_from_dict,
+)
 from services.blobs import BlobStore
 from services.metadata import (
     ExperimentMetadata,
@@ -39,8 +45,8 @@ from services.models import (
     Upload,
 )
 from services.recording import RecordingError, split_recording
-from services.runner import store_artifact, utcnow
-from services.stages import PIPELINE, stage_params
+from services.runner import RunnerContext, deferred_output, store_artifact, utcnow
+from services.stages import PIPELINE, STAGES, stage_params
 from services.uploads import UploadedFile
 from services.video import VideoError, check_start
 
@@ -313,8 +319,14 @@ def list_experiments(
 # -- results --------------------------------------------------------------------------------
 
 
-def result(session: Session, experiment_id: str, name: str) -> Artifact:
-    """The artifact ``name`` of the experiment's newest succeeded run."""
+def result(
+    session: Session, experiment_id: str, name: str, ctx: RunnerContext | None = None
+) -> Artifact:
+    """The artifact ``name`` of the experiment's newest succeeded run.
+
+    A stage's deferred output (the figures, the record) is made on this first request and
+    stored, with ``ctx``'s sessions and blob store (``services.runner.deferred_output``).
+    """
     get_experiment(session, experiment_id)
     job = latest_job(session, experiment_id, succeeded=True)
     if job is None:
@@ -322,6 +334,14 @@ def result(session: Session, experiment_id: str, name: str) -> Artifact:
     for run in stage_runs(session, job.id):
         if name in run.outputs:
             return session.get(Artifact, run.outputs[name])
+        if name in STAGES[run.name].deferred and run.status == "succeeded":
+            if ctx is None:
+                raise RuntimeError(f"{name} is made on request: the caller must pass ctx")
+            try:
+                digest = deferred_output(ctx, run.id, name)
+            except StageFailed as e:  # the run's documents or videos cannot make it
+                raise Invalid(str(e)) from None
+            return session.get(Artifact, digest)
     raise NotFound(f"experiment {experiment_id} has no {name}")
 
 

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import figures
 from services.experiments import Invalid, NotFound, _document, comparison_selection, result
+from services.runner import RunnerContext
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2
@@ -38,15 +39,20 @@ def excluded_footnote(excluded: list[dict[str, Any]]) -> list[str]:
 
 
 def experiment_figure(
-    session: Session, experiment_id: str, file_name: str, width: str = figures.DEFAULT_WIDTH
+    session: Session,
+    experiment_id: str,
+    file_name: str,
+    width: str = figures.DEFAULT_WIDTH,
+    ctx: RunnerContext | None = None,
 ) -> bytes:
     """A figure of the experiment's newest run (``trajectory.png`` …) at a column ``width``.
 
-    The export stage stored the default width; another is drawn from the run's documents when
-    asked (a second or two: figures are not worth a cache of their own).
+    The default width is the export stage's deferred output, drawn on its first request and
+    stored (``ctx``, ``services.runner.deferred_output``); another is drawn from the run's
+    documents whenever asked (a second or two: a figure is not worth a cache of its own).
     """
     if width == figures.DEFAULT_WIDTH:
-        return result(session, experiment_id, file_name).data
+        return result(session, experiment_id, file_name, ctx).data
     name, fmt = file_name.rsplit(".", 1)
     documents = {
         key: json.loads(result(session, experiment_id, f"{key}.json").data)

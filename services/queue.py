@@ -27,6 +27,8 @@ TASK = "helixlab.run_job"
 # a blob store's temporary file untouched this long was left by an upload whose process died
 # (a live upload writes to its file with every megabyte it receives)
 TEMPORARY_MAX_AGE_S = 3600.0
+#: how often an idle worker looks at a SQLite queue, s
+POLL_S = 0.05
 
 
 def make_huey(settings: Settings) -> Huey:
@@ -108,15 +110,17 @@ class Worker:
         self.queue = queue
         self.requeue_s, self.sweep_s = requeue_s, sweep_s
         # a SQLite queue is polled: Huey's default backoff lets an idle worker sleep up to
-        # 10 s before it looks again; a job should start within a second of its upload
+        # 10 s before it looks again. A job should start at once: its whole run takes about
+        # a second (bench/bench_job.py), and a poll of an empty queue is one indexed SELECT,
+        # so an idle worker looks every 50 ms (Redis blocks on the list instead of polling)
         self.consumer = queue.huey.create_consumer(
             workers=threads,
             worker_type="thread",
             periodic=False,
             check_worker_health=True,
-            initial_delay=0.1,
-            backoff=1.15,
-            max_delay=1.0,
+            initial_delay=POLL_S,
+            backoff=1.0,
+            max_delay=POLL_S,
         )
         self._stop = threading.Event()
         self._sweeper = threading.Thread(target=self._sweep, name="sweeper", daemon=True)

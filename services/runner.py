@@ -8,6 +8,7 @@ are content-addressed artifacts, stored once however often they are made.
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 import traceback
@@ -22,18 +23,20 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
-from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type
+from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type, params_from_dict
 from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
-from services.stages import PIPELINE, stage_params
+from services.stages import PIPELINE, STAGES, stage_params
 from services.version import commit
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
 PROGRESS_EVERY_S = 0.5
 
 
-def library_versions() -> dict[str, str]:
+@functools.cache
+def _library_versions() -> tuple[tuple[str, str], ...]:
+    # once per process: the code and libraries a process runs are the ones it loaded
     versions = {}
     for name in LIBRARIES:
         try:
@@ -42,7 +45,12 @@ def library_versions() -> dict[str, str]:
             versions[name] = "not installed"
     # the code itself, as ``helixlab --version`` prints it
     versions["helixlab commit"] = commit()
-    return versions
+    return tuple(versions.items())
+
+
+def library_versions() -> dict[str, str]:
+    """The versions of ``LIBRARIES`` and the commit that a stage run records."""
+    return dict(_library_versions())
 
 
 def utcnow() -> datetime:
@@ -168,12 +176,12 @@ def _progress_writer(
 
 
 def _inputs(
-    session: Session, ctx: RunnerContext, stage: Stage, digests: Mapping[str, str]
+    session: Session, blobs: BlobStore, stage: Stage, digests: Mapping[str, str]
 ) -> dict[str, Any]:
     values: dict[str, Any] = {}
     for name in stage.inputs:
         if name in VIDEO_INPUTS:
-            values[name] = ctx.blobs.path(digests[name])
+            values[name] = blobs.path(digests[name])
         else:
             artifact = session.get(Artifact, digests[name])
             if artifact is None:
@@ -250,6 +258,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
             _run_stage(ctx, job_id, position, stage, stage_params_, digests, key, force, heartbeat)
         )
 
+    if force:  # what is compared must exist on both sides
+        _make_reference_outputs(ctx, job_id)
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
         if job.lease_owner != ctx.worker_id:
@@ -300,11 +310,13 @@ def _run_stage(
             return dict(cached.outputs)
         session.flush()
         run_id = run.id
-        values = _inputs(session, ctx, stage, digests)
+        values = _inputs(session, ctx.blobs, stage, digests)
 
     started = time.perf_counter()
     try:
         outputs = stage.run(values, params, _progress_writer(ctx, run_id, heartbeat))
+        if force and stage.deferred:  # a reproduction compares every output
+            outputs.update(stage.make(values, params, stage.deferred))
     except LeaseLost:
         raise
     except Exception as e:
@@ -341,6 +353,53 @@ def _run_stage(
             )
         )
     return written
+
+
+_MAKING: dict[str, threading.Lock] = {}
+_MAKING_LOCK = threading.Lock()
+
+
+def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
+    """The digest of a succeeded stage run's deferred output ``name``, made now if need be.
+
+    Made once per stage cache key: a run of the same key that has it already lends its
+    digest; else the stage's ``make`` draws it from the run's recorded inputs and params. The
+    artifact and the run's outputs are committed in sessions of their own before this returns,
+    so that the next request finds them; the requests of one process for one run wait for
+    each other (two processes may both make an output: the same bytes, stored once).
+    """
+    with _MAKING_LOCK:
+        lock = _MAKING.setdefault(str(run_id), threading.Lock())
+    with lock:
+        with session_scope(ctx.sessions) as session:
+            run = session.get(StageRun, run_id)
+            stage = STAGES[run.name]
+            if name not in stage.deferred:
+                raise ValueError(f"stage {stage.name} defers no output {name}")
+            digest = run.outputs.get(name) or _made_by_another(session, run, name)
+            if digest is None:
+                inputs = _inputs(session, ctx.blobs, stage, run.inputs)
+                params = params_from_dict(stage.params, run.params, f"params.{stage.name}")
+        if digest is None:
+            data = stage.make(inputs, params, (name,))[name]
+        with session_scope(ctx.sessions) as session:
+            if digest is None:
+                digest = store_artifact(session, name, data)
+            run = session.get(StageRun, run_id, with_for_update=True)
+            run.outputs = {**run.outputs, name: digest}  # a new dict: the JSON column sees it
+    return digest
+
+
+def _made_by_another(session: Session, run: StageRun, name: str) -> str | None:
+    """The digest of ``name`` that another run of the same stage and cache key made."""
+    others = session.scalars(
+        select(StageRun.outputs).where(
+            StageRun.cache_key == run.cache_key,
+            StageRun.status == "succeeded",
+            StageRun.id != run.id,
+        )
+    )
+    return next((outputs[name] for outputs in others if name in outputs), None)
 
 
 def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> None:
@@ -386,6 +445,22 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
             )
             .on_conflict_do_nothing()
         )
+
+
+def _make_reference_outputs(ctx: RunnerContext, job_id: str) -> None:
+    """Make the deferred outputs the run a reproduction reproduces has not made yet."""
+    with session_scope(ctx.sessions) as session:
+        job = session.get(Job, job_id)
+        reference_id = (job.reproduction or {}).get("reference_job_id")
+        missing = [
+            (run.id, name)
+            for run in session.scalars(select(StageRun).where(StageRun.job_id == reference_id))
+            if run.status == "succeeded"
+            for name in STAGES[run.name].deferred
+            if name not in run.outputs
+        ]
+    for run_id, name in missing:
+        deferred_output(ctx, run_id, name)
 
 
 def _reproduction(session: Session, job: Job) -> dict[str, Any]:

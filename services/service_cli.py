@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import services.blas  # noqa: F401  first: it sets BLAS's threads before anything loads NumPy
 from services.db import migrate, session_scope
 from services.files import InputError
 from services.settings import Settings

@@ -7,12 +7,17 @@ every stage's validated params.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import functools
+import threading
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from pipeline.calibration import CAMERA_NAMES
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
+    EXPORT_DEFERRED,
     EXPORT_INPUTS,
     EXPORT_OUTPUTS,
     FIT,
@@ -25,6 +30,7 @@ from pipeline.stages import (
     Stage,
     StageFailed,
     TrackParams,
+    deferred_export_files,
     export_files,
     params_from_dict,
 )
@@ -32,16 +38,43 @@ from pipeline.stereo import camera_track_document
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
 from services.video import VideoError, frame_count_hint, probe_video, read_frames
 
+T = TypeVar("T")
+#: the two cameras, in the order their errors are told
+CAMERAS = CAMERA_NAMES
+
+
+def _both_cameras(work: Callable[[str, Progress], T], progress: Progress) -> dict[str, T]:
+    """``work(camera, progress)`` for the side and the iso camera at once, a thread each.
+
+    Decoding lets go of the GIL, so the two videos take about one video's time on two cores;
+    ``progress`` hears the mean of the two. The side camera's error is raised before the iso's,
+    as when they ran one after the other.
+    """
+    fractions = dict.fromkeys(CAMERAS, 0.0)
+    lock = threading.Lock()
+
+    def report(camera: str, fraction: float) -> None:
+        with lock:
+            fractions[camera] = fraction
+            mean = sum(fractions.values()) / len(fractions)
+        progress(mean)
+
+    with ThreadPoolExecutor(len(CAMERAS), thread_name_prefix="camera") as pool:
+        futures = {c: pool.submit(work, c, functools.partial(report, c)) for c in CAMERAS}
+        return {camera: future.result() for camera, future in futures.items()}
+
 
 def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
-    probes = {}
-    for done, (camera, size) in enumerate((("side", params.side_size), ("iso", params.iso_size))):
+    sizes = {"side": params.side_size, "iso": params.iso_size}
+
+    def probe(camera: str, progress: Progress) -> dict[str, Any]:
         try:
-            info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=size)
+            info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=sizes[camera])
         except VideoError as e:
             # the reason alone: the path is the blob store's, and a job's error is shown to users
             raise StageFailed(f"{camera} video: {e.reason}") from None
-        probes[camera] = {
+        progress(1.0)
+        return {
             "frame_count": info.frame_count,
             "width": info.width,
             "height": info.height,
@@ -49,8 +82,8 @@ def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progre
             "duration_s": info.duration_s,
             "timestamps_source": info.timestamps_source,
         }
-        progress((done + 1) / 2)
-    return {"ingest.json": canonical_json(probes)}
+
+    return {"ingest.json": canonical_json(_both_cameras(probe, progress))}
 
 
 INGEST = Stage("ingest", 1, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_ingest)
@@ -99,16 +132,13 @@ def track_camera(
 
 
 def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
-    outputs = {}
-    for half, camera in enumerate(("side", "iso")):
-        document = track_camera(
-            Path(inputs[f"{camera}.video"]),
-            camera,
-            params,
-            lambda fraction, half=half: progress((half + fraction) / 2),
-        )
-        outputs[f"{camera}_track.json"] = canonical_json(document)
-    return outputs
+    documents = _both_cameras(
+        lambda camera, progress: track_camera(
+            Path(inputs[f"{camera}.video"]), camera, params, progress
+        ),
+        progress,
+    )
+    return {f"{camera}_track.json": canonical_json(documents[camera]) for camera in CAMERAS}
 
 
 # 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
@@ -120,16 +150,27 @@ TRACK = Stage(
 
 
 def run_export(inputs: Mapping[str, Any], params: ExportParams, progress: Progress) -> dict:
-    images = None
-    if params.record_images:
-        images = {
+    try:
+        return export_files(inputs, params, progress)
+    except ValueError as e:  # a reconstruction the meshes cannot be made from
+        raise StageFailed(f"export: {e}") from None
+
+
+def make_export(inputs: Mapping[str, Any], params: ExportParams, names: tuple[str, ...]) -> dict:
+    """The export's deferred outputs ``names``: figures, and the record with the videos' frames."""
+
+    def images() -> dict[str, Any]:
+        return {
             camera: (
                 (frame.t_s, frame.image) for frame in read_frames(Path(inputs[f"{camera}.video"]))
             )
             for camera in ("side", "iso")
         }
+
     try:
-        return export_files(inputs, params, progress, images)
+        return deferred_export_files(
+            inputs, params, names, images if params.record_images else None
+        )
     except VideoError as e:
         camera = "side" if str(e.path) == str(inputs["side.video"]) else "iso"
         raise StageFailed(f"record.mcap images: {camera} video: {e.reason}") from None
@@ -138,7 +179,16 @@ def run_export(inputs: Mapping[str, Any], params: ExportParams, progress: Progre
 
 
 # 3: print-ready figures (7.16 in at 300 dpi, pHYs, Okabe–Ito colours, text at 7 pt or more)
-EXPORT = Stage("export", 3, ExportParams, EXPORT_INPUTS, EXPORT_OUTPUTS, run_export)
+EXPORT = Stage(
+    "export",
+    3,
+    ExportParams,
+    EXPORT_INPUTS,
+    EXPORT_OUTPUTS,
+    run_export,
+    deferred=EXPORT_DEFERRED,
+    make=make_export,
+)
 
 #: the job's stages, in order
 PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXPORT)

@@ -4,6 +4,7 @@ against the renderer's truth."""
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import sqlite3
@@ -17,6 +18,7 @@ from mcap.reader import make_reader
 
 from api.schemas import FitOut, ReconstructionOut, TrackOut
 from pipeline.figures import FIGURE_NAMES, FIGURE_SIZES_PX
+from pipeline.stages import EXPORT_DEFERRED, EXPORT_OUTPUTS, FIGURE_FILES, RECORD_NAME
 from pipeline.synthetic import PAPER_ACTUATORS
 from tests.service import helixlab, serve, synth, truth
 
@@ -54,6 +56,30 @@ def test_every_job_succeeds_through_every_stage(service):
             "export",
         ]
         assert all(s["status"] == "succeeded" and s["progress"] == 1.0 for s in job["stages"])
+
+
+def test_figures_and_the_record_are_made_on_first_request_then_kept(service):
+    # the job leaves them to their first request (EXPORT_DEFERRED), which stores them by
+    # digest: the export stage's outputs name them from then on, and later requests read them
+    server, _, posted, _ = service
+    experiment, job_id = posted[RUNS[3]]["experiment_id"], posted[RUNS[3]]["job_id"]
+
+    def export_outputs() -> dict[str, str]:
+        rows = server.client.get(f"/experiments/{experiment}/provenance").json()
+        return next(r for r in rows if r["job_id"] == job_id and r["stage"] == "export")["outputs"]
+
+    assert set(export_outputs()) == set(EXPORT_OUTPUTS) - set(EXPORT_DEFERRED)
+    paths = {RECORD_NAME: "/record.mcap"} | {name: f"/figures/{name}" for name in FIGURE_FILES}
+    first = {
+        name: server.client.get(f"/experiments/{experiment}{path}") for name, path in paths.items()
+    }
+    assert all(response.status_code == 200 for response in first.values())
+    outputs = export_outputs()
+    assert set(outputs) == set(EXPORT_OUTPUTS)
+    for name, path in paths.items():
+        assert outputs[name] == hashlib.sha256(first[name].content).hexdigest(), name
+        again = server.client.get(f"/experiments/{experiment}{path}")
+        assert again.content == first[name].content, name
 
 
 def test_track_matches_the_synthetic_truth(service):

@@ -301,6 +301,17 @@ def test_same_documents_same_bytes_whatever_the_callers_style():
     assert again == figures_of("17mm")
 
 
+def test_a_figure_drawn_alone_is_the_file_drawn_with_the_others():
+    # the export stage draws each figure file on its own first request (Stage.deferred)
+    track, fit, rec = example("17mm")
+    for name in FIGURE_NAMES:
+        for fmt in ("png", "svg"):
+            alone = experiment_figures(
+                track=track, fit=fit, reconstruction=rec, formats=(fmt,), names=(name,)
+            )
+            assert alone == {f"{name}.{fmt}": figures_of("17mm")[f"{name}.{fmt}"]}, (name, fmt)
+
+
 def test_same_bytes_in_another_process():
     script = (
         "import hashlib, json, sys\n"
