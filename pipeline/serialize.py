@@ -14,17 +14,30 @@ import numpy as np
 FLOAT_DIGITS = 12
 
 
+def _float(x: float) -> float | None:
+    if not math.isfinite(x):
+        return None
+    x = float(f"{x:.{FLOAT_DIGITS}g}")
+    return 0.0 if x == 0 else x  # no "-0.0"
+
+
 def _canonical(value: Any) -> Any:
+    # the exact built-in types first: documents are mostly floats in lists and dicts
+    kind = type(value)
+    if kind is float:
+        return _float(value)
+    if kind is list:
+        return [_canonical(v) for v in value]
+    if kind is dict:
+        return {str(k): _canonical(v) for k, v in value.items()}
+    if kind is str or kind is int or value is None:
+        return value
     if isinstance(value, bool | None | str):
         return value
     if isinstance(value, int | np.integer):
         return int(value)
     if isinstance(value, float | np.floating):
-        x = float(value)
-        if not math.isfinite(x):
-            return None
-        x = float(f"{x:.{FLOAT_DIGITS}g}")
-        return 0.0 if x == 0 else x  # no "-0.0"
+        return _float(float(value))
     if isinstance(value, np.ndarray):
         return [_canonical(v) for v in value.tolist()]
     if isinstance(value, Mapping):

@@ -355,8 +355,9 @@ def _run_stage(
     return written
 
 
-_MAKING: dict[str, threading.Lock] = {}
-_MAKING_LOCK = threading.Lock()
+#: the locks the makers of deferred outputs take, by stage run id modulo their number: the
+#: requests for one run wait for each other (two runs rarely share one), and they stay few
+_MAKING = tuple(threading.Lock() for _ in range(64))
 
 
 def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
@@ -368,15 +369,15 @@ def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
     so that the next request finds them; the requests of one process for one run wait for
     each other (two processes may both make an output: the same bytes, stored once).
     """
-    with _MAKING_LOCK:
-        lock = _MAKING.setdefault(str(run_id), threading.Lock())
-    with lock:
+    with _MAKING[run_id % len(_MAKING)]:
         with session_scope(ctx.sessions) as session:
             run = session.get(StageRun, run_id)
             stage = STAGES[run.name]
             if name not in stage.deferred:
                 raise ValueError(f"stage {stage.name} defers no output {name}")
-            digest = run.outputs.get(name) or _made_by_another(session, run, name)
+            if name in run.outputs:  # made while this request waited for the lock
+                return run.outputs[name]
+            digest = _made_by_another(session, run, name)
             if digest is None:
                 inputs = _inputs(session, ctx.blobs, stage, run.inputs)
                 params = params_from_dict(stage.params, run.params, f"params.{stage.name}")

@@ -54,10 +54,9 @@ def _both_cameras(work: Callable[[str, Progress], T], progress: Progress) -> dic
     lock = threading.Lock()
 
     def report(camera: str, fraction: float) -> None:
-        with lock:
+        with lock:  # one report at a time: a progress bar draws it
             fractions[camera] = fraction
-            mean = sum(fractions.values()) / len(fractions)
-        progress(mean)
+            progress(sum(fractions.values()) / len(fractions))
 
     with ThreadPoolExecutor(len(CAMERAS), thread_name_prefix="camera") as pool:
         futures = {c: pool.submit(work, c, functools.partial(report, c)) for c in CAMERAS}
@@ -131,13 +130,19 @@ def track_camera(
     return camera_track_document(camera, times, track, described[0].timestamps_source)
 
 
-def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
-    documents = _both_cameras(
-        lambda camera, progress: track_camera(
-            Path(inputs[f"{camera}.video"]), camera, params, progress
-        ),
+def track_cameras(
+    videos: Mapping[str, Path], params: TrackParams, progress: Progress
+) -> dict[str, dict[str, Any]]:
+    """Both cameras' pixel track documents (:func:`track_camera`), tracked at once."""
+    return _both_cameras(
+        lambda camera, progress: track_camera(Path(videos[camera]), camera, params, progress),
         progress,
     )
+
+
+def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
+    videos = {camera: inputs[f"{camera}.video"] for camera in CAMERAS}
+    documents = track_cameras(videos, params, progress)
     return {f"{camera}_track.json": canonical_json(documents[camera]) for camera in CAMERAS}
 
 
