@@ -1,6 +1,6 @@
 """One uncached job against decoding its two videos, stage by stage, for two kinds of run.
 
-    .venv/bin/python bench/bench_job.py [--repeats N]
+    .venv/bin/python bench/bench_job.py [--repeats N] [--renders DIR]
 
 Two synthetic dual-camera runs (``helixlab synth``, 17 mm, 1.5 V, marker, noise 2):
 
@@ -17,6 +17,9 @@ repeat and per run, in alternation:
 - the job: the run rendered with the repeat's seed (other noise and texture: other videos,
   other tracks, so no stage is a cache hit) is posted; the time from sending the POST to
   ``GET /jobs/{id}`` saying succeeded, polled every 20 ms.
+
+``--renders DIR`` keeps the rendered runs (a few minutes of ``helixlab synth`` on 2 cores) for
+the next call, which reuses them: two checkouts measured on the same videos.
 
 After each job, record.mcap and the six figures are fetched once each (timed): what a job
 leaves to be made on first request is paid there.
@@ -96,21 +99,36 @@ def one_job(server: Server, run: Path) -> dict[str, float]:
     return parts
 
 
+def rendered(folder: Path, *args: str) -> Path:
+    """``helixlab synth`` into ``folder``, unless a finished render is there already."""
+    if (folder / "truth.json").exists():
+        return folder
+    return synth(folder, *args)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5, help="jobs per run (default 5)")
-    repeats = parser.parse_args().repeats
+    parser.add_argument("--repeats", type=int, default=3, help="jobs per run (default 3)")
+    parser.add_argument(
+        "--renders",
+        type=Path,
+        help="keep the rendered runs in this folder and reuse those found there (to measure "
+        "two checkouts on the same videos); default: a temporary folder",
+    )
+    options = parser.parse_args()
+    repeats = options.repeats
     with tempfile.TemporaryDirectory(prefix="helixlab-bench-") as scratch:
         scratch = Path(scratch)
+        renders = options.renders or scratch
         runs = {
-            (name, repeat): synth(
-                scratch / f"run-{i}-{repeat}",
-                *(17.0, 1.5, *args, "--noise", "2", "--seed", str(repeat)),
+            (name, repeat): rendered(
+                renders / f"run-{i}-{repeat}",
+                *("17", "1.5", *args, "--noise", "2", "--seed", str(repeat)),
             )
             for repeat in range(repeats)
             for i, (name, args) in enumerate(RUNS.items())
         }
-        warm = synth(scratch / "warm", 17.0, 1.5, "--duration-s", "2", "--seed", "99")
+        warm = rendered(renders / "warm", "17", "1.5", "--duration-s", "2", "--seed", "99")
         data = scratch / "data"
         data.mkdir()
         with serve(data) as server:
