@@ -159,7 +159,8 @@ def _progress_writer(
         if heartbeat.lost.is_set():
             raise LeaseLost("the job's lease was taken over")
         now = time.monotonic()
-        if now - last[0] < PROGRESS_EVERY_S and fraction < 1.0:
+        # a finished stage's 1.0 comes with its outputs, in the same commit
+        if fraction >= 1.0 or now - last[0] < PROGRESS_EVERY_S:
             return
         last[0] = now
         try:
