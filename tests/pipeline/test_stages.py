@@ -64,8 +64,10 @@ def stage_outputs(folder: Path, stages=None) -> dict[str, dict[str, str]]:
     }
     digests = {}
     for stage in stages or PIPELINE:
-        outputs = stage.run({name: artifacts[name] for name in stage.inputs}, params[stage.name],
-                            lambda fraction: None)  # fmt: skip
+        inputs = {name: artifacts[name] for name in stage.inputs}
+        outputs = stage.run(inputs, params[stage.name], lambda fraction: None)
+        if stage.deferred:  # made on first request, but the same bytes are owed
+            outputs.update(stage.make(inputs, params[stage.name], stage.deferred))
         artifacts.update(outputs)
         digests[stage.name] = {
             "version": stage.version,
