@@ -49,6 +49,26 @@ def rest_tip_px(actuator: Actuator, cameras: Mapping[str, Camera]) -> dict[str, 
     return {name: camera.project(tip)[0] for name, camera in cameras.items()}
 
 
+#: where markerless tracking reads the strip's colour: backbone points this many strip widths
+#: behind the tip, on the strip's end whatever the actuator's size
+BODY_WIDTHS = (0.3, 0.6, 0.9, 1.2)
+
+
+def rest_body_px(actuator: Actuator, cameras: Mapping[str, Camera]) -> dict[str, np.ndarray]:
+    """Where each camera sees the strip's body just behind the tip at rest: the backbone
+    ``BODY_WIDTHS`` strip widths back along it, ``{name: (N, 2) px}`` (NaN when behind it).
+
+    >>> from pipeline.camera import look_at
+    >>> top = look_at([0, 0, 150], [0, 0, 0], [0, 1, 0], focal_px=900, image_size=(640, 480))
+    >>> px = rest_body_px(Actuator(outer_diameter_mm=17.0, width_mm=1.0), {"top": top})["top"]
+    >>> px.shape, bool(np.all(np.hypot(*(px - px[0]).T)[1:] > 0))
+    ((4, 2), True)
+    """
+    s = 1.0 - np.asarray(BODY_WIDTHS) * actuator.width_mm / actuator.rest_length_mm
+    points = backbone(rest_helix(actuator), s)[0]
+    return {name: camera.project(points) for name, camera in cameras.items()}
+
+
 @dataclass(frozen=True, eq=False)
 class BaseFrame:
     """The pose of the base frame (docs/rig-and-metadata.md) in the cameras' world: X_world =

@@ -215,6 +215,10 @@ class TrackParams:
     #: cameras): the marker's first search, before the whole view
     rest_tip_px_side: tuple[float, ...] | None = None
     rest_tip_px_iso: tuple[float, ...] | None = None
+    #: points on the strip just behind the resting tip in each view, [[u, v], …] px
+    #: (``pipeline.rig.rest_body_px``): markerless tracking reads the strip's colour there
+    rest_body_px_side: tuple[tuple[float, ...], ...] | None = None
+    rest_body_px_iso: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
         if self.method == "markerless" and (
@@ -234,6 +238,9 @@ class TrackParams:
             rest = getattr(self, f"rest_tip_px_{camera}")
             if rest is not None and len(rest) != 2:
                 raise ValueError(f"params.track.rest_tip_px_{camera} must be [u, v] px")
+            body = getattr(self, f"rest_body_px_{camera}")
+            if body is not None and (not body or any(len(point) != 2 for point in body)):
+                raise ValueError(f"params.track.rest_body_px_{camera} must be [[u, v], …] px")
 
     def roi(self, camera: str) -> tuple[float, float, float, float] | None:
         """The camera's region of interest, [u0, v0, u1, v1] px, or None for the whole view."""

@@ -274,6 +274,14 @@ class Tolerances:
     surface_moving_px: float = 0.5
     surface_still_levels: float = 6.0
     surface_min_kept: float = 0.3
+    # markerless with the strip's colour (read on its body behind the tip): the likeness of
+    # a pixel to it falls off with this σ of the B, G, R distance (a flicker of 6 % moves a
+    # grey strip 5 levels, a green cutting mat or a blue cable is 45–70 away); its
+    # silhouette is aligned when its likeness covers at least this share of the surface's
+    # Gaussian window in the first frame (the strip's end: 0.15–0.45 measured), else the
+    # levels are (a shiny strip whose highlight at the tip has the bench's colour: 0.02)
+    silhouette_colour_sigma: float = 20.0
+    silhouette_min_share: float = 0.08
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
     # and the half-size of the search window around the prediction once locked on, px
     template_half_px: int = 10

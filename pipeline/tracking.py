@@ -640,12 +640,19 @@ class MarkerlessTracker:
     roi_px : (4,) float, px, optional
         ``[u0, v0, u1, v1]``: the region the tip moves in; re-detection looks nowhere else,
         and a tip found outside it is lost.
+    body_px : (N, 2) float, px, optional
+        Points on the strip behind the tip in the first frame (the rest backbone's, through
+        the camera, :func:`pipeline.rig.rest_body_px`): the strip's colour is read there,
+        and its silhouette aligned rather than its levels (see below).
     """
 
-    def __init__(self, initial_px, *, roi_px=None) -> None:
+    def __init__(self, initial_px, *, roi_px=None, body_px=None) -> None:
         u, v = _point(initial_px, "initial_px")
         self._initial = (float(u), float(v))
         self._roi = None if roi_px is None else _box(roi_px, "roi_px")
+        self._body = None if body_px is None else _points(body_px, "body_px")
+        #: the strip's BGR colour once its silhouette is what is aligned, float32 (3,)
+        self._colour: np.ndarray | None = None
         self._view = (0, 0, 0, 0)  # the pixels looked at, set by the first frame
         levels, window = TOL.lk_levels, TOL.lk_window_px
         # LK's window, at its coarsest level, must stay inside the crop after the margin
@@ -698,8 +705,7 @@ class MarkerlessTracker:
             self._surface_half = math.ceil(
                 self._scale * (math.sqrt(2) * TOL.surface_half_px + TOL.lk_margin_px)
             )
-            grey, origin = self._grey(image, self._initial)
-            self._key = _Surface(grey, origin, self._initial, self._scale)
+            self._key = self._first_surface(image)
             self._previous = image
             return np.array(self._initial), 1.0
         prediction = (
@@ -741,7 +747,43 @@ class MarkerlessTracker:
         side_u, side_v = min(2 * half + 1, width), min(2 * half + 1, height)
         u0 = min(max(round(centre[0]) - half, 0), width - side_u)
         v0 = min(max(round(centre[1]) - half, 0), height - side_v)
-        return _levels(image[v0 : v0 + side_v, u0 : u0 + side_u]), (u0, v0)
+        return self._levels(image[v0 : v0 + side_v, u0 : u0 + side_u]), (u0, v0)
+
+    def _levels(self, bgr: np.ndarray) -> np.ndarray:
+        """What the surface is aligned on: the strip's likeness (:func:`_likeness`) once its
+        colour is known, else the levels (:func:`_levels`)."""
+        if self._colour is None:
+            return _levels(bgr)
+        return _likeness(bgr, self._colour)
+
+    def _first_surface(self, image: np.ndarray) -> _Surface:
+        """The first frame's surface: the strip's silhouette where its colour, read at
+        ``body_px``, sets it apart about the tip, else its levels' surface."""
+        self._colour = self._strip_colour(image)
+        if self._colour is not None:
+            grey, origin = self._grey(image, self._initial)
+            surface = _Surface(grey, origin, self._initial, self._scale, silhouette=True)
+            share = float((surface.weights * surface.template).sum() / surface.weights.sum())
+            if share >= 255.0 * TOL.silhouette_min_share:
+                return surface
+            self._colour = None
+        grey, origin = self._grey(image, self._initial)
+        return _Surface(grey, origin, self._initial, self._scale)
+
+    def _strip_colour(self, image: np.ndarray) -> np.ndarray | None:
+        """The median BGR of the 3×3 pixels about each of ``body_px`` in the frame, float32;
+        None without such points."""
+        if self._body is None:
+            return None
+        height, width = image.shape[:2]
+        samples = [
+            cv2.getRectSubPix(image, (3, 3), (float(u), float(v))).reshape(-1, 3).mean(axis=0)
+            for u, v in self._body
+            if 1 <= u <= width - 2 and 1 <= v <= height - 2
+        ]
+        if not samples:
+            return None
+        return np.median(samples, axis=0).astype(np.float32)
 
     def _step(self, source: _Crop, target: _Crop, guess: tuple[float, float]):
         """LK from ``source``'s tip to ``target``, checked back: the tip (u, v) or None."""
@@ -793,7 +835,14 @@ class MarkerlessTracker:
             return None
         self._angle = angle
         if ncc < TOL.surface_renew_ncc:
-            self._key = _Surface(grey, origin, tip, self._scale, gain * key.level + offset)
+            self._key = _Surface(
+                grey,
+                origin,
+                tip,
+                self._scale,
+                gain * key.level + offset,
+                silhouette=self._colour is not None,
+            )
             self._angle = 0.0
         return tip, ncc
 
@@ -805,6 +854,8 @@ class MarkerlessTracker:
         that would hold the alignment back.
         """
         previous = self._previous
+        if self._colour is not None:
+            return None  # a silhouette's background is flat already
         if previous is None or math.hypot(*self._velocity) < self._scale * TOL.surface_moving_px:
             return None
         h, w = grey.shape
@@ -835,7 +886,7 @@ class MarkerlessTracker:
         side = 2 * key.half + 1
         if u1 - u0 < side or v1 - v0 < side:
             return None
-        window = _levels(image[v0:v1, u0:u1])
+        window = self._levels(image[v0:v1, u0:u1])
         scores = cv2.matchTemplate(window, key.template, cv2.TM_CCOEFF_NORMED, mask=key.core)
         # a masked correlation is not finite where the window under the mask is flat
         np.nan_to_num(scores, copy=False, nan=-1.0, posinf=-1.0, neginf=-1.0)
@@ -916,12 +967,23 @@ class _Surface:
     level : float, levels, optional
         The level of the tip's surface in the key frame; by default the median of the
         smoothed 3×3 pixels at the tip.
+    silhouette : bool
+        ``grey`` is the strip's likeness (:func:`_likeness`), not levels: the background is
+        flat in it whatever lies on the bench, so every pixel of the template is the
+        surface, weighed by the Gaussian alone (no core, no outline).
     """
 
     __slots__ = ("_descent", "_outline", "_solve", "core", "half", "level", "template", "weights")
 
     def __init__(
-        self, grey: np.ndarray, origin, tip, scale: float, level: float | None = None
+        self,
+        grey: np.ndarray,
+        origin,
+        tip,
+        scale: float,
+        level: float | None = None,
+        *,
+        silhouette: bool = False,
     ) -> None:
         half = round(scale * TOL.surface_half_px)
         side = 2 * half + 1
@@ -930,9 +992,12 @@ class _Surface:
         smooth = cv2.GaussianBlur(template, (0, 0), scale * TOL.surface_blur_px)
         if level is None:
             level = float(np.median(smooth[half - 1 : half + 2, half - 1 : half + 2]))
-        core = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
-        rim = 2 * round(scale * TOL.surface_rim_px) + 1
-        surface = cv2.dilate(core, np.ones((rim, rim), np.uint8))
+        if silhouette:
+            core = surface = np.ones_like(template)
+        else:
+            core = np.exp(-0.5 * ((smooth - level) / TOL.surface_grey_levels) ** 2)
+            rim = 2 * round(scale * TOL.surface_rim_px) + 1
+            surface = cv2.dilate(core, np.ones((rim, rim), np.uint8))
         offsets = np.arange(-half, half + 1, dtype=np.float32)
         x, y = np.meshgrid(offsets, offsets)
         weights = surface * np.exp(-0.5 * (x * x + y * y) / (scale * TOL.surface_sigma_px) ** 2)
@@ -1039,6 +1104,27 @@ def _levels(bgr: np.ndarray) -> np.ndarray:
     return cv2.scaleAdd(chroma.astype(np.float32), TOL.surface_chroma_weight, grey)
 
 
+def _likeness(bgr: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """How much each pixel looks like the strip: 255 · exp(−½ (d / σ)²), d the distance of its
+    B, G, R from ``colour``'s and σ ``TOL.silhouette_colour_sigma``, float32.
+
+    The strip is 255 in it and a bench of any other colour near 0: its silhouette, which a
+    cutting mat's grid, a cable or the strip's shadow under it do not texture.
+
+    >>> bgr = np.array([[[70, 75, 72], [60, 130, 60], [190, 190, 190]]], np.uint8)
+    >>> _likeness(bgr, np.array([70, 75, 72], np.float32)).round().tolist()
+    [[255.0, 0.0, 0.0]]
+    """
+    d = bgr.astype(np.float32)
+    d -= colour
+    d *= d
+    power = d.sum(axis=2)
+    power *= -0.5 / TOL.silhouette_colour_sigma**2
+    np.exp(power, out=power)
+    power *= 255.0
+    return power
+
+
 def _weighted_ncc(a: np.ndarray, b: np.ndarray, weights: np.ndarray) -> float:
     """Normalised cross-correlation of two images, each pixel weighed."""
     total = float(weights.sum())
@@ -1114,6 +1200,7 @@ def track_markerless(
     initial_px,
     *,
     roi_px=None,
+    body_px=None,
     progress: ProgressCallback | None = None,
     total: int | None = None,
 ) -> Track:
@@ -1127,6 +1214,8 @@ def track_markerless(
         The tip in the first frame.
     roi_px : (4,) float, px, optional
         ``[u0, v0, u1, v1]``: the only region looked at.
+    body_px : (N, 2) float, px, optional
+        Points on the strip behind the tip in the first frame, where its colour is read.
     progress : callable, optional
         ``progress(done, total)`` every ``PROGRESS_EVERY`` frames, and at the end with
         ``done == total ==`` the frames tracked.
@@ -1137,7 +1226,8 @@ def track_markerless(
     -------
     track : Track
     """
-    return _run(MarkerlessTracker(initial_px, roi_px=roi_px), frames, progress, total)
+    tracker = MarkerlessTracker(initial_px, roi_px=roi_px, body_px=body_px)
+    return _run(tracker, frames, progress, total)
 
 
 def interpolate_gaps(track: Track, max_gap: int, t_s=None) -> Track:
@@ -1293,4 +1383,14 @@ def _point(value, name: str) -> np.ndarray:
         p = np.empty(0)
     if p.shape != (2,) or not np.all(np.isfinite(p)):
         raise ValueError(f"{name} must be 2 finite numbers (u, v) px, got {value!r}")
+    return p
+
+
+def _points(value, name: str) -> np.ndarray:
+    try:
+        p = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        p = np.empty(0)
+    if p.ndim != 2 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be a list of [u, v] px, finite, got {value!r}")
     return p

@@ -15,7 +15,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
 from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera, check_distances
-from pipeline.rig import BaseFrame, base_frame_from_points, rest_tip_mm, rest_tip_px
+from pipeline.rig import (
+    BaseFrame,
+    base_frame_from_points,
+    rest_body_px,
+    rest_tip_mm,
+    rest_tip_px,
+)
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Channel = Annotated[int, Field(ge=0, le=255)]
@@ -498,11 +504,15 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
     roi = metadata.roi_px
     # where the tip rests in each view: the marker tracker's first search (None when the
     # camera has it behind itself)
+    placed = cameras_from_metadata(cameras)
     rest = {
         name: [float(px[0]), float(px[1])] if np.isfinite(px).all() else None
-        for name, px in rest_tip_px(
-            metadata.actuator.actuator(), cameras_from_metadata(cameras)
-        ).items()
+        for name, px in rest_tip_px(metadata.actuator.actuator(), placed).items()
+    }
+    # the strip just behind the resting tip: markerless tracking reads its colour there
+    body = {
+        name: px.tolist() if np.isfinite(px).all() else None
+        for name, px in rest_body_px(metadata.actuator.actuator(), placed).items()
     }
     return {
         "ingest": {
@@ -522,6 +532,8 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
             "roi_px_iso": list(roi.iso) if roi and roi.iso else None,
             "rest_tip_px_side": rest["side"],
             "rest_tip_px_iso": rest["iso"],
+            "rest_body_px_side": body["side"],
+            "rest_body_px_iso": body["iso"],
         },
         "triangulate": {
             "cameras": cameras,

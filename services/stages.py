@@ -11,6 +11,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
     EXPORT_INPUTS,
@@ -89,13 +91,30 @@ def track_camera(
         else:
             initial = getattr(params, f"initial_tip_px_{camera}")
             track = track_markerless(
-                images(), initial, roi_px=params.roi(camera), progress=report, total=total
+                images(),
+                initial,
+                roi_px=params.roi(camera),
+                body_px=body_px(params, camera),
+                progress=report,
+                total=total,
             )
     except VideoError as e:
         raise StageFailed(f"{camera} video: {e.reason}") from None
     if params.interpolate_max_gap:
         track = interpolate_gaps(track, params.interpolate_max_gap, times)
     return camera_track_document(camera, times, track, described[0].timestamps_source)
+
+
+def body_px(params: TrackParams, camera: str) -> np.ndarray | None:
+    """The strip behind the clicked first-frame tip, (N, 2) px: the rest body's points
+    (``rest_body_px``) moved by as much as the click is from the rest tip's projection, so
+    that a rig placed a few pixels off still reads the strip; None when either is unknown."""
+    body = getattr(params, f"rest_body_px_{camera}")
+    rest = getattr(params, f"rest_tip_px_{camera}")
+    initial = getattr(params, f"initial_tip_px_{camera}")
+    if body is None or rest is None or initial is None:
+        return None
+    return np.asarray(body, dtype=np.float64) + (np.asarray(initial) - np.asarray(rest))
 
 
 def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
@@ -114,8 +133,9 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
 # 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
 # belong to the still background; the markerless alignment leaves out the still background;
 # both keep to roi_px
+# 3: markerless aligns the strip's silhouette, by its colour read just behind the tip
 TRACK = Stage(
-    "track", 2, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
+    "track", 3, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )
 
 
