@@ -80,7 +80,7 @@ def baseline_tracking():
 
 class Trackers:
     """Switch ``services.stages.track_camera`` between this checkout's trackers and the
-    baseline's (which take neither ``rest_px`` nor ``roi_px``)."""
+    baseline's (which take none of ``rest_px``, ``roi_px``, ``body_px``)."""
 
     def __init__(self) -> None:
         self.current = (services.stages.track_marker, services.stages.track_markerless)
@@ -89,7 +89,7 @@ class Trackers:
         def marker(frames, low, high, *, rest_px=None, roi_px=None, **kwargs):
             return old.track_marker(frames, low, high, **kwargs)
 
-        def markerless(frames, initial, *, roi_px=None, **kwargs):
+        def markerless(frames, initial, *, roi_px=None, body_px=None, **kwargs):
             return old.track_markerless(frames, initial, **kwargs)
 
         self.baseline = (marker, markerless)

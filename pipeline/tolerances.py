@@ -277,11 +277,14 @@ class Tolerances:
     # markerless with the strip's colour (read on its body behind the tip): the likeness of
     # a pixel to it falls off with this σ of the B, G, R distance (a flicker of 6 % moves a
     # grey strip 5 levels, a green cutting mat or a blue cable is 45–70 away); its
-    # silhouette is aligned when its likeness covers at least this share of the surface's
-    # Gaussian window in the first frame (the strip's end: 0.15–0.45 measured), else the
-    # levels are (a shiny strip whose highlight at the tip has the bench's colour: 0.02)
+    # silhouette is aligned when its likeness covers between these shares of the surface's
+    # Gaussian window in the first frame, else the levels are. The strip's end covers about
+    # half of it at most (0.13–0.53 measured over 8.5–22 mm actuators, seeds, 640×480 and
+    # 1280×720); a shiny strip's highlight at the tip read as its colour covers 0.01–0.04,
+    # or 0.61–0.76 where the highlight has the bench's colour
     silhouette_colour_sigma: float = 20.0
     silhouette_min_share: float = 0.08
+    silhouette_max_share: float = 0.6
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,
     # and the half-size of the search window around the prediction once locked on, px
     template_half_px: int = 10

@@ -764,7 +764,7 @@ class MarkerlessTracker:
             grey, origin = self._grey(image, self._initial)
             surface = _Surface(grey, origin, self._initial, self._scale, silhouette=True)
             share = float((surface.weights * surface.template).sum() / surface.weights.sum())
-            if share >= 255.0 * TOL.silhouette_min_share:
+            if TOL.silhouette_min_share <= share / 255.0 <= TOL.silhouette_max_share:
                 return surface
             self._colour = None
         grey, origin = self._grey(image, self._initial)
@@ -1113,7 +1113,7 @@ def _likeness(bgr: np.ndarray, colour: np.ndarray) -> np.ndarray:
 
     >>> bgr = np.array([[[70, 75, 72], [60, 130, 60], [190, 190, 190]]], np.uint8)
     >>> _likeness(bgr, np.array([70, 75, 72], np.float32)).round().tolist()
-    [[255.0, 0.0, 0.0]]
+    [[255.0, 4.0, 0.0]]
     """
     d = bgr.astype(np.float32)
     d -= colour

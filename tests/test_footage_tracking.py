@@ -24,12 +24,7 @@ MAX_LOST = 0.05
 DIAMETER = 17.0
 CONDITIONS = ("red-lead", "clutter", "shadow", "motion-blur", "flicker", "specular", "all")
 #: (method, condition) pairs that do not meet the target yet, and why
-OPEN = {
-    ("markerless", "all"): (
-        "on the cluttered bench the surface chosen by the level at the end's corner lies"
-        " mostly on the bench; with shadow, blur or shine too it stays there at the onset"
-    ),
-}
+OPEN: dict[tuple[str, str], str] = {}
 
 
 def render(folder, method: str, *extra: str):

@@ -166,10 +166,17 @@ def strip_end_path(frames: int = FRAMES) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([u, v], axis=1), np.radians(-10.0 + 50.0 * ease)
 
 
-def strip_end_frames(frames=FRAMES, *, sigma=0.0, seed=0):
-    """BGR frames of a dark strip's end (:func:`strip_end_path`) over a textured background."""
+def strip_end_frames(frames=FRAMES, *, sigma=0.0, seed=0, bench=False):
+    """BGR frames of a dark strip's end (:func:`strip_end_path`) over a textured background;
+    ``bench``: a green cutting mat with its grid and a blue cable, the tip's grey level."""
     rng = np.random.default_rng(seed)
     still = background(WIDTH, HEIGHT, rng)
+    if bench:
+        still[:] = (60.0, 120.0, 55.0)
+        for k in range(0, WIDTH + HEIGHT, 24):
+            cv2.line(still, (k, 0), (k - HEIGHT, HEIGHT), (150.0, 200.0, 150.0), 2, cv2.LINE_AA)
+        cable = np.array([[330, 0], [350, 200], [420, 480]], np.int32)
+        cv2.polylines(still, [cable], False, (110.0, 40.0, 15.0), 14, cv2.LINE_AA)
     tips, angles = strip_end_path(frames)
     half = int(STRIP_LENGTH) + 2
     for i, (tip, angle) in enumerate(zip(tips, angles, strict=True)):
@@ -373,6 +380,23 @@ def test_markerless_follows_a_turning_strip_end_to_1_px_rms(tmp_path_factory):
     assert not track.lost.any()
     assert rms_px(track, truth) <= 1.0
     assert track.confidence.min() >= 0.5
+
+
+def test_markerless_follows_a_strip_end_over_a_cluttered_bench_by_its_colour(tmp_path_factory):
+    # the strip end crosses a cutting mat's grid and a cable near its grey level; its
+    # colour, read on its body behind the tip, makes its silhouette what is aligned
+    frames = encoded(tmp_path_factory, "strip_bench", strip_end_frames(sigma=2.0, bench=True))
+    truth, angles = strip_end_path()
+    behind = np.array([math.cos(angles[0]), math.sin(angles[0])])
+    body = truth[0] - np.outer([6.0, 12.0, 18.0], behind)
+    track = track_markerless(frames, truth[0], body_px=body)
+    assert not track.lost.any()
+    assert rms_px(track, truth) <= 1.0
+
+
+def test_bad_body_points_are_refused():
+    with pytest.raises(ValueError, match="body_px"):
+        track_markerless([], [1.0, 1.0], body_px=[1.0, 2.0])
 
 
 def test_a_bad_initial_position_is_refused():
