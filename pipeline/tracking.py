@@ -8,9 +8,10 @@ sequence that returns a :class:`Track`:
   position; its sub-pixel centre is the chroma-weighted centroid of the blob and its rim.
 - ``markerless`` (:class:`MarkerlessTracker`, :func:`track_markerless`): from the tip's pixel
   in the first frame, a guess by pyramidal Lucas–Kanade checked forward–backward, then the
-  tip's own surface (the pixels of its level, grey and chroma, about it, not the background)
-  of a key frame aligned to the frame over a turn and a shift, and re-detection by matching
-  its surface, then a template, when the alignment is not the tip's.
+  tip's own surface (the pixels of its level, grey and chroma, about it, not the background;
+  or its silhouette by the strip's colour, read just behind the tip) of a key frame aligned
+  to the frame over a turn and a shift, and re-detection by matching its surface, then a
+  template, when the alignment is not the tip's.
 
 Frames are BGR ``uint8`` images ``(height, width, 3)``, as OpenCV decodes them. Positions are
 OpenCV pixel coordinates ``(u, v)`` = (column, row), with integer values at pixel centres.
@@ -603,6 +604,17 @@ class MarkerlessTracker:
     The level of a pixel is its grey plus ``TOL.surface_chroma_weight`` times its chroma
     (:func:`_levels`): a grey strip on a green cutting mat, or beside a blue cable, of its
     own grey differs from them in colour only.
+
+    Given ``body_px``, points on the strip just behind the tip, the strip's colour is read
+    there in the first frame, and what is aligned is its likeness to it (:func:`_likeness`):
+    its silhouette, in which a cutting mat's grid, a cable or the strip's shadow on the
+    bench are all flat. The whole Gaussian window is then the surface, with no outline to
+    keep clear of a still background. The levels' surface chosen at the tip's pixel, the
+    corner of the strip's end, lies mostly on such a bench, and at the onset of motion
+    (5–6 px in a frame) its alignment stayed with the bench. Where the colour covers too
+    little or too much of the window about the tip (``TOL.silhouette_min_share``,
+    ``TOL.silhouette_max_share``: a shiny strip's highlight read as its colour), the levels
+    are aligned as without ``body_px``.
 
     Each frame:
 
