@@ -172,15 +172,10 @@ def create_experiment(
     request_digest = hashlib.sha256(canonical_json({"metadata": document, **sources})).hexdigest()
     if idempotency_key is not None:
         existing = session.scalar(
-            select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+            select(Experiment.id).where(Experiment.idempotency_key == idempotency_key)
         )
         if existing is not None:
-            if existing.request_digest != request_digest:
-                raise Conflict("Idempotency-Key was used for a different request")
-            first = session.scalar(
-                select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
-            )
-            return existing, first, False
+            return _same_request(session, idempotency_key, request_digest)
 
     cameras, placement = _cameras(session, metadata)
     if recording is not None:
@@ -207,25 +202,50 @@ def create_experiment(
         for f in (side, iso)
     ]
     actuator = _get_or_create(session, Actuator, metadata.actuator.model_dump(), {})
-    experiment = Experiment(
-        id=str(uuid.uuid4()),
-        label=metadata.label,
-        actuator_id=actuator.id,
-        voltage_v=metadata.voltage_v,
-        metadata_doc=document,
-        stage_defaults=defaults,
-        side_upload_id=uploads[0].id,
-        iso_upload_id=uploads[1].id,
-        calibration_id=metadata.calibration_id,
-        base_frame=placement,
-        idempotency_key=idempotency_key,
-        request_digest=request_digest,
-        created_at=utcnow(),
+    experiment_id = str(uuid.uuid4())
+    # insert-or-return: a request with the same key may have passed the check above at the
+    # same time; the key's unique constraint decides which one made the experiment (the
+    # other waits for its commit, then finds it)
+    session.execute(
+        _insert(session)(Experiment)
+        .values(
+            id=experiment_id,
+            label=metadata.label,
+            actuator_id=actuator.id,
+            voltage_v=metadata.voltage_v,
+            metadata_doc=document,
+            stage_defaults=defaults,
+            side_upload_id=uploads[0].id,
+            iso_upload_id=uploads[1].id,
+            calibration_id=metadata.calibration_id,
+            base_frame=placement,
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+            created_at=utcnow(),
+        )
+        .on_conflict_do_nothing()
     )
-    session.add(experiment)
-    session.flush()
+    experiment = session.get(Experiment, experiment_id)
+    if experiment is None:
+        return _same_request(session, idempotency_key, request_digest)
     job = new_job(session, experiment, "run", {}, token_id)
     return experiment, job, True
+
+
+def _same_request(
+    session: Session, idempotency_key: str, request_digest: str
+) -> tuple[Experiment, Job, bool]:
+    """The experiment an ``Idempotency-Key`` made and its first job, if the request is the
+    same; a conflict (409) if it is not."""
+    existing = session.scalar(
+        select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+    )
+    if existing.request_digest != request_digest:
+        raise Conflict("Idempotency-Key was used for a different request")
+    first = session.scalar(
+        select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
+    )
+    return existing, first, False
 
 
 def new_job(
