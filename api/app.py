@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.errors import InternalErrors
 from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
@@ -637,6 +638,8 @@ def create_app(services: Services) -> FastAPI:
     )
     app.include_router(foxglove_router, responses=errors(401, 422, 429, 503))
     app.include_router(web_router)
+    # inside Starlette's outermost middleware, which would close the connection after a 500
+    app.add_middleware(InternalErrors)
 
     @app.exception_handler(ex.ServiceError)
     def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
