@@ -45,6 +45,7 @@ from api.schemas import (
 )
 from api.web import router as web_router
 from pipeline.compare import to_csv_rows
+from pipeline.nesting import MAX_NESTING
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import experiments as ex
 from services.blobs import BlobStoreError
@@ -665,6 +666,13 @@ def create_app(services: Services) -> FastAPI:
     def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
         # the headers carry Allow (405) and Retry-After (429)
         headers = dict(error.headers or {})
+        if error.status_code == 400 and isinstance(error.__cause__, RecursionError):
+            # FastAPI's json.loads of the body recursed as deep as the body nests
+            detail = (
+                "the JSON body nests too deeply to be parsed (no request here needs more than "
+                f"{MAX_NESTING} levels)"
+            )
+            return JSONResponse({"detail": detail}, status_code=400)
         allowed = _documented_methods(app, request.url.path) if error.status_code == 405 else ""
         if allowed:
             headers["Allow"] = allowed

@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from pipeline.camera import CalibrationError, Camera
+from pipeline.nesting import check_nesting
 from pipeline.tolerances import TOL
 
 CAMERA_NAMES = ("side", "iso")
@@ -622,11 +623,16 @@ def cameras_from_anipose_toml(
     Raises
     ------
     CalibrationError
-        Naming the key: text that is not TOML, no such camera (listing those there are), a
+        Naming the key: text that is not TOML or nests deeper than
+        :data:`pipeline.nesting.MAX_NESTING`, no such camera (listing those there are), a
         missing field, values of the wrong shape or not finite, a fisheye camera (a different
         lens model), more than 5 distortion coefficients. Fewer than 5 (aniposelib stores
         what it fitted) are padded with zeros.
     """
+    try:
+        check_nesting(text, "calibration.toml", syntax="toml")
+    except ValueError as error:  # tomllib would recurse as deep as the text nests
+        raise CalibrationError(str(error)) from None
     try:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:

@@ -36,6 +36,10 @@ def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     return a
 
 
+#: a frame's width or height: 16 bits, as JPEG and the video containers store them
+MAX_IMAGE_SIDE_PX = 65_535
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """One calibrated camera.
@@ -85,6 +89,11 @@ class Camera:
             raise CalibrationError(f"{where}.image_size must be [width, height]")
         if np.any(size <= 0) or np.any(size != np.round(size)):
             raise CalibrationError(f"{where}.image_size must be two positive whole numbers")
+        if np.any(size > MAX_IMAGE_SIDE_PX):
+            raise CalibrationError(
+                f"{where}.image_size must be at most {MAX_IMAGE_SIDE_PX} px a side (16 bits, as "
+                f"JPEG and the video containers store them), got {size.tolist()}"
+            )
         if not np.isfinite(self.offset_s):
             raise CalibrationError(f"{where}.offset_s must be finite")
         for name, value in (("K", K), ("dist", dist), ("R", R), ("t", t)):

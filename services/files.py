@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.nesting import check_nesting
+
 TIP_COLUMNS = ("t_s", "x_mm", "y_mm", "z_mm")
 
 
@@ -31,6 +33,7 @@ def read_json(path: Path, what: str) -> Any:
     except UnicodeDecodeError:
         raise InputError(f"{what} {path} is not UTF-8 text") from None
     try:
+        check_nesting(text, f"{what} {path}")  # json.loads recurses as deep as the text nests
         return json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as e:
         raise InputError(f"{what} {path} is not valid JSON: {e.msg} at line {e.lineno}") from None

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
 from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera, check_distances
+from pipeline.nesting import check_nesting
 from pipeline.rig import BaseFrame, base_frame_from_points, rest_tip_mm, rest_tip_px
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -307,6 +308,8 @@ def validation_message(error: ValidationError) -> str:
 
 def parse_metadata(raw: str | bytes) -> ExperimentMetadata:
     """Validate metadata (docs/rig-and-metadata.md) from JSON text; ValueError naming the fields."""
+    text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else raw
+    check_nesting(text, "the document")
     try:
         return ExperimentMetadata.model_validate_json(raw)
     except ValidationError as e:

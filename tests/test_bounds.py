@@ -20,7 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.service import API, serve, synth
+from pipeline.calibration import cameras_from_metadata
+from tests.pipeline.test_calibration import anipose_toml
+from tests.service import API, helixlab, serve, synth
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +81,67 @@ def test_an_internal_error_leaves_the_keep_alive_connection_usable(service):
                 "UPDATE experiments SET metadata = ? WHERE id = ?", (original, experiment_id)
             )
     assert server.wait(job)["status"] == "succeeded"
+
+
+# -- parsed documents -----------------------------------------------------------------------
+
+
+def _rig_toml(run: Path, **replace: str) -> str:
+    """The run's cameras as an anipose calibration.toml, lines starting ``key =`` replaced."""
+    text = anipose_toml(cameras_from_metadata(metadata_of(run)["cameras"]))
+    lines = text.splitlines()
+    for key, value in replace.items():
+        lines = [f"{key} = {value}" if line.startswith(f"{key} =") else line for line in lines]
+    return "\n".join(lines)
+
+
+def test_toml_nested_thousands_deep_is_422_naming_the_nesting(service):
+    server, run, _, _ = service
+    deep = _rig_toml(run) + "\n[metadata.x]\nextra = " + "[" * 5000 + "]" * 5000 + "\n"
+    response = server.client.post("/calibrations/anipose", json={"anipose_toml": deep})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        "anipose_toml: calibration.toml is nested 5000 deep, more than the 32 levels any "
+        "document here needs"
+    )
+    # brackets in strings and comments are not nesting
+    quoted = _rig_toml(run) + '\n[metadata.x]\nnote = "' + "[" * 5000 + '"  # ' + "{" * 99 + "\n"
+    response = server.client.post("/calibrations/anipose", json={"anipose_toml": quoted})
+    assert response.status_code == 201, response.text
+
+
+def test_an_anipose_image_size_past_16_bits_is_422_naming_it(service):
+    server, run, _, _ = service
+    response = server.client.post(
+        "/calibrations/anipose", json={"anipose_toml": _rig_toml(run, size="[ 1e11, 1 ]")}
+    )
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert "cameras.side.image_size must be at most 65535 px" in detail, detail
+
+
+def test_metadata_and_bodies_nested_thousands_deep_are_refused_naming_the_nesting(service):
+    server, run, experiment_id, _ = service
+    deep = json.dumps(metadata_of(run))[:-1] + ', "extra": ' + "[" * 5000 + "]" * 5000 + "}"
+    response = server.post_experiment(run, metadata=deep)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"].startswith("metadata: the document is nested 5001 deep")
+    body = '{"params": {"fit": ' + "[" * 100_000 + "]" * 100_000 + "}}"
+    response = server.client.post(
+        f"/experiments/{experiment_id}/runs",
+        content=body,
+        headers={"Content-Type": "application/json"},
+    )
+    assert response.status_code == 400, response.text
+    assert "nests too deeply" in response.json()["detail"]
+
+
+def test_the_command_line_refuses_a_deep_json_file_in_one_line(tmp_path):
+    deep = tmp_path / "actuator.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    tip = tmp_path / "tip.csv"
+    tip.write_text("t_s,x_mm,y_mm,z_mm\n0,8,0,0\n1,8,0,1\n")
+    result = helixlab("model", "--actuator", deep, "--tip", tip, "--out", tmp_path / "out")
+    assert result.returncode == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "is nested 100000 deep" in result.stderr
