@@ -224,7 +224,8 @@ def look_at(
 
 
 def check_distances(cameras: Mapping[str, Camera]) -> None:
-    """Refuse cameras whose distance from the actuator says their ``t`` is not in millimetres.
+    """Refuse cameras whose distance from the actuator says their ``t`` is not in millimetres,
+    and two cameras in one place (the same camera given twice).
 
     The actuator is at the base frame's origin; a camera's optical centre is −Rᵀt, so its
     distance is |t|, mm. A bench camera is some centimetres to metres away: nearer than
@@ -254,3 +255,12 @@ def check_distances(cameras: Mapping[str, Camera]) -> None:
                 f"origin), outside {low:g} mm – {high / 1000:g} m: give t in millimetres "
                 "(a calibration in metres needs t × 1000)"
             )
+    centres = [(name, camera.centre_mm) for name, camera in cameras.items()]
+    for i, (first, a) in enumerate(centres):
+        for second, b in centres[i + 1 :]:
+            apart = float(np.linalg.norm(a - b))
+            if not apart >= low:
+                raise CalibrationError(
+                    f"cameras.{first} and cameras.{second} are the same camera: their centres "
+                    f"are {apart:.3g} mm apart, two cameras stand at least {low:g} mm apart"
+                )

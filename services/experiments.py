@@ -24,6 +24,7 @@ from services.blobs import BlobStore
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
+    check_run_params,
     parse_metadata,
     stage_defaults,
 )
@@ -257,6 +258,7 @@ def new_job(
 ) -> Job:
     """A queued job; the caller commits, then hands its id to the queue."""
     try:
+        check_run_params(params)
         stage_params(experiment.stage_defaults, params)
     except ValueError as e:
         raise Invalid(str(e)) from None

@@ -7,7 +7,7 @@ The same models serve the command line and the REST API (where they document eve
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -19,6 +19,32 @@ from pipeline.nesting import check_nesting
 from pipeline.rig import BaseFrame, base_frame_from_points, rest_tip_mm, rest_tip_px
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+# -- physical bounds (docs/rig-and-metadata.md "Bounds"): what a bench can hold, by a wide
+# margin; a number past them is a typo or a unit mistake, and asks the pipeline for absurd work
+# (a 1e9 mm spiral allocates gigabytes, a torsion factor of 1e6 twists a mesh into millions of
+# vertices)
+
+#: an hour on the side video's clock, s: onsets, offsets and windows
+MAX_TIME_S = 3600.0
+#: a focal length or principal point, px: 16-bit images, and a focal length of 15 images' width
+MAX_INTRINSIC_PX = 1e6
+#: a distortion coefficient; OpenCV's pinhole fits of real lenses stay within some tens
+MAX_DISTORTION = 1000.0
+#: a camera's or base frame's translation in a world of its own, mm (1 km); in the base
+#: frame the cameras must be TOL.camera_min_distance_mm – TOL.camera_max_distance_mm away
+MAX_WORLD_MM = 1e6
+#: |k| of φ = kγ: ten turns of the cross-section per turn of the backbone
+MAX_TORSION_FACTOR = 10.0
+
+Seconds = Annotated[float, Field(ge=0, le=MAX_TIME_S, allow_inf_nan=False)]
+Offset = Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S, allow_inf_nan=False)]
+Intrinsic = Annotated[float, Field(ge=-MAX_INTRINSIC_PX, le=MAX_INTRINSIC_PX, allow_inf_nan=False)]
+Distortion = Annotated[float, Field(ge=-MAX_DISTORTION, le=MAX_DISTORTION, allow_inf_nan=False)]
+WorldMm = Annotated[float, Field(ge=-MAX_WORLD_MM, le=MAX_WORLD_MM, allow_inf_nan=False)]
+Torsion = Annotated[
+    float, Field(ge=-MAX_TORSION_FACTOR, le=MAX_TORSION_FACTOR, allow_inf_nan=False)
+]
 Channel = Annotated[int, Field(ge=0, le=255)]
 Hsv = tuple[Channel, Channel, Channel]
 # a frame's width or height: 16 bits, as JPEG and the video containers store them
@@ -31,11 +57,19 @@ class Strict(BaseModel):
 
 
 class ActuatorModel(Strict):
-    outer_diameter_mm: Finite = Field(gt=0, description="outer diameter of the cut spiral, mm")
-    width_mm: Finite = Field(gt=0, description="strip width in the spiral's plane, mm")
-    inner_radius_mm: Finite = Field(1.5, gt=0, description="backbone radius at the clamp, r1, mm")
-    coils: Finite = Field(3.0, gt=0, description="spiral turns at rest, l")
-    thickness_mm: Finite = Field(0.17, gt=0, description="strip thickness, mm")
+    outer_diameter_mm: Finite = Field(
+        ge=0.5, le=500, description="outer diameter of the cut spiral, mm (0.5–500)"
+    )
+    width_mm: Finite = Field(
+        ge=0.01, le=100, description="strip width in the spiral's plane, mm (0.01–100)"
+    )
+    inner_radius_mm: Finite = Field(
+        1.5, ge=0.01, le=250, description="backbone radius at the clamp, r1, mm (0.01–250)"
+    )
+    coils: Finite = Field(3.0, ge=0.5, le=50, description="spiral turns at rest, l (0.5–50)")
+    thickness_mm: Finite = Field(
+        0.17, ge=0.001, le=10, description="strip thickness, mm (1 µm – 10 mm)"
+    )
     handedness: Literal["left", "right"] = Field(
         "left", description="the spiral's turn seen from above: left (q = −1, the paper's)"
     )
@@ -54,18 +88,25 @@ class ActuatorModel(Strict):
 
 class CameraModel(Strict):
     K: tuple[
-        tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
-    ] = Field(description="intrinsics, px")
-    dist: tuple[Finite, Finite, Finite, Finite, Finite] = Field(
-        description="distortion [k1, k2, p1, p2, k3]"
+        tuple[Intrinsic, Intrinsic, Intrinsic],
+        tuple[Intrinsic, Intrinsic, Intrinsic],
+        tuple[Intrinsic, Intrinsic, Intrinsic],
+    ] = Field(description=f"intrinsics, px (each within ±{MAX_INTRINSIC_PX:g})")
+    dist: tuple[Distortion, Distortion, Distortion, Distortion, Distortion] = Field(
+        description=f"distortion [k1, k2, p1, p2, k3] (each within ±{MAX_DISTORTION:g})"
     )
     R: tuple[
         tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite], tuple[Finite, Finite, Finite]
     ] = Field(description="rotation world → camera")
-    t: tuple[Finite, Finite, Finite] = Field(description="translation world → camera, mm")
+    t: tuple[WorldMm, WorldMm, WorldMm] = Field(
+        description=f"translation world → camera, mm (each within ±{MAX_WORLD_MM:g}); in the "
+        "base frame the camera must be 10 mm – 10 m from the actuator"
+    )
     image_size: tuple[Side, Side] = Field(description="[width, height], px")
-    offset_s: Finite | None = Field(
-        None, description="when this camera's first frame happened on the side camera's clock"
+    offset_s: Offset | None = Field(
+        None,
+        description="when this camera's first frame happened on the side camera's clock, s "
+        f"(within ±{MAX_TIME_S:g})",
     )
 
 
@@ -151,7 +192,9 @@ class ReconstructModel(Strict):
         "fixed-length", description="fixed-length (inextensible strip) or fixed-radii"
     )
     links: int = Field(60, ge=1, le=10_000, description="N, the kinematic chain's links")
-    torsion_factor: Finite = Field(0.0, description="k of φ = kγ, dimensionless")
+    torsion_factor: Torsion = Field(
+        0.0, description=f"k of φ = kγ, dimensionless (within ±{MAX_TORSION_FACTOR:g})"
+    )
 
 
 Matrix3 = tuple[
@@ -165,7 +208,7 @@ class BaseFrameModel(Strict):
     R: Matrix3 = Field(
         description="the base frame's axes in the cameras' world: X_world = R·X_base + t_mm"
     )
-    t_mm: tuple[Finite, Finite, Finite] = Field(
+    t_mm: tuple[WorldMm, WorldMm, WorldMm] = Field(
         description="the base frame's origin (the clamp centre) in the cameras' world, mm"
     )
 
@@ -249,15 +292,18 @@ class ExperimentMetadata(Strict):
 
     label: str = Field("", max_length=500, description="a name for people, e.g. 17mm run 3")
     actuator: ActuatorModel = Field(description="the strip's geometry")
-    voltage_v: Finite = Field(gt=0, le=100, description="the step voltage, V")
-    onset_s: Finite | None = Field(None, ge=0, description="time of the voltage step, s")
+    voltage_v: Finite = Field(ge=0.001, le=100, description="the step voltage, V (0.001–100)")
+    onset_s: Seconds | None = Field(
+        None,
+        description=f"time of the voltage step on the side video's clock, s (0–{MAX_TIME_S:g})",
+    )
     cameras: CamerasModel | None = Field(
         None, description="both cameras' calibration (or give calibration_id)"
     )
     calibration_id: str | None = Field(
         None, max_length=36, description="a calibration made by POST /calibrations (or cameras)"
     )
-    iso_offset_s: Finite | None = Field(
+    iso_offset_s: Offset | None = Field(
         None,
         description="with calibration_id: when the iso video's first frame happened on the "
         "side video's clock; estimated from the motion when null (with cameras, their "
@@ -296,11 +342,118 @@ class ExperimentMetadata(Strict):
         return self
 
 
-def validation_message(error: ValidationError) -> str:
-    """One line naming each bad field: ``actuator.width_mm: Input should be greater than 0``."""
+# -- a run's params (POST /experiments/{id}/runs) ---------------------------------------------
+
+#: what each stage's params hold from the upload itself: a run may not replace it (another
+#: actuator or other cameras are another experiment, whose upload is checked as a whole)
+UPLOAD_FIXED = {
+    "ingest": ("side_size", "iso_size"),
+    "track": ("side_size", "iso_size", "rest_tip_px_side", "rest_tip_px_iso"),
+    "triangulate": ("cameras", "actuator", "base_points_px"),
+    "fit": ("voltage_v",),
+    "reconstruct": ("actuator",),
+    "export": ("actuator", "cameras"),
+}
+
+
+class _StageOverrides(Strict):
+    """A stage's params a run may change, each bounded like the metadata field it mirrors."""
+
+    stage: ClassVar[str] = ""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _not_the_uploads(cls, data: Any) -> Any:
+        fixed = UPLOAD_FIXED.get(cls.stage, ())
+        taken = sorted(k for k in data if k in fixed) if isinstance(data, Mapping) else []
+        if taken:
+            one = len(taken) == 1
+            raise ValueError(
+                f"{', '.join(taken)} {'is' if one else 'are'} the upload's (from its metadata): "
+                f"a run may not change {'it' if one else 'them'}; post another experiment instead"
+            )
+        return data
+
+
+class IngestOverrides(_StageOverrides):
+    stage: ClassVar[str] = "ingest"
+
+
+class TrackOverrides(_StageOverrides):
+    stage: ClassVar[str] = "track"
+    method: Literal["marker", "markerless"] = Field("marker", description="tracking.method")
+    hsv_low: Hsv = Field((0, 120, 80), description="tracking.marker.hsv_low")
+    hsv_high: Hsv = Field((10, 255, 255), description="tracking.marker.hsv_high")
+    initial_tip_px_side: Pixel | None = Field(None, description="tracking.initial_tip_px.side")
+    initial_tip_px_iso: Pixel | None = Field(None, description="tracking.initial_tip_px.iso")
+    interpolate_max_gap: int = Field(0, ge=0, le=30, description="frames")
+    roi_px_side: Box | None = Field(None, description="roi_px.side")
+    roi_px_iso: Box | None = Field(None, description="roi_px.iso")
+
+
+class TriangulateOverrides(_StageOverrides):
+    stage: ClassVar[str] = "triangulate"
+    method: Literal["marker", "markerless"] = Field("marker", description="tracking.method")
+    iso_offset_s: Offset | None = Field(None, description="iso_offset_s, s")
+    refine: bool = Field(True, description="refine the cameras from the run itself")
+    max_rms_px: Finite | None = Field(None, gt=0, le=10_000, description="reprojection gate, px")
+    max_lost_fraction: Finite = Field(0.1, ge=0, le=1, description="lost frames gate")
+    max_rest_fraction: Finite = Field(0.25, gt=0, le=100, description="rest tip gate")
+
+
+class FitOverrides(_StageOverrides):
+    stage: ClassVar[str] = "fit"
+    degree: int = Field(5, ge=1, le=9, description="the polynomial's degree")
+    anchored: bool = Field(False, description="constant term fixed at 0")
+    robust: bool = Field(False, description="soft-L1 loss")
+    onset_s: Seconds | None = Field(None, description="onset_s, s")
+    window_s: Finite | None = Field(None, gt=0, le=MAX_TIME_S, description="the window T, s")
+
+
+class ReconstructOverrides(_StageOverrides):
+    stage: ClassVar[str] = "reconstruct"
+    model: Literal["fixed-length", "fixed-radii"] = Field("fixed-length", description="model")
+    links: int = Field(60, ge=1, le=10_000, description="N")
+    torsion_factor: Torsion = Field(0.0, description="k of φ = kγ")
+
+
+class ExportOverrides(_StageOverrides):
+    stage: ClassVar[str] = "export"
+    links: int | None = Field(None, ge=1, le=10_000, description="mesh stations")
+    thickness_scale: Finite = Field(1.0, gt=0, le=100, description="thickness factor")
+    min_thickness_mm: Finite = Field(0.0, ge=0, le=100, description="thickest floor, mm")
+    time_s: Finite | None = Field(None, description="which frame, s")
+    record_images: bool = Field(True, description="camera images in record.mcap")
+    jpeg_quality: int = Field(80, ge=1, le=100, description="record.mcap's JPEG quality")
+
+
+class RunParams(Strict):
+    """``params`` of a run: per stage, what to change."""
+
+    ingest: IngestOverrides | None = None
+    track: TrackOverrides | None = None
+    triangulate: TriangulateOverrides | None = None
+    fit: FitOverrides | None = None
+    reconstruct: ReconstructOverrides | None = None
+    export: ExportOverrides | None = None
+
+
+def check_run_params(params: Mapping[str, Any]) -> None:
+    """Refuse a run's params by the metadata's rules: each within the bounds of the metadata
+    field it mirrors, none replacing what the upload fixed (:data:`UPLOAD_FIXED`); ValueError
+    naming each (``params.reconstruct.torsion_factor: …``)."""
+    try:
+        RunParams.model_validate(params)
+    except ValidationError as e:
+        raise ValueError(validation_message(e, "params")) from None
+
+
+def validation_message(error: ValidationError, root: str = "") -> str:
+    """One line naming each bad field: ``actuator.width_mm: Input should be greater than 0``
+    (under ``root``, if given: ``params.fit.degree: …``)."""
     parts = []
     for item in error.errors():
-        where = ".".join(str(p) for p in item["loc"]) or "metadata"
+        where = ".".join([*([root] if root else []), *(str(p) for p in item["loc"])]) or "metadata"
         message = item["msg"].removeprefix("Value error, ")
         parts.append(f"{where}: {message}")
     return "; ".join(parts)

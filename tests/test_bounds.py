@@ -145,3 +145,109 @@ def test_the_command_line_refuses_a_deep_json_file_in_one_line(tmp_path):
     assert result.returncode == 2, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert "is nested 100000 deep" in result.stderr
+
+
+# -- physical bounds ------------------------------------------------------------------------
+
+
+def _with(metadata: dict, path: tuple, value) -> dict:
+    changed = json.loads(json.dumps(metadata))
+    target = changed
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    return changed
+
+
+ABSURD = (
+    (("actuator", "outer_diameter_mm"), 1e9, "less than or equal to 500"),
+    (("actuator", "outer_diameter_mm"), 1e300, "less than or equal to 500"),
+    (("actuator", "outer_diameter_mm"), 0.1, "greater than or equal to 0.5"),
+    (("actuator", "thickness_mm"), 1e6, "less than or equal to 10"),
+    (("actuator", "thickness_mm"), 1e-6, "greater than or equal to 0.001"),
+    (("actuator", "width_mm"), 1e-9, "greater than or equal to 0.01"),
+    (("actuator", "coils"), 0.001, "greater than or equal to 0.5"),
+    (("actuator", "coils"), 1e4, "less than or equal to 50"),
+    (("voltage_v",), 1e-300, "greater than or equal to 0.001"),
+    (("onset_s",), 1e6, "less than or equal to 3600"),
+    (("cameras", "iso", "offset_s"), 1e6, "less than or equal to 3600"),
+    (("cameras", "iso", "offset_s"), -1e6, "greater than or equal to -3600"),
+    (("cameras", "side", "t", 2), 1e300, "less than or equal to 1000000"),
+    (("cameras", "side", "K", 0, 0), 1e300, "less than or equal to 1000000"),
+    (("cameras", "iso", "dist", 0), -1e9, "greater than or equal to -1000"),
+    (("reconstruct", "torsion_factor"), -1e6, "greater than or equal to -10"),
+    (("reconstruct", "torsion_factor"), 1e300, "less than or equal to 10"),
+)
+
+
+@pytest.mark.parametrize(("path", "value", "bound"), ABSURD, ids=lambda v: str(v))
+def test_absurd_numbers_in_the_metadata_are_422_naming_the_field_and_bound(
+    service, path, value, bound
+):
+    server, run, _, _ = service
+    response = server.post_experiment(
+        run, metadata=json.dumps(_with(metadata_of(run), path, value))
+    )
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert f"{'.'.join(map(str, path))}: Input should be {bound}" in detail, detail
+
+
+def test_the_same_camera_twice_is_422(service):
+    server, run, _, _ = service
+    metadata = metadata_of(run)
+    twice = _with(metadata, ("cameras", "iso"), {**metadata["cameras"]["side"], "offset_s": 0.0})
+    response = server.post_experiment(run, metadata=json.dumps(twice))
+    assert response.status_code == 422, response.text
+    assert "cameras.side and cameras.iso are the same camera" in response.json()["detail"]
+
+
+def test_a_camera_at_the_actuator_or_kilometres_away_is_422(service):
+    server, run, _, _ = service
+    metadata = metadata_of(run)
+    for t in ([0, 0, 1], [0, 0, 50_000]):
+        response = server.post_experiment(
+            run, metadata=json.dumps(_with(metadata, ("cameras", "side", "t"), t))
+        )
+        assert response.status_code == 422, response.text
+        assert "cameras.side" in response.json()["detail"]
+        assert "outside 10 mm – 10 m" in response.json()["detail"]
+
+
+def test_the_schema_documents_the_bounds(service):
+    server, _, _, _ = service
+    schema = server.client.get("/schemas/metadata.json").json()
+    actuator = schema["$defs"]["ActuatorModel"]["properties"]
+    assert (actuator["outer_diameter_mm"]["minimum"], actuator["outer_diameter_mm"]["maximum"]) == (
+        0.5,
+        500,
+    )
+    assert (actuator["coils"]["minimum"], actuator["coils"]["maximum"]) == (0.5, 50)
+    assert (actuator["thickness_mm"]["minimum"], actuator["thickness_mm"]["maximum"]) == (
+        0.001,
+        10,
+    )
+    torsion = schema["$defs"]["ReconstructModel"]["properties"]["torsion_factor"]
+    assert (torsion["minimum"], torsion["maximum"]) == (-10, 10)
+    assert schema["properties"]["voltage_v"]["minimum"] == 0.001
+
+
+@pytest.mark.parametrize(
+    ("params", "detail"),
+    (
+        ({"reconstruct": {"actuator": {"outer_diameter_mm": 1e9, "width_mm": 1}}}, "actuator is"),
+        ({"triangulate": {"cameras": {}}}, "cameras is the upload's"),
+        ({"export": {"actuator": {}, "cameras": {}}}, "actuator, cameras are the upload's"),
+        ({"fit": {"voltage_v": 1e-300}}, "voltage_v is the upload's"),
+        ({"reconstruct": {"torsion_factor": -1e6}}, "reconstruct.torsion_factor: Input should be"),
+        ({"fit": {"onset_s": 1e6}}, "fit.onset_s: Input should be less than or equal to 3600"),
+        ({"triangulate": {"iso_offset_s": 1e6}}, "iso_offset_s: Input should be less than"),
+    ),
+    ids=lambda v: json.dumps(v)[:40],
+)
+def test_run_params_follow_the_uploads_rules(service, params, detail):
+    server, _, experiment_id, _ = service
+    response = server.client.post(f"/experiments/{experiment_id}/runs", json={"params": params})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"].startswith("params."), response.text
+    assert detail in response.json()["detail"], response.text
