@@ -14,6 +14,37 @@ import numpy as np
 from pipeline.kinematics import Helix, cross_section, stations, turning_rate
 from pipeline.tolerances import TOL
 
+#: vertices one export may build, its four meshes together (the animation's every frame
+#: counts): 4 per station and shape. A paper run (11 s at 30 fps, 2° stations) builds about
+#: 1.5 million; past this budget a mesh is tens of megabytes per file and seconds to minutes
+#: of work, for stations finer than any printer or viewer shows
+MAX_MESH_VERTICES = 10_000_000
+
+
+class MeshBudgetError(ValueError):
+    """An export that would build more than :data:`MAX_MESH_VERTICES` vertices."""
+
+
+def check_vertex_budget(n_stations: int, shapes: int, budget: int = MAX_MESH_VERTICES) -> None:
+    """Refuse meshes of ``shapes`` shapes (frames of the animation, final and rest) over
+    ``n_stations`` cross-sections each, when they hold more than ``budget`` vertices.
+
+    Examples
+    --------
+    >>> check_vertex_budget(600, 333)
+    >>> check_vertex_budget(90_000, 333)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    pipeline.mesh.MeshBudgetError: the meshes would have 119880000 vertices (90000 stations ...
+    """
+    vertices = 4 * n_stations * shapes
+    if vertices > budget:
+        raise MeshBudgetError(
+            f"the meshes would have {vertices} vertices ({n_stations} stations × 4 corners × "
+            f"{shapes} shapes: the animation's frames, final and rest), more than the "
+            f"{budget} one export may build; ask for fewer links"
+        )
+
 
 @dataclass(frozen=True)
 class MeshOptions:

@@ -15,7 +15,15 @@ import numpy as np
 from pipeline import meshio
 from pipeline.actuator import Actuator
 from pipeline.kinematics import Helix, Model, Reconstruction, backbone, inverse_kinematics, stations
-from pipeline.mesh import MeshOptions, mesh_stations, strip_faces, strip_mesh, strip_vertices
+from pipeline.mesh import (
+    MAX_MESH_VERTICES,
+    MeshOptions,
+    check_vertex_budget,
+    mesh_stations,
+    strip_faces,
+    strip_mesh,
+    strip_vertices,
+)
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 
@@ -119,12 +127,19 @@ def export_meshes(
     options: MeshOptions = MeshOptions(),
     *,
     time_s: float | None = None,
+    max_vertices: int = MAX_MESH_VERTICES,
 ) -> MeshExport:
     """``final.stl``, ``final.glb``, ``animated.glb`` and ``rest.stl`` of a reconstructed run.
 
     ``final`` is the shape at ``time_s`` (the nearest frame; by default the last). The
     animation starts from the rest shape — at t = 0 when the first frame comes later — and
     passes through every reconstructed frame at its experiment time.
+
+    Raises
+    ------
+    pipeline.mesh.MeshBudgetError
+        When the meshes would have more than ``max_vertices`` vertices (by default
+        ``pipeline.mesh.MAX_MESH_VERTICES``, a job's budget).
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     if len(t_s) != reconstruction.helix.frames:
@@ -133,6 +148,11 @@ def export_meshes(
     index = frame_at(t_s, time_s)
     width, thickness = actuator.width_mm, options.thickness(actuator.thickness_mm)
     rest = rest_helix(actuator)
+    # one topology for the whole animation: stations fine enough for its most curled frame
+    # (uniform stations, so the finer of two grids satisfies both); final and rest have no
+    # more, so the budget is known before anything is built
+    s = max(mesh_stations(reconstruction.helix, options), mesh_stations(rest, options), key=len)
+    check_vertex_budget(len(s), len(t_s) + 3, max_vertices)
 
     # strip_mesh applies the options' thickness itself
     final_vertices, final_faces = strip_mesh(
@@ -140,9 +160,6 @@ def export_meshes(
     )
     rest_vertices, rest_faces = strip_mesh(rest, width, actuator.thickness_mm, options)
 
-    # one topology for the whole animation: stations fine enough for its most curled frame
-    # (uniform stations, so the finer of two grids satisfies both)
-    s = max(mesh_stations(reconstruction.helix, options), mesh_stations(rest, options), key=len)
     frames_vertices = strip_vertices(reconstruction.helix, s, width, thickness)
     animated, report = meshio.animated_glb_bytes(
         strip_vertices(rest, s, width, thickness)[0],

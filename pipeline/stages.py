@@ -27,7 +27,7 @@ from pipeline.calibration import cameras_from_metadata
 from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
 from pipeline.kinematics import MODELS
-from pipeline.mesh import MeshOptions
+from pipeline.mesh import MAX_MESH_VERTICES, MeshOptions
 from pipeline.model import (
     MESH_NAMES,
     export_meshes,
@@ -486,11 +486,16 @@ class ExportParams:
         return MeshOptions(self.links, self.thickness_scale, self.min_thickness_mm)
 
 
-def mesh_files(reconstruction_json: bytes, params: ExportParams) -> dict[str, bytes]:
-    """The four meshes (``MESH_NAMES``) of a reconstruction.json, with ``params``' options."""
+def mesh_files(
+    reconstruction_json: bytes, params: ExportParams, max_vertices: int = MAX_MESH_VERTICES
+) -> dict[str, bytes]:
+    """The four meshes (``MESH_NAMES``) of a reconstruction.json, with ``params``' options,
+    of at most ``max_vertices`` vertices together (``pipeline.mesh.MeshBudgetError``)."""
     actuator = Actuator.from_dict(params.actuator)
     rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
-    export = export_meshes(rec, t_s, actuator, params.mesh_options(), time_s=params.time_s)
+    export = export_meshes(
+        rec, t_s, actuator, params.mesh_options(), time_s=params.time_s, max_vertices=max_vertices
+    )
     return dict(export.files)
 
 

@@ -39,6 +39,7 @@ def build(settings: Settings) -> Services:
         heartbeat_s=settings.heartbeat_s,
         max_attempts=settings.max_attempts,
         worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
+        max_stage_s=settings.max_stage_s,
     )
     queue = Queue(make_huey(settings), runner)
     return Services(settings, engine, sessions, blobs, queue, runner)

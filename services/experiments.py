@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
+from pipeline.mesh import MeshBudgetError
 from pipeline.serialize import canonical_json
 from pipeline.stages import TRIANGULATE, ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
@@ -46,6 +47,10 @@ from services.uploads import UploadedFile
 from services.video import VideoError, check_start
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+#: vertices a mesh request may build, its four meshes together: it is built while the request
+#: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
+#: paper run's default meshes have under a million
+REQUEST_MESH_VERTICES = 2_000_000
 
 
 class ServiceError(Exception):
@@ -374,7 +379,10 @@ def mesh(
     )
     if cached is not None:
         return session.get(Artifact, cached.artifact_digest)
-    files = mesh_files(reconstruction.data, params)
+    try:
+        files = mesh_files(reconstruction.data, params, REQUEST_MESH_VERTICES)
+    except MeshBudgetError as e:
+        raise Invalid(f"query: {e}") from None
     for file_name, data in files.items():
         digest = store_artifact(session, file_name, data)
         session.execute(

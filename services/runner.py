@@ -68,6 +68,9 @@ class RunnerContext:
     heartbeat_s: float
     max_attempts: int
     worker_id: str
+    #: how long one stage may run, s (HELIXLAB_MAX_STAGE_S): past it the stage fails, saying so,
+    #: the next time it reports progress
+    max_stage_s: float = 3600.0
 
 
 def store_artifact(session: Session, name: str, data: bytes) -> str:
@@ -146,11 +149,18 @@ def _progress_writer(
     ctx: RunnerContext, stage_run_id: int, heartbeat: _Heartbeat
 ) -> Callable[[float], None]:
     last = [0.0]
+    deadline = time.monotonic() + ctx.max_stage_s
 
     def report(fraction: float) -> None:
         if heartbeat.lost.is_set():
             raise LeaseLost("the job's lease was taken over")
         now = time.monotonic()
+        if now > deadline:
+            # a stage's work is bounded by its inputs (frames, pixels, vertices); one that
+            # still runs this long holds the worker from every other job
+            raise StageFailed(
+                f"it ran longer than its budget of {ctx.max_stage_s:g} s (HELIXLAB_MAX_STAGE_S)"
+            )
         if now - last[0] < PROGRESS_EVERY_S and fraction < 1.0:
             return
         last[0] = now

@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     max_active_jobs_per_token : int
         ``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN`` (200): jobs a token may have queued or running;
         one more is refused with 429.
+    max_stage_s : float
+        ``HELIXLAB_MAX_STAGE_S`` (3600): how long one stage of a job may run; past it the stage
+        fails with that reason (checked whenever the stage reports progress: every frame
+        while tracking).
     rate_limit_per_s, rate_limit_burst : float, int
         ``HELIXLAB_RATE_LIMIT_PER_S`` (50) and ``HELIXLAB_RATE_LIMIT_BURST`` (500): each token's
         requests, as a token bucket of ``burst`` refilled at ``per_s``; past it, 429 with
@@ -67,6 +71,7 @@ class Settings(BaseSettings):
     max_video_frames: int = Field(default=100_000, ge=2)
     max_frame_pixels: int = Field(default=4096 * 4096, ge=1)
     max_active_jobs_per_token: int = Field(default=200, ge=1)
+    max_stage_s: float = Field(default=3600.0, gt=0, allow_inf_nan=False)
     rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
     rate_limit_burst: int = Field(default=500, ge=1)
 

@@ -18,6 +18,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.calibration import cameras_from_metadata
@@ -251,3 +252,46 @@ def test_run_params_follow_the_uploads_rules(service, params, detail):
     assert response.status_code == 422, response.text
     assert response.json()["detail"].startswith("params."), response.text
     assert detail in response.json()["detail"], response.text
+
+
+# -- work budgets ---------------------------------------------------------------------------
+
+
+def test_a_mesh_request_past_its_vertex_budget_is_422_before_any_work(service):
+    server, _, experiment_id, _ = service
+    base = f"/experiments/{experiment_id}/meshes"
+    # 10 001 stations × 4 corners × every frame of the animation: millions of vertices
+    response = server.client.get(f"{base}/animated.glb", params={"links": 10_000})
+    assert response.status_code == 422, response.status_code
+    detail = response.json()["detail"]
+    assert detail.startswith("query: the meshes would have ") and "fewer links" in detail
+    assert "2000000" in detail
+    assert server.client.get(f"{base}/final.stl", params={"links": 200}).status_code == 200
+
+
+def test_an_export_past_the_jobs_vertex_budget_fails_before_building(tmp_path):
+    from pipeline.actuator import Actuator
+    from pipeline.mesh import MAX_MESH_VERTICES, MeshBudgetError, MeshOptions
+    from pipeline.model import export_meshes, reconstruct
+    from pipeline.rig import rest_tip_mm
+
+    actuator = Actuator(outer_diameter_mm=17.0, width_mm=1.0)
+    frames = MAX_MESH_VERTICES // (4 * 10_001) + 1  # one frame too many at 10 000 links
+    tip = np.repeat(np.asarray(rest_tip_mm(actuator))[None], frames, axis=0)
+    tip[:, 2] = np.linspace(0, -2, frames)
+    rec = reconstruct(tip, actuator)
+    t_s = np.linspace(0, 10, frames)
+    with pytest.raises(MeshBudgetError, match=f"more than the {MAX_MESH_VERTICES} one export"):
+        export_meshes(rec, t_s, actuator, MeshOptions(links=10_000))
+
+
+def test_a_stage_past_its_time_budget_fails_saying_so(service, tmp_path):
+    _, run, _, _ = service
+    with serve(tmp_path / "data", HELIXLAB_MAX_STAGE_S="0.001") as server:
+        posted = server.post_experiment(run)
+        assert posted.status_code == 202, posted.text
+        job = server.wait(posted.json()["job_id"], timeout=120)
+    assert job["status"] == "failed", job
+    (stage,) = [s for s in job["stages"] if s["status"] == "failed"]
+    assert stage["name"] == "ingest"
+    assert "ran longer than its budget of 0.001 s (HELIXLAB_MAX_STAGE_S)" in stage["error"]
