@@ -62,9 +62,16 @@ MAX_MEMBERS = 200
 MAX_MEMBER_BYTES = 50 * 1024**2
 #: uncompressed / compressed size, per member and for the whole archive
 MAX_RATIO = 100
-#: pixels of one image, and of all images together (decoded as 8-bit grey, one byte each)
-MAX_IMAGE_PIXELS = 100_000_000
-MAX_TOTAL_PIXELS = 1 << 30
+#: pixels of one image (a video frame's most, HELIXLAB_MAX_FRAME_PIXELS' default: the images
+#: calibrate the cameras that film the runs), and of all images together (decoded as 8-bit grey,
+#: one byte each; 64 pairs of 2 megapixels): read from every member's header before any is
+#: decoded. Ten 10 000 × 10 000 PNGs of one colour fit in a 1 MB ZIP and take a minute and
+#: gigabytes to decode and search for corners
+MAX_IMAGE_PIXELS = 4096 * 4096
+MAX_TOTAL_PIXELS = 1 << 28
+#: what is read of a member for its header first: a JPEG's frame header follows its EXIF and
+#: ICC segments (a member without one in this prefix is read whole)
+HEADER_BYTES = 256 * 1024
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 _PNG = b"\x89PNG\r\n\x1a\n"
@@ -244,6 +251,36 @@ def _decode(archive: zipfile.ZipFile, info: zipfile.ZipInfo, pixels: int) -> np.
     return image
 
 
+def _check_headers(archive: zipfile.ZipFile, members: Mapping[str, list[zipfile.ZipInfo]]) -> None:
+    """Refuse images of more pixels than :data:`MAX_IMAGE_PIXELS` each or
+    :data:`MAX_TOTAL_PIXELS` together, from their headers, before any is decoded."""
+    total = 0
+    for info in (info for camera in CAMERAS for info in members[camera]):
+        name = _shown(info.filename)
+        try:
+            with archive.open(info) as member:
+                data = member.read(HEADER_BYTES)
+                header = _image_header(data)
+                if header is None and len(data) == HEADER_BYTES:
+                    header = _image_header(data + member.read(MAX_MEMBER_BYTES))
+        except (zipfile.BadZipFile, zlib.error, EOFError) as e:
+            raise Invalid(f"images: member {name} cannot be read: {e}") from None
+        if header is None:
+            raise Invalid(f"images: member {name} is not a PNG or JPEG image")
+        _, width, height = header
+        if width * height > MAX_IMAGE_PIXELS:
+            raise Invalid(
+                f"images: member {name} is {width}×{height} px, more than the "
+                f"{MAX_IMAGE_PIXELS} pixels an image may have"
+            )
+        total += width * height
+        if total > MAX_TOTAL_PIXELS:
+            raise Invalid(
+                f"images: the images have more than the {MAX_TOTAL_PIXELS} pixels a "
+                f"calibration may decode in all (at {name})"
+            )
+
+
 def read_images(blobs: BlobStore, images_zip: UploadedFile) -> dict[str, tuple[list, list[str]]]:
     """The upload's images per camera, in pair order, with their member names.
 
@@ -266,6 +303,7 @@ def read_images(blobs: BlobStore, images_zip: UploadedFile) -> dict[str, tuple[l
             raise ServiceError("images: not a ZIP archive", 415) from None
         with archive:
             members = _members(archive, images_zip.blob.size)
+            _check_headers(archive, members)
             pixels = 0
             for camera in CAMERAS:
                 images = []

@@ -295,3 +295,45 @@ def test_a_stage_past_its_time_budget_fails_saying_so(service, tmp_path):
     (stage,) = [s for s in job["stages"] if s["status"] == "failed"]
     assert stage["name"] == "ingest"
     assert "ran longer than its budget of 0.001 s (HELIXLAB_MAX_STAGE_S)" in stage["error"]
+
+
+def _blank_png(width: int, height: int) -> bytes:
+    """A grey PNG of one colour: a few hundred bytes a megapixel, however large."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    packer = zlib.compressobj(9)
+    row = b"\x00" * (width + 1)  # filter byte 0, then the row
+    idat = b"".join(packer.compress(row) for _ in range(height)) + packer.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def test_calibration_images_are_counted_from_their_headers_before_decoding(service):
+    import io
+    import zipfile
+
+    server, _, _, _ = service
+    huge = _blank_png(10_000, 10_000)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as archive:  # the PNGs are compressed
+        for i in range(5):
+            archive.writestr(f"side/{i}.png", huge)
+            archive.writestr(f"iso/{i}.png", huge)
+    assert len(out.getvalue()) < 2_000_000
+    response = server.client.post(
+        "/calibrations",
+        files={
+            "board": (None, json.dumps({"inner_corners": [9, 6], "square_mm": 10})),
+            "images": ("boards.zip", out.getvalue(), "application/zip"),
+        },
+    )
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == (
+        "images: member 'side/0.png' is 10000×10000 px, more than the 16777216 pixels an image "
+        "may have"
+    )
