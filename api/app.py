@@ -138,7 +138,14 @@ def get_metadata_schema() -> Response:
     status_code=202,
     response_model=ExperimentCreated,
     tags=["experiments"],
-    responses=errors(400, 401, 403, 409, 413, 415, 422, 429, 503, 507),
+    responses={
+        200: {
+            "model": ExperimentCreated,
+            "description": "The videos and metadata are an existing experiment's: that one, "
+            "with duplicate_of (metadata replicate: true posts them as another experiment)",
+        },
+        **errors(400, 401, 403, 409, 413, 415, 422, 429, 503, 507),
+    },
     openapi_extra=EXPERIMENT_UPLOAD,
 )
 async def post_experiment(
@@ -168,9 +175,9 @@ async def post_experiment(
         optional_fields={"side", "iso", "recording"},
     )
 
-    def create() -> tuple[str, str, bool]:
+    def create() -> tuple[str, str, bool, str | None]:
         with session_scope(services.sessions) as session:
-            experiment, job, created = ex.create_experiment(
+            experiment, job, created, duplicate_of = ex.create_experiment(
                 session,
                 services.blobs,
                 upload.fields["metadata"],
@@ -181,12 +188,17 @@ async def post_experiment(
                 token_id=slot.token_id,
             )
             slot.bind(job.id)  # before the commit: the job counts once against the token
-            return experiment.id, job.id, created
+            return experiment.id, job.id, created, duplicate_of
 
-    experiment_id, job_id, created = await run_in_threadpool(create)
+    experiment_id, job_id, created, duplicate_of = await run_in_threadpool(create)
     slot.release()  # the committed row counts now
     if created:  # after the rows are committed: a worker must find them
         services.queue.enqueue(job_id)
+    if duplicate_of is not None:
+        return JSONResponse(
+            {"experiment_id": experiment_id, "job_id": job_id, "duplicate_of": duplicate_of},
+            headers={"Location": f"{V1}/experiments/{experiment_id}"},
+        )
     return JSONResponse(
         {"experiment_id": experiment_id, "job_id": job_id},
         status_code=202,

@@ -70,6 +70,11 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
 class ExperimentCreated(BaseModel):
     experiment_id: str = Field(description="the new experiment's id (a UUID)")
     job_id: str = Field(description="its first job, to poll at GET /jobs/{job_id}")
+    duplicate_of: str | None = Field(
+        None,
+        description="only when the upload equals an existing experiment (200): that "
+        "experiment's id, which experiment_id and job_id are then",
+    )
 
 
 def _plain_numbers(params: dict[str, Any]) -> dict[str, Any]:

@@ -143,15 +143,17 @@ def create_experiment(
     idempotency_key: str | None,
     recording: UploadedFile | None = None,
     token_id: int | None = None,
-) -> tuple[Experiment, Job, bool]:
-    """The experiment and its first job (queued), and whether they are new.
+) -> tuple[Experiment, Job, bool, str | None]:
+    """The experiment and its first job (queued), whether they are new, and the experiment
+    this upload duplicates (then returned instead of a new one), if it does.
 
     The cameras come as two videos, ``side`` and ``iso``, or as one MCAP ``recording`` whose
     image topics the metadata's ``recording`` names; its topics, split into an MCAP file each
     (``services.recording``), stand in for the videos.
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
-    is a conflict (409) if it is not.
+    is a conflict (409) if it is not. Videos and metadata equal to an existing experiment's
+    return that experiment, unless the metadata asks for a ``replicate``.
     """
     if recording is not None and (side is not None or iso is not None):
         raise Invalid("give either side and iso videos or one recording, not both")
@@ -168,7 +170,9 @@ def create_experiment(
         raise Invalid("metadata.recording: only with a recording, not with side and iso videos")
     # without a recording the document is what it was before recordings, and so is the digest
     # an Idempotency-Key was stored with
-    unused = {"recording"} if metadata.recording is None else None
+    unused = ({"recording"} if metadata.recording is None else set()) | (
+        set() if metadata.replicate else {"replicate"}
+    )
     document = json.loads(metadata.model_dump_json(exclude=unused))
     sources = (
         {"recording": recording.blob.digest}
@@ -181,7 +185,7 @@ def create_experiment(
             select(Experiment.id).where(Experiment.idempotency_key == idempotency_key)
         )
         if existing is not None:
-            return _same_request(session, idempotency_key, request_digest)
+            return (*_same_request(session, idempotency_key, request_digest), None)
 
     cameras, placement = _cameras(session, metadata)
     if recording is not None:
@@ -207,6 +211,19 @@ def create_experiment(
         )
         for f in (side, iso)
     ]
+    if not metadata.replicate:
+        # a retry of this request that made its experiment while this one waited for the
+        # uploads' rows is the same request, not a duplicate
+        if idempotency_key is not None and session.scalar(
+            select(Experiment.id).where(Experiment.idempotency_key == idempotency_key)
+        ):
+            return (*_same_request(session, idempotency_key, request_digest), None)
+        original = _duplicated(session, uploads, document)
+        if original is not None:
+            first = session.scalar(
+                select(Job).where(Job.experiment_id == original.id).order_by(Job.created_at)
+            )
+            return original, first, False, original.id
     actuator = _get_or_create(session, Actuator, metadata.actuator.model_dump(), {})
     experiment_id = str(uuid.uuid4())
     # insert-or-return: a request with the same key may have passed the check above at the
@@ -233,9 +250,25 @@ def create_experiment(
     )
     experiment = session.get(Experiment, experiment_id)
     if experiment is None:
-        return _same_request(session, idempotency_key, request_digest)
+        return (*_same_request(session, idempotency_key, request_digest), None)
     job = new_job(session, experiment, "run", {}, token_id)
-    return experiment, job, True
+    return experiment, job, True, None
+
+
+def _duplicated(
+    session: Session, uploads: list[Upload], document: Mapping[str, Any]
+) -> Experiment | None:
+    """The oldest experiment of the same side and iso bytes and the same metadata, if any."""
+    same = canonical_json(document)
+    candidates = session.scalars(
+        select(Experiment)
+        .where(
+            Experiment.side_upload_id == uploads[0].id,
+            Experiment.iso_upload_id == uploads[1].id,
+        )
+        .order_by(Experiment.created_at, Experiment.id)
+    )
+    return next((e for e in candidates if canonical_json(e.metadata_doc) == same), None)
 
 
 def _same_request(

@@ -327,6 +327,12 @@ class ExperimentMetadata(Strict):
         None, description="the base frame from pixels clicked on a rest frame of both views"
     )
     roi_px: RoiModel | None = Field(None, description="where the actuator moves in each view")
+    replicate: bool = Field(
+        False,
+        description="post videos and metadata equal to an existing experiment's as another "
+        "experiment all the same; without it such an upload answers 200 with the existing one "
+        "(duplicate_of): the same bytes again are not an independent trial",
+    )
 
     @field_validator("label")
     @classmethod

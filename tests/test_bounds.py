@@ -337,3 +337,29 @@ def test_calibration_images_are_counted_from_their_headers_before_decoding(servi
         "images: member 'side/0.png' is 10000×10000 px, more than the 16777216 pixels an image "
         "may have"
     )
+
+
+# -- duplicates -----------------------------------------------------------------------------
+
+
+def test_the_same_upload_again_answers_with_the_experiment_it_duplicates(service):
+    server, run, experiment_id, _ = service
+    before = len(server.client.get("/experiments").json())
+    again = server.post_experiment(run)
+    assert again.status_code == 200, again.text
+    body = again.json()
+    assert body["experiment_id"] == body["duplicate_of"] == experiment_id
+    assert again.headers["location"] == f"{API}/experiments/{experiment_id}"
+    assert server.client.get(f"/jobs/{body['job_id']}").json()["experiment_id"] == experiment_id
+    assert len(server.client.get("/experiments").json()) == before
+    # asked for, the same bytes are another experiment: a replicate
+    replicate = server.post_experiment(
+        run, metadata=json.dumps({**metadata_of(run), "replicate": True})
+    )
+    assert replicate.status_code == 202, replicate.text
+    assert replicate.json()["experiment_id"] != experiment_id
+    assert "duplicate_of" not in replicate.json()
+    assert len(server.client.get("/experiments").json()) == before + 1
+    # other metadata with the same videos is another experiment too
+    other = server.post_experiment(run, metadata=json.dumps({**metadata_of(run), "label": "b"}))
+    assert other.status_code == 202, other.text

@@ -173,8 +173,10 @@ def test_a_checkerboard_calibration_carries_its_base_frame_to_its_runs(
     metadata = json.loads((folder / "metadata.json").read_text())
     del metadata["cameras"]
     tips, placed = [], []
-    for made in (response, calibration):
-        ids = {"calibration_id": made.json()["calibration_id"]}
+    for i, made in enumerate((response, calibration)):
+        # a label of its own: the same videos and metadata as another test's run would be a
+        # duplicate of it
+        ids = {"calibration_id": made.json()["calibration_id"], "label": f"placed {i}"}
         posted = server.post_experiment(folder, metadata=json.dumps(metadata | ids))
         assert posted.status_code == 202, posted.text
         assert server.wait(posted.json()["job_id"])["status"] == "succeeded"

@@ -77,9 +77,15 @@ def _race(server, posts) -> list[httpx.Response]:
 
 def test_racing_retries_of_one_request_answer_with_one_experiment(server):
     server, run = server
+    metadata = json.loads((run / "metadata.json").read_text())
     for trial in range(3):
-        key = f"retry-{trial}"
-        answers = _race(server, [{"folder": run, "key": key}] * RACERS)
+        # another label each: the same videos and metadata again would be a duplicate
+        post = {
+            "folder": run,
+            "key": f"retry-{trial}",
+            "metadata": json.dumps({**metadata, "label": f"trial {trial}"}),
+        }
+        answers = _race(server, [post] * RACERS)
         assert [a.status_code for a in answers] == [202] * RACERS, [a.text for a in answers]
         bodies = {json.dumps(a.json(), sort_keys=True) for a in answers}
         assert len(bodies) == 1, bodies
