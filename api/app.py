@@ -19,7 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
-from api.errors import InternalErrors
+from api.errors import InternalErrors, shown_detail
 from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
@@ -656,15 +656,15 @@ def create_app(services: Services) -> FastAPI:
 
     @app.exception_handler(ex.ServiceError)
     def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": error.detail}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
 
     @app.exception_handler(UploadError)
     def _upload_error(_request: Request, error: UploadError) -> JSONResponse:
-        return JSONResponse({"detail": error.detail}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
 
     @app.exception_handler(BlobStoreError)
     def _blob_error(_request: Request, error: BlobStoreError) -> JSONResponse:
-        return JSONResponse({"detail": str(error)}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(str(error))}, status_code=error.status)
 
     @app.exception_handler(RequestValidationError)
     def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:
@@ -672,7 +672,7 @@ def create_app(services: Services) -> FastAPI:
         for item in error.errors():
             where = ".".join(str(p) for p in item["loc"] if p not in ("body",))
             parts.append(f"{where}: {item['msg']}")
-        return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
+        return JSONResponse({"detail": shown_detail("; ".join(parts))}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
@@ -689,7 +689,7 @@ def create_app(services: Services) -> FastAPI:
         if allowed:
             headers["Allow"] = allowed
         return JSONResponse(
-            {"detail": error.detail}, status_code=error.status_code, headers=headers
+            {"detail": shown_detail(error.detail)}, status_code=error.status_code, headers=headers
         )
 
     @app.exception_handler(OperationalError)

@@ -454,14 +454,22 @@ def check_run_params(params: Mapping[str, Any]) -> None:
         raise ValueError(validation_message(e, "params")) from None
 
 
+#: problems one refusal lists (a document of ten thousand unknown fields is refused for them
+#: all, by the first of them)
+MAX_PROBLEMS = 10
+
+
 def validation_message(error: ValidationError, root: str = "") -> str:
     """One line naming each bad field: ``actuator.width_mm: Input should be greater than 0``
     (under ``root``, if given: ``params.fit.degree: …``)."""
     parts = []
-    for item in error.errors():
+    errors = error.errors()
+    for item in errors[:MAX_PROBLEMS]:
         where = ".".join([*([root] if root else []), *(str(p) for p in item["loc"])]) or "metadata"
         message = item["msg"].removeprefix("Value error, ")
         parts.append(f"{where}: {message}")
+    if len(errors) > MAX_PROBLEMS:
+        parts.append(f"and {len(errors) - MAX_PROBLEMS} more problem(s)")
     return "; ".join(parts)
 
 

@@ -363,3 +363,55 @@ def test_the_same_upload_again_answers_with_the_experiment_it_duplicates(service
     # other metadata with the same videos is another experiment too
     other = server.post_experiment(run, metadata=json.dumps({**metadata_of(run), "label": "b"}))
     assert other.status_code == 202, other.text
+
+
+# -- error details --------------------------------------------------------------------------
+
+
+def test_a_refusal_of_thousands_of_unknown_fields_is_a_short_answer(service):
+    server, run, _, _ = service
+    metadata = metadata_of(run)
+    metadata.update({f"unknown_field_{i:05d}": i for i in range(20_000)})
+    text = json.dumps(metadata)
+    assert len(text) > 500_000
+    response = server.post_experiment(run, metadata=text)
+    assert response.status_code == 422
+    detail = response.json()["detail"]
+    assert len(response.content) < 3_000, len(response.content)
+    assert detail.startswith("metadata: unknown_field_00000: Extra inputs are not permitted")
+    assert detail.endswith("and 19990 more problem(s)")
+
+
+def _printable(text: str) -> bool:
+    return all(c.isprintable() for c in text)
+
+
+def test_control_characters_and_bidi_overrides_are_escaped_in_details(service):
+    import io
+    import zipfile
+
+    import cv2
+
+    server, run, _, _ = service
+    evil = "\u202eevil\x07\x1b[31m"
+    response = server.post_experiment(run, metadata=json.dumps({**metadata_of(run), evil: 1}))
+    assert response.status_code == 422
+    detail = response.json()["detail"]
+    assert _printable(detail) and "\\u202eevil\\x07\\x1b[31m" in detail, detail
+
+    blank = cv2.imencode(".png", np.full((120, 160), 128, np.uint8))[1].tobytes()
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as archive:
+        for camera in ("side", "iso"):
+            for i in range(3):
+                archive.writestr(f"{camera}/{i}\u202egnp.\x01x.png", blank)
+    response = server.client.post(
+        "/calibrations",
+        files={
+            "board": (None, json.dumps({"inner_corners": [9, 6], "square_mm": 10})),
+            "images": ("boards.zip", out.getvalue(), "application/zip"),
+        },
+    )
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert _printable(detail) and "\\u202e" in detail, detail
