@@ -129,7 +129,7 @@ def run_demo(args: argparse.Namespace) -> None:
                     },
                     headers={"Idempotency-Key": f"demo-{diameter:g}-{voltage:g}"},
                 )
-            if response.status_code != 202:
+            if response.status_code not in (200, 202):  # 200: the run is there already
                 raise InputError(
                     f"{args.url} refused the demo run: {response.status_code} {response.text}"
                 )
