@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.errors import InternalErrors, shown_detail
 from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
@@ -44,6 +45,7 @@ from api.schemas import (
 )
 from api.web import router as web_router
 from pipeline.compare import to_csv_rows
+from pipeline.nesting import MAX_NESTING
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import experiments as ex
 from services.blobs import BlobStoreError
@@ -136,7 +138,14 @@ def get_metadata_schema() -> Response:
     status_code=202,
     response_model=ExperimentCreated,
     tags=["experiments"],
-    responses=errors(400, 401, 403, 409, 413, 415, 422, 429, 503, 507),
+    responses={
+        200: {
+            "model": ExperimentCreated,
+            "description": "The videos and metadata are an existing experiment's: that one, "
+            "with duplicate_of (metadata replicate: true posts them as another experiment)",
+        },
+        **errors(400, 401, 403, 409, 413, 415, 422, 429, 503, 507),
+    },
     openapi_extra=EXPERIMENT_UPLOAD,
 )
 async def post_experiment(
@@ -166,9 +175,9 @@ async def post_experiment(
         optional_fields={"side", "iso", "recording"},
     )
 
-    def create() -> tuple[str, str, bool]:
+    def create() -> tuple[str, str, bool, str | None]:
         with session_scope(services.sessions) as session:
-            experiment, job, created = ex.create_experiment(
+            experiment, job, created, duplicate_of = ex.create_experiment(
                 session,
                 services.blobs,
                 upload.fields["metadata"],
@@ -179,12 +188,17 @@ async def post_experiment(
                 token_id=slot.token_id,
             )
             slot.bind(job.id)  # before the commit: the job counts once against the token
-            return experiment.id, job.id, created
+            return experiment.id, job.id, created, duplicate_of
 
-    experiment_id, job_id, created = await run_in_threadpool(create)
+    experiment_id, job_id, created, duplicate_of = await run_in_threadpool(create)
     slot.release()  # the committed row counts now
     if created:  # after the rows are committed: a worker must find them
         services.queue.enqueue(job_id)
+    if duplicate_of is not None:
+        return JSONResponse(
+            {"experiment_id": experiment_id, "job_id": job_id, "duplicate_of": duplicate_of},
+            headers={"Location": f"{V1}/experiments/{experiment_id}"},
+        )
     return JSONResponse(
         {"experiment_id": experiment_id, "job_id": job_id},
         status_code=202,
@@ -641,18 +655,20 @@ def create_app(services: Services) -> FastAPI:
     )
     app.include_router(foxglove_router, responses=errors(401, 422, 429, 503))
     app.include_router(web_router)
+    # inside Starlette's outermost middleware, which would close the connection after a 500
+    app.add_middleware(InternalErrors)
 
     @app.exception_handler(ex.ServiceError)
     def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": error.detail}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
 
     @app.exception_handler(UploadError)
     def _upload_error(_request: Request, error: UploadError) -> JSONResponse:
-        return JSONResponse({"detail": error.detail}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
 
     @app.exception_handler(BlobStoreError)
     def _blob_error(_request: Request, error: BlobStoreError) -> JSONResponse:
-        return JSONResponse({"detail": str(error)}, status_code=error.status)
+        return JSONResponse({"detail": shown_detail(str(error))}, status_code=error.status)
 
     @app.exception_handler(RequestValidationError)
     def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:
@@ -660,17 +676,24 @@ def create_app(services: Services) -> FastAPI:
         for item in error.errors():
             where = ".".join(str(p) for p in item["loc"] if p not in ("body",))
             parts.append(f"{where}: {item['msg']}")
-        return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
+        return JSONResponse({"detail": shown_detail("; ".join(parts))}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
         # the headers carry Allow (405) and Retry-After (429)
         headers = dict(error.headers or {})
+        if error.status_code == 400 and isinstance(error.__cause__, RecursionError):
+            # FastAPI's json.loads of the body recursed as deep as the body nests
+            detail = (
+                "the JSON body nests too deeply to be parsed (no request here needs more than "
+                f"{MAX_NESTING} levels)"
+            )
+            return JSONResponse({"detail": detail}, status_code=400)
         allowed = _documented_methods(app, request.url.path) if error.status_code == 405 else ""
         if allowed:
             headers["Allow"] = allowed
         return JSONResponse(
-            {"detail": error.detail}, status_code=error.status_code, headers=headers
+            {"detail": shown_detail(error.detail)}, status_code=error.status_code, headers=headers
         )
 
     @app.exception_handler(OperationalError)

@@ -36,6 +36,10 @@ def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     return a
 
 
+#: a frame's width or height: 16 bits, as JPEG and the video containers store them
+MAX_IMAGE_SIDE_PX = 65_535
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """One calibrated camera.
@@ -85,6 +89,11 @@ class Camera:
             raise CalibrationError(f"{where}.image_size must be [width, height]")
         if np.any(size <= 0) or np.any(size != np.round(size)):
             raise CalibrationError(f"{where}.image_size must be two positive whole numbers")
+        if np.any(size > MAX_IMAGE_SIDE_PX):
+            raise CalibrationError(
+                f"{where}.image_size must be at most {MAX_IMAGE_SIDE_PX} px a side (16 bits, as "
+                f"JPEG and the video containers store them), got {size.tolist()}"
+            )
         if not np.isfinite(self.offset_s):
             raise CalibrationError(f"{where}.offset_s must be finite")
         for name, value in (("K", K), ("dist", dist), ("R", R), ("t", t)):
@@ -215,7 +224,8 @@ def look_at(
 
 
 def check_distances(cameras: Mapping[str, Camera]) -> None:
-    """Refuse cameras whose distance from the actuator says their ``t`` is not in millimetres.
+    """Refuse cameras whose distance from the actuator says their ``t`` is not in millimetres,
+    and two cameras in one place (the same camera given twice).
 
     The actuator is at the base frame's origin; a camera's optical centre is −Rᵀt, so its
     distance is |t|, mm. A bench camera is some centimetres to metres away: nearer than
@@ -245,3 +255,12 @@ def check_distances(cameras: Mapping[str, Camera]) -> None:
                 f"origin), outside {low:g} mm – {high / 1000:g} m: give t in millimetres "
                 "(a calibration in metres needs t × 1000)"
             )
+    centres = [(name, camera.centre_mm) for name, camera in cameras.items()]
+    for i, (first, a) in enumerate(centres):
+        for second, b in centres[i + 1 :]:
+            apart = float(np.linalg.norm(a - b))
+            if not apart >= low:
+                raise CalibrationError(
+                    f"cameras.{first} and cameras.{second} are the same camera: their centres "
+                    f"are {apart:.3g} mm apart, two cameras stand at least {low:g} mm apart"
+                )

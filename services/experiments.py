@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
+from pipeline.mesh import MeshBudgetError
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
     TRIANGULATE,
@@ -30,6 +31,7 @@ from services.blobs import BlobStore
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
+    check_run_params,
     parse_metadata,
     stage_defaults,
 )
@@ -51,6 +53,10 @@ from services.uploads import UploadedFile
 from services.video import VideoError, check_start
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+#: vertices a mesh request may build, its four meshes together: it is built while the request
+#: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
+#: paper run's default meshes have under a million
+REQUEST_MESH_VERTICES = 2_000_000
 
 
 class ServiceError(Exception):
@@ -143,15 +149,17 @@ def create_experiment(
     idempotency_key: str | None,
     recording: UploadedFile | None = None,
     token_id: int | None = None,
-) -> tuple[Experiment, Job, bool]:
-    """The experiment and its first job (queued), and whether they are new.
+) -> tuple[Experiment, Job, bool, str | None]:
+    """The experiment and its first job (queued), whether they are new, and the experiment
+    this upload duplicates (then returned instead of a new one), if it does.
 
     The cameras come as two videos, ``side`` and ``iso``, or as one MCAP ``recording`` whose
     image topics the metadata's ``recording`` names; its topics, split into an MCAP file each
     (``services.recording``), stand in for the videos.
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
-    is a conflict (409) if it is not.
+    is a conflict (409) if it is not. Videos and metadata equal to an existing experiment's
+    return that experiment, unless the metadata asks for a ``replicate``.
     """
     if recording is not None and (side is not None or iso is not None):
         raise Invalid("give either side and iso videos or one recording, not both")
@@ -168,7 +176,9 @@ def create_experiment(
         raise Invalid("metadata.recording: only with a recording, not with side and iso videos")
     # without a recording the document is what it was before recordings, and so is the digest
     # an Idempotency-Key was stored with
-    unused = {"recording"} if metadata.recording is None else None
+    unused = ({"recording"} if metadata.recording is None else set()) | (
+        set() if metadata.replicate else {"replicate"}
+    )
     document = json.loads(metadata.model_dump_json(exclude=unused))
     sources = (
         {"recording": recording.blob.digest}
@@ -178,15 +188,10 @@ def create_experiment(
     request_digest = hashlib.sha256(canonical_json({"metadata": document, **sources})).hexdigest()
     if idempotency_key is not None:
         existing = session.scalar(
-            select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+            select(Experiment.id).where(Experiment.idempotency_key == idempotency_key)
         )
         if existing is not None:
-            if existing.request_digest != request_digest:
-                raise Conflict("Idempotency-Key was used for a different request")
-            first = session.scalar(
-                select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
-            )
-            return existing, first, False
+            return (*_same_request(session, idempotency_key, request_digest), None)
 
     cameras, placement = _cameras(session, metadata)
     if recording is not None:
@@ -212,26 +217,80 @@ def create_experiment(
         )
         for f in (side, iso)
     ]
+    if not metadata.replicate:
+        # a retry of this request that made its experiment while this one waited for the
+        # uploads' rows is the same request, not a duplicate
+        if idempotency_key is not None and session.scalar(
+            select(Experiment.id).where(Experiment.idempotency_key == idempotency_key)
+        ):
+            return (*_same_request(session, idempotency_key, request_digest), None)
+        original = _duplicated(session, uploads, document)
+        if original is not None:
+            first = session.scalar(
+                select(Job).where(Job.experiment_id == original.id).order_by(Job.created_at)
+            )
+            return original, first, False, original.id
     actuator = _get_or_create(session, Actuator, metadata.actuator.model_dump(), {})
-    experiment = Experiment(
-        id=str(uuid.uuid4()),
-        label=metadata.label,
-        actuator_id=actuator.id,
-        voltage_v=metadata.voltage_v,
-        metadata_doc=document,
-        stage_defaults=defaults,
-        side_upload_id=uploads[0].id,
-        iso_upload_id=uploads[1].id,
-        calibration_id=metadata.calibration_id,
-        base_frame=placement,
-        idempotency_key=idempotency_key,
-        request_digest=request_digest,
-        created_at=utcnow(),
+    experiment_id = str(uuid.uuid4())
+    # insert-or-return: a request with the same key may have passed the check above at the
+    # same time; the key's unique constraint decides which one made the experiment (the
+    # other waits for its commit, then finds it)
+    session.execute(
+        _insert(session)(Experiment)
+        .values(
+            id=experiment_id,
+            label=metadata.label,
+            actuator_id=actuator.id,
+            voltage_v=metadata.voltage_v,
+            metadata_doc=document,
+            stage_defaults=defaults,
+            side_upload_id=uploads[0].id,
+            iso_upload_id=uploads[1].id,
+            calibration_id=metadata.calibration_id,
+            base_frame=placement,
+            idempotency_key=idempotency_key,
+            request_digest=request_digest,
+            created_at=utcnow(),
+        )
+        .on_conflict_do_nothing()
     )
-    session.add(experiment)
-    session.flush()
+    experiment = session.get(Experiment, experiment_id)
+    if experiment is None:
+        return (*_same_request(session, idempotency_key, request_digest), None)
     job = new_job(session, experiment, "run", {}, token_id)
-    return experiment, job, True
+    return experiment, job, True, None
+
+
+def _duplicated(
+    session: Session, uploads: list[Upload], document: Mapping[str, Any]
+) -> Experiment | None:
+    """The oldest experiment of the same side and iso bytes and the same metadata, if any."""
+    same = canonical_json(document)
+    candidates = session.scalars(
+        select(Experiment)
+        .where(
+            Experiment.side_upload_id == uploads[0].id,
+            Experiment.iso_upload_id == uploads[1].id,
+        )
+        .order_by(Experiment.created_at, Experiment.id)
+    )
+    return next((e for e in candidates if canonical_json(e.metadata_doc) == same), None)
+
+
+def _same_request(
+    session: Session, idempotency_key: str, request_digest: str
+) -> tuple[Experiment, Job, bool]:
+    """The experiment an ``Idempotency-Key`` made and its first job, if the request is the
+    same; a conflict (409) if it is not."""
+    existing = session.scalar(
+        select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+    )
+    if existing.request_digest != request_digest:
+        raise Conflict("Idempotency-Key was used for a different request")
+    first = session.scalar(
+        select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
+    )
+    return existing, first, False
 
 
 def new_job(
@@ -243,6 +302,7 @@ def new_job(
 ) -> Job:
     """A queued job; the caller commits, then hands its id to the queue."""
     try:
+        check_run_params(params)
         stage_params(experiment.stage_defaults, params)
     except ValueError as e:
         raise Invalid(str(e)) from None
@@ -372,7 +432,10 @@ def mesh(
     )
     if cached is not None:
         return session.get(Artifact, cached.artifact_digest)
-    files = mesh_files(reconstruction.data, params)
+    try:
+        files = mesh_files(reconstruction.data, params, REQUEST_MESH_VERTICES)
+    except MeshBudgetError as e:
+        raise Invalid(f"query: {e}") from None
     for file_name, data in files.items():
         digest = store_artifact(session, file_name, data)
         session.execute(
