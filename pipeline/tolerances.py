@@ -197,6 +197,11 @@ class Tolerances:
     # 1/60 s shutter through H.264 at crf 28 (1280×720, 60 fps) 0.45–0.5, lost in 6 % of
     # the iso frames at 0.5, 1.3 % at 0.45
     marker_min_roundness: float = 0.45
+    # a blob of the marker holds the pixels in its HSV range and those beside them whose hue
+    # is at most this past it, OpenCV units (2°): H.264 at crf 28 turns a pure red's (hue 0)
+    # pixels over a blue strip to hue 177–179, out of a 0–10 range, which cut a third off
+    # the dot and moved its centroid 4 px
+    marker_hue_slack: int = 4
     # nor is a blob under this share of the marker's running area (H.264's chroma speckle
     # beside a lead at 720p is 4–10 px, the marker 400–700 px)
     marker_min_area_share: float = 0.2
@@ -214,6 +219,14 @@ class Tolerances:
     # frames kept (crops about the rest tip) to revise once the marker is first seen whole,
     # clear of a lead of its colour it rested on: the rest and the first of the motion
     marker_history_frames: int = 150
+    # when the first frames find no tip where the rig puts it at rest, the round static
+    # blobs of the marker's colour (at most this many, the nearest it) may be the still tip:
+    # the one that moves at least this far, px at 640×480, from where it stood (3–5 times
+    # the centroid's noise on a still dot through H.264) at an area within this ratio of
+    # its own (a blob that a passing strip hides in part shrinks) is the tip
+    marker_max_suspects: int = 16
+    marker_suspect_move_px: float = 1.0
+    marker_suspect_area_ratio: float = 1.5
     # a disc of the marker's size that covers less than this share of it (with pixels of
     # static marker colour counting nothing) has not found it
     marker_min_cover: float = 0.2

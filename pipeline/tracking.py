@@ -149,13 +149,10 @@ class MarkerTracker:
         high = _hsv(hsv_high, "hsv_high")
         if low[1] > high[1] or low[2] > high[2]:
             raise ValueError(f"hsv_low {low} must not exceed hsv_high {high} in S and V")
-        if low[0] <= high[0]:
-            self._ranges = [(low, high)]
-        else:
-            self._ranges = [
-                ((low[0], low[1], low[2]), (_HUE_MAX, high[1], high[2])),
-                ((0, low[1], low[2]), (high[0], high[1], high[2])),
-            ]
+        self._ranges = _hue_ranges(low, high, 0)
+        # a blob holds pixels in the range, and those beside them whose hue is a little past
+        # it (the codec's half-resolution chroma turns some of a pure red's hues past 0)
+        self._wide = _hue_ranges(low, high, TOL.marker_hue_slack)
         last = None if initial_px is None else _point(initial_px, "initial_px")
         self._last = None if last is None else (float(last[0]), float(last[1]))
         rest = None if rest_px is None else _point(rest_px, "rest_px")
@@ -182,6 +179,14 @@ class MarkerTracker:
         # it rests on), the frames' crops about where it rests, [frame, BGR crop, to revise]
         self._history: list[list] | None = None if self._rest is None else []
         self._box = (0, 0, 0, 0)  # the crops' pixels, (x0, y0, x1, y1)
+        # while the first frames find no tip where the rig puts it at rest: each frame's
+        # crops of its round blobs of the marker's colour, [(frame, x0, y0, BGR crop)]
+        self._seen: list[list[tuple[int, int, int, np.ndarray]]] | None = (
+            None if self._rest is None else []
+        )
+        # then the round static blobs, one of which may be the still tip (the rig placed
+        # wrongly): a :class:`_Suspect` each, until one moves or the tip is found elsewhere
+        self._suspects: list[_Suspect] | None = None
         #: frames whose position was revised once the marker was seen whole: {frame: (px,
         #: confidence)}; ``track_marker`` applies them
         self.revised: dict[int, tuple[np.ndarray, float]] = {}
@@ -224,10 +229,14 @@ class MarkerTracker:
                     self._rest,
                     within=scale * TOL.marker_rest_reach_px,
                 )
+            if found is None and self._suspects and not learning:
+                found = self._follow_suspects(image)
             # the whole view only once the background is known: before, a round piece of a
             # lead of the marker's colour could be taken for it
             if found is None and not (learning and self._rest is not None):
                 found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None, clear=True)
+            if found is not None:
+                self._seen = self._suspects = None
         else:
             du, dv = self._velocity
             prediction = (
@@ -355,10 +364,13 @@ class MarkerTracker:
         u, v = self._centroid(hsv, labels, stat, label, centroid)
         return u + x0, v + y0, area, confidence
 
-    def _mask(self, hsv: np.ndarray) -> np.ndarray:
-        mask = cv2.inRange(hsv, *self._ranges[0])
-        if len(self._ranges) > 1:
-            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *self._ranges[1]))
+    def _mask(self, hsv: np.ndarray, ranges=None) -> np.ndarray:
+        """The pixels of the marker's colour: in the range widened by the hue's slack, or in
+        ``ranges``."""
+        ranges = self._wide if ranges is None else ranges
+        mask = cv2.inRange(hsv, *ranges[0])
+        if len(ranges) > 1:
+            mask = cv2.bitwise_or(mask, cv2.inRange(hsv, *ranges[1]))
         return mask
 
     def _learn_background(self, image: np.ndarray) -> None:
@@ -369,10 +381,15 @@ class MarkerTracker:
         if self._counts is None:
             self._counts = np.zeros(mask.shape, np.uint8)
         self._counts += mask > 0
+        if self._seen is not None:
+            self._seen.append(self._round_crops(image, mask))
         if self._frames < TOL.marker_background_frames:
             return
         static = (self._counts * 2 > self._frames).view(np.uint8) * 255
         self._counts = None
+        if self._seen is not None:
+            self._suspects = self._find_suspects(static)
+            self._seen = None
         # the tip was still as well: its pixels, and a margin for its rim and a slight
         # sway, are not the background
         radius = math.sqrt(max(self._area, TOL.marker_min_area_px) / math.pi)
@@ -385,8 +402,124 @@ class MarkerTracker:
         if self._static is None:
             self._history = None  # nothing static to revise the first frames for
 
-    def _best_blob(self, hsv, origin, prediction, half, within=math.inf):
-        """The blob most like the marker in an HSV window, or None when there is none.
+    def _round_crops(self, image, mask) -> list[tuple[int, int, int, np.ndarray]]:
+        """This learning frame's crops (with their rims) of the view's round blobs of the
+        marker's colour: ``(frame, x0, y0, BGR crop)``, frame px."""
+        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._close)
+        _, _, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
+        x0, y0, x1, y1 = self._view
+        reach = TOL.marker_rim_px + 1
+        crops = []
+        for x, y, w, h, area in stats[1:].tolist():
+            if area < TOL.marker_min_area_px:
+                continue
+            if area < TOL.marker_min_roundness * 0.25 * math.pi * max(w, h) ** 2:
+                continue
+            xa, ya = max(x0 + x - reach, x0), max(y0 + y - reach, y0)
+            xb, yb = min(x0 + x + w + reach, x1), min(y0 + y + h + reach, y1)
+            crops.append((self._frames - 1, xa, ya, image[ya:yb, xa:xb].copy()))
+        return crops
+
+    def _find_suspects(self, static: np.ndarray) -> list[_Suspect]:
+        """The round blobs of the static background (``static``, view px) that may be the
+        tip, still where the rig does not put it: each with its learning frames' crops, the
+        nearest ``TOL.marker_max_suspects`` to the rest tip."""
+        x0, y0 = self._view[:2]
+        count, labels, stats, centroids = cv2.connectedComponentsWithStats(static, connectivity=8)
+        suspects = []
+        for k in range(1, count):
+            x, y, w, h, area = stats[k].tolist()
+            if area < TOL.marker_min_area_px:
+                continue
+            if area < TOL.marker_min_roundness * 0.25 * math.pi * max(w, h) ** 2:
+                continue
+            centre = (float(centroids[k, 0]) + x0, float(centroids[k, 1]) + y0)
+            footprint = (labels[y : y + h, x : x + w] == k).view(np.uint8)
+            suspect = _Suspect(centre, (x + x0, y + y0), footprint)
+            for crops in self._seen:
+                for frame, xa, ya, crop in crops:
+                    xb, yb = xa + crop.shape[1], ya + crop.shape[0]
+                    if xa <= centre[0] < xb and ya <= centre[1] < yb:
+                        suspect.history.append((frame, xa, ya, crop))
+                        break
+            rest = self._blob_at(suspect.history[-1], centre) if suspect.history else None
+            if rest is None:
+                continue
+            suspect.rest, suspect.last, suspect.area = rest[:2], rest[:2], rest[2]
+            suspects.append(suspect)
+        suspects.sort(key=lambda s: math.dist(s.rest, self._rest))
+        return suspects[: TOL.marker_max_suspects] or None
+
+    def _follow_suspects(self, image: np.ndarray):
+        """The tip as the static blob that has started to move, as :meth:`_search` finds
+        it, or None while none has: a blob of the suspect's size and shape at least
+        ``TOL.marker_suspect_move_px`` (at 640×480) from where it stood all the first frames
+        (a blob of the marker's colour that never moves is never the tip; one that a passing
+        strip hides in part shrinks, and is not taken either). Its frames since the first
+        are revised to where it was in each, and its footprint leaves the background."""
+        height, width = image.shape[:2]
+        scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
+        margin = math.ceil(scale * TOL.marker_window_px) + TOL.marker_rim_px + 1
+        vx0, vy0, vx1, vy1 = self._view
+        for suspect in self._suspects:
+            if len(suspect.history) >= TOL.marker_history_frames:
+                continue  # still for longer than the kept frames: the background's
+            h, w = suspect.footprint.shape
+            xa, ya = max(suspect.origin[0] - margin, vx0), max(suspect.origin[1] - margin, vy0)
+            xb = min(suspect.origin[0] + w + margin, vx1)
+            yb = min(suspect.origin[1] + h + margin, vy1)
+            kept = (self._frames - 1, xa, ya, image[ya:yb, xa:xb].copy())
+            suspect.history.append(kept)
+            blob = self._blob_at(kept, suspect.last)
+            if blob is None:
+                continue
+            u, v, area, _ = blob
+            suspect.last = (u, v)
+            if not 1 / TOL.marker_suspect_area_ratio <= area / suspect.area <= (
+                TOL.marker_suspect_area_ratio
+            ):
+                continue
+            if math.dist((u, v), suspect.rest) < scale * TOL.marker_suspect_move_px:
+                continue
+            # it moves: the tip, still where it stood in the first frames
+            self._history = None  # the crops about the rest tip say nothing of it
+            fx, fy = suspect.origin[0] - vx0, suspect.origin[1] - vy0
+            footprint = np.zeros_like(self._static)
+            footprint[fy : fy + h, fx : fx + w] = suspect.footprint
+            # with the rim the background model was widened by
+            self._static[cv2.dilate(footprint, self._rim) > 0] = 0
+            self._static = self._static if self._static.any() else None
+            previous = suspect.rest
+            for frame, *crop in suspect.history[:-1]:
+                found = self._blob_at((frame, *crop), previous)
+                if found is not None:
+                    previous = found[:2]
+                    self.revised[frame] = (np.array(previous), found[3])
+            found = self._search(image, (u, v), margin, (u, v))
+            if found is not None and len(suspect.history) > 1:
+                last = self.revised.get(suspect.history[-2][0])
+                if last is not None:
+                    self._last, self._since = (float(last[0][0]), float(last[0][1])), 1
+            return found
+        return None
+
+    def _blob_at(self, kept, near):
+        """The round blob of the marker's colour in a kept crop ``(frame, x0, y0, BGR)``
+        nearest ``near`` (frame px), the background model left aside: ``(u, v, area,
+        confidence)``, frame px, or None."""
+        _, xa, ya, crop = kept
+        hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
+        half = float(max(crop.shape[:2]))
+        found = self._best_blob(hsv, (xa, ya), near, half, background=False)
+        if found is None:
+            return None
+        labels, stat, centroid, label, confidence = found
+        u, v = self._centroid(hsv, labels, stat, label, centroid, measure=False)
+        return u + xa, v + ya, float(stat[cv2.CC_STAT_AREA]), confidence
+
+    def _best_blob(self, hsv, origin, prediction, half, within=math.inf, background=True):
+        """The blob most like the marker in an HSV window, or None when there is none;
+        ``background``: the static pixels of its colour are not the marker's.
 
         Returns the labels image, the blob's stats row, centroid (window px), label and the
         confidence of the choice.
@@ -394,7 +527,8 @@ class MarkerTracker:
         # closed: noise and the codec's half-resolution chroma leave pin-holes in the blob
         # (and noise turns some of a pure red's hues past 0, out of a 0–10 range)
         mask = cv2.morphologyEx(self._mask(hsv), cv2.MORPH_CLOSE, self._close)
-        if self._static is not None:
+        background = background and self._static is not None
+        if background:
             # the background's own pixels of the marker's colour are never the marker's
             vx0, vy0 = self._view[:2]
             x0, y0 = origin[0] - vx0, origin[1] - vy0
@@ -407,19 +541,22 @@ class MarkerTracker:
             mask, 8, ltype, cv2.CCL_DEFAULT
         )
         areas = stats[:, cv2.CC_STAT_AREA]
+        # a blob of pixels only a little past the range is not of the marker's colour
+        core = self._mask(hsv, self._ranges)
+        cored = np.bincount(labels[core > 0], minlength=len(areas)) > 0
         extent = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
         # the share of the circle about the bounding box the blob fills: a dot's pixels
         # fill about all of it, a lead's or a cable's a sliver
         roundness = areas / (0.25 * math.pi * np.maximum(extent, 1) ** 2)
         round_ = roundness >= TOL.marker_min_roundness
-        if self._static is not None and self._area > 0:
+        if background and self._area > 0:
             # a blob beside static pixels of its colour may be the marker partly over them:
             # what is left of it need not look round
             beside = cv2.dilate(static, self._rim)
             round_ |= np.bincount(labels[beside > 0], minlength=len(areas)) > 0
         # nor is a speck a fraction of the marker's size, once that is known
         least = max(TOL.marker_min_area_px, TOL.marker_min_area_share * self._area)
-        candidates = np.flatnonzero((areas[1:] >= least) & round_[1:]) + 1
+        candidates = np.flatnonzero((areas[1:] >= least) & round_[1:] & cored[1:]) + 1
         if candidates.size == 0:
             return None
         # at the start the largest blob is the reference, then the marker's running area
@@ -444,8 +581,11 @@ class MarkerTracker:
         confidence = min(max(best * (1.0 - runner_up / best), 0.0), 1.0)
         return labels, stats[label], centroids[label], label, confidence
 
-    def _centroid(self, hsv, labels, stat, label: int, binary_centroid) -> tuple[float, float]:
-        """Chroma-weighted centroid of blob ``label`` and its rim, in window pixels."""
+    def _centroid(
+        self, hsv, labels, stat, label: int, binary_centroid, measure=True
+    ) -> tuple[float, float]:
+        """Chroma-weighted centroid of blob ``label`` and its rim, in window pixels;
+        ``measure``: the area its chroma covers updates the marker's."""
         rim = TOL.marker_rim_px
         x, y, w, h = stat[:4].tolist()
         xa, ya = max(x - rim, 0), max(y - rim, 0)
@@ -457,7 +597,7 @@ class MarkerTracker:
         mass = moments["m00"]
         if mass <= 0:
             return float(binary_centroid[0]), float(binary_centroid[1])
-        if self._static is not None:
+        if measure and self._static is not None:
             # the disc of a partly hidden marker (_disc_centre) has the area its chroma
             # covers: the thresholded blob leaves out the outer part of the anti-aliased rim
             full = _full_chroma(weight[labels[ya:yb, xa:xb] == label])
@@ -543,6 +683,18 @@ class MarkerTracker:
         if self._last is not None:
             self._since += 1
         return np.full(2, np.nan), 0.0
+
+
+class _Suspect:
+    """A round static blob of the marker's colour that may be the still tip."""
+
+    def __init__(self, centre, origin: tuple[int, int], footprint: np.ndarray) -> None:
+        self.rest = self.last = centre  # where it stood, and was last seen, frame px
+        self.area = 0.0  # its area at rest, px
+        self.origin = origin  # the footprint's top-left pixel, frame px
+        self.footprint = footprint  # its static pixels, uint8 0/1
+        #: the crops it was looked for in, from the first frame: (frame, x0, y0, BGR crop)
+        self.history: list[tuple[int, int, int, np.ndarray]] = []
 
 
 def _disc_fit(weight: np.ndarray, unknown: np.ndarray, full: float, radius: float):
@@ -1249,6 +1401,21 @@ def _parabolic_peak(scores: np.ndarray, iu: int, iv: int) -> tuple[float, float]
         else:
             offsets.append(0.0)
     return offsets[0], offsets[1]
+
+
+def _hue_ranges(low, high, slack: int) -> list[tuple[tuple[int, int, int], tuple[int, int, int]]]:
+    """``cv2.inRange`` bounds of an HSV range whose hue may wrap through 0, the hue widened
+    by ``slack`` (OpenCV units) at either end."""
+    width = (high[0] - low[0]) % (_HUE_MAX + 1) + 2 * slack
+    if width >= _HUE_MAX:
+        return [((0, low[1], low[2]), (_HUE_MAX, high[1], high[2]))]
+    start, stop = (low[0] - slack) % (_HUE_MAX + 1), (high[0] + slack) % (_HUE_MAX + 1)
+    if start <= stop:
+        return [((start, low[1], low[2]), (stop, high[1], high[2]))]
+    return [
+        ((start, low[1], low[2]), (_HUE_MAX, high[1], high[2])),
+        ((0, low[1], low[2]), (stop, high[1], high[2])),
+    ]
 
 
 def _hsv(value, name: str) -> tuple[int, int, int]:
