@@ -194,8 +194,8 @@ class Tolerances:
     # a blob (closed by 3×3) filling less than this share of the circle about its bounding
     # box is not the marker: a rendered dot through MPEG-4 fills 0.65–0.8, a long lead or a
     # cable under 0.2, a dot merged with the lead it rests on 0.35–0.45; a dot smeared by a
-    # 1/60 s shutter through H.264 at crf 28 (1280×720, 60 fps) 0.45–0.5, lost in 6 % of
-    # the iso frames at 0.5, 1.3 % at 0.45
+    # 1/60 s shutter through H.264 at crf 28 (1280×720, 60 fps) 0.72 or more (0.45–0.5
+    # before ``marker_hue_slack``, its pixels of hue 177–179 cut off)
     marker_min_roundness: float = 0.45
     # a blob of the marker holds the pixels in its HSV range and those beside them whose hue
     # is at most this past it, OpenCV units (2°): H.264 at crf 28 turns a pure red's (hue 0)

@@ -104,10 +104,12 @@ class Track:
 class MarkerTracker:
     """A coloured marker on the tip, frame after frame.
 
-    Each frame, pixels in the HSV range are looked for inside a search window around the
-    predicted position (the last one plus the last frame's motion), or, at the start, around
-    where the tip rests (``rest_px``, from the rig) and then in the whole view, as also once a
-    window widened by lost frames has outgrown it. The view is the region of interest
+    Each frame, pixels in the HSV range (and beside them, pixels whose hue is at most
+    ``TOL.marker_hue_slack`` past it: the codec's chroma turns some of a pure red's hues past
+    0) are looked for inside a search window around the predicted position (the last one
+    plus the last frame's motion), or, at the start, around where the tip rests
+    (``rest_px``, from the rig) and then in the whole view, as also once a window widened by
+    lost frames has outgrown it. The view is the region of interest
     ``roi_px`` when one is given: nothing outside it is ever looked at.
 
     Of the blobs (8-connected components of at least ``TOL.marker_min_area_px`` pixels), only
@@ -138,7 +140,10 @@ class MarkerTracker:
         Where the rig puts the tip at rest in this view: the first search is a window of
         half-size ``TOL.marker_rest_window_px`` (at 640×480, scaled with the frame) around it,
         then the whole view when nothing is found there (a rig placed wrongly still tracks;
-        the quality gates tell).
+        the quality gates tell). When the first frames find nothing there, the still tip
+        is in the background model with any still blob of its colour: of the round ones,
+        the one that moves off where it stood is the tip, and its frames since the first
+        are revised to where it was in each (one that never moves is never taken).
     roi_px : (4,) float, px, optional
         ``[u0, v0, u1, v1]``: the region the marker is looked for in, both ends of each
         range included up to the pixel; the whole frame when not given.
@@ -475,9 +480,8 @@ class MarkerTracker:
                 continue
             u, v, area, _ = blob
             suspect.last = (u, v)
-            if not 1 / TOL.marker_suspect_area_ratio <= area / suspect.area <= (
-                TOL.marker_suspect_area_ratio
-            ):
+            ratio = area / suspect.area
+            if not 1 / TOL.marker_suspect_area_ratio <= ratio <= TOL.marker_suspect_area_ratio:
                 continue
             if math.dist((u, v), suspect.rest) < scale * TOL.marker_suspect_move_px:
                 continue

@@ -113,9 +113,10 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
 
 # 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
 # belong to the still background; the markerless alignment leaves out the still background;
-# both keep to roi_px
+# both keep to roi_px. 3: the marker's blob takes in pixels just past its hue range (H.264);
+# a still tip the rig misplaces is the static blob that moves, its first frames revised
 TRACK = Stage(
-    "track", 2, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
+    "track", 3, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )
 
 

@@ -29,10 +29,10 @@ DATABASE_URL = os.environ.get("DATABASE_URL")
 #: tens of pixels, far over any gate, and past what the triangulate stage's refinement may
 #: change (4 mm it corrects); the rig's sanity check fails with it too
 CAMERA_OFF_MM = 6.0
-#: the rerun's gates, wide enough to admit the misplaced run: its reprojection, its rig check,
-#: and the frames its iso view loses (the marker tracker looks for the tip where the misplaced
-#: camera puts it at rest, and learns the still tip as background there)
-RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100, "max_lost_fraction": 1.0}}
+#: the rerun's gates, wide enough to admit the misplaced run: its reprojection and its rig
+#: check (its iso view loses no frame: the still tip the misplaced camera puts elsewhere is the
+#: still blob that moves)
+RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100}}
 EXCLUDED_KEYS = {"experiment_id", "job_id", "label", "outer_diameter_mm", "voltage_v", "reasons"}
 
 
@@ -97,6 +97,11 @@ def test_failed_runs_succeed_and_keep_their_outputs(lab):
         assert quality["passed"] is False and gate in " ".join(quality["reasons"]), quality
         for result in ("/fit", "/reconstruction", "/meshes/final.stl"):
             assert server.client.get(base + result).status_code == 200, result
+    # the misplaced camera is told by its rays and the rig check, not by frames lost
+    base = f"/experiments/{posted['misplaced']['experiment_id']}"
+    quality = server.client.get(f"{base}/track").json()["quality"]
+    failed = {gate["name"] for gate in quality["gates"] if not gate["passed"]}
+    assert failed == {"reprojection_rms_px", "rest_tip_iso_px"}, quality
 
 
 def test_experiments_carry_their_newest_runs_quality(lab):
