@@ -5,7 +5,7 @@ tracker: ``helixlab synth --conditions …`` then ``helixlab track`` (the instal
 script), the triangulated tip against the renderer's truth. Targets: the 3D tip RMS within
 0.5 % of the outer diameter with a marker (a lead of the marker's colour in view too), 2 %
 markerless; at most 5 % of the frames lost. Short clips (2.5 s at 30 fps, 640×480, the 17 mm
-actuator at 1.5 V), each rendered once for the module; one 1280×720, 60 fps H.264 clip.
+actuator at 1.5 V), each rendered once for the module; one 3 s, 1280×720, 60 fps H.264 clip.
 """
 
 from __future__ import annotations
@@ -93,7 +93,9 @@ def test_each_condition_within_the_target(clips, method, condition):
     assert lost <= MAX_LOST, f"{100 * lost:.1f} % of the frames lost"
 
 
-H264 = ("--codec", "h264", "--size", "1280x720", "--fps", "60")
+#: 3 s (the last --duration-s wins): the first 2.5 s of it passed while a pure red's pixels
+#: turned to hue 179 by the codec were cut off the dot (6 % lost, 2.9 % of OD over 3 s)
+H264 = ("--codec", "h264", "--size", "1280x720", "--fps", "60", "--duration-s", "3")
 
 
 def test_marker_through_h264_at_720p60_with_everything_within_the_target(clips):

@@ -88,11 +88,18 @@ def finish(image: np.ndarray, index: int, frames: int, drift: float, sigma: floa
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
+def resting_path(rest: int, frames: int = FRAMES) -> np.ndarray:
+    """:func:`tip_path` after ``rest`` frames still at its start."""
+    path = tip_path(frames)
+    return np.concatenate([np.repeat(path[:1], rest, axis=0), path[: frames - rest]])
+
+
 def marker_frames(
     frames=FRAMES, width=WIDTH, height=HEIGHT, *, radius=3.5, colour=RED_BGR, sigma=0.0,
-    drift=0.0, hidden=(), seed=0, lead=False, decoy=None,
+    drift=0.0, hidden=(), seed=0, lead=False, decoy=None, rest=0,
 ):  # fmt: skip
-    """BGR frames of a red dot of ``radius`` px following :func:`tip_path`.
+    """BGR frames of a red dot of ``radius`` px following :func:`tip_path`, or, with
+    ``rest``, :func:`resting_path`.
 
     ``lead``: a still red electrode lead, 6 px thick, lies on the background across the
     dot's path; ``decoy`` (u, v): a still red dot of twice the radius lies there.
@@ -106,7 +113,8 @@ def marker_frames(
     if decoy is not None:
         cv2.circle(still, (round(decoy[0]), round(decoy[1])), round(2 * radius), RED_BGR, -1,
                    cv2.LINE_AA)  # fmt: skip
-    for i, tip in enumerate(tip_path(frames, width, height)):
+    path = resting_path(rest, frames) if rest else tip_path(frames, width, height)
+    for i, tip in enumerate(path):
         image = still.copy()
         draw_strip(image, tip)
         if i not in hidden:
@@ -297,6 +305,48 @@ def test_the_search_starts_where_the_tip_rests_and_widens_when_nothing_is_there(
     wrong = track_marker(frames, RED_LOW, RED_HIGH, rest_px=(60.0, 60.0))
     assert not wrong.lost[first:].any()
     assert rms_px(wrong, TRUTH, slice(first, None)) <= 0.6
+
+
+def test_a_still_tip_the_rig_misplaces_is_the_still_blob_that_moves(tmp_path_factory):
+    # the tip rests for 30 frames where the rig does not put it, with a still decoy of its
+    # colour in view: both go into the background model; the one that moves off where it
+    # stood is the tip, and its still frames are revised to where it was
+    rest = 30
+    truth = resting_path(rest)
+    frames = encoded(tmp_path_factory, "rest", marker_frames(sigma=2.0, decoy=DECOY, rest=rest))
+    track = track_marker(frames, RED_LOW, RED_HIGH, rest_px=(60.0, 60.0))
+    assert not track.lost.any()
+    assert rms_px(track, truth) <= 0.6
+    # a tip that never moves is not told from the decoy: nothing is taken for it
+    still = track_marker(frames[:rest], RED_LOW, RED_HIGH, rest_px=(60.0, 60.0))
+    assert still.lost[TOL.marker_background_frames :].all()
+
+
+def test_a_blob_takes_in_the_pixels_just_past_its_hue_range():
+    # H.264 turns part of a pure red dot (hue 0) to hue 177–179, out of a 0–10 range: the dot
+    # is still found whole, to its true centre; pixels just past the range are no blob alone
+    image = background(WIDTH, HEIGHT, np.random.default_rng(2))
+    tip = np.array([320.3, 240.6])
+    draw_strip(image, tip)
+    radius = 6.0
+    u0, v0, (left, right) = supersampled(
+        lambda du, dv: [
+            ((du**2 + dv**2 <= radius**2) & (du < 0)).astype(np.float32),
+            ((du**2 + dv**2 <= radius**2) & (du >= 0)).astype(np.float32),
+        ],
+        tip,
+        8,
+    )
+    shifted = (52.0, 40.0, 210.0)  # hue 178 in OpenCV's units
+    assert cv2.cvtColor(np.uint8([[shifted]]), cv2.COLOR_BGR2HSV)[0, 0, 0] == 178
+    block = image[v0 : v0 + 16, u0 : u0 + 16]
+    paint = left[:, :, None] * np.array(shifted) + right[:, :, None] * np.array(RED_BGR)
+    block[:] = (1 - left - right)[:, :, None] * block + paint
+    frame = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    px, _ = MarkerTracker((0, 120, 80), (10, 255, 255)).update(frame)
+    assert np.hypot(*(px - tip)) < 0.1
+    px, _ = MarkerTracker((2, 120, 80), (10, 255, 255)).update(frame)  # 0 and 178 past it
+    assert np.isnan(px).all()
 
 
 def test_hue_range_wraps_through_red():
