@@ -217,14 +217,15 @@ class Tolerances:
     # whole view is searched once the background is known)
     marker_rest_reach_px: float = 20.0
     # frames kept (crops about the rest tip) to revise once the marker is first seen whole,
-    # clear of a lead of its colour it rested on: the rest and the first of the motion
+    # clear of a lead of its colour it rested on: the rest and the first of the motion; as
+    # many crops are kept of each still blob that may be the tip (``marker_max_suspects``)
     marker_history_frames: int = 150
     # when the first frames find no tip where the rig puts it at rest, the round static
     # blobs of the marker's colour (at most this many, the nearest it) may be the still tip:
     # the one that moves at least this far, px at 640×480, from where it stood (3–5 times
     # the centroid's noise on a still dot through H.264) at an area within this ratio of
     # its own (a blob that a passing strip hides in part shrinks) is the tip
-    marker_max_suspects: int = 16
+    marker_max_suspects: int = 8
     marker_suspect_move_px: float = 1.0
     marker_suspect_area_ratio: float = 1.5
     # a disc of the marker's size that covers less than this share of it (with pixels of

@@ -461,21 +461,21 @@ class MarkerTracker:
         ``TOL.marker_suspect_move_px`` (at 640×480) from where it stood all the first frames
         (a blob of the marker's colour that never moves is never the tip; one that a passing
         strip hides in part shrinks, and is not taken either). Its frames since the first
-        are revised to where it was in each, and its footprint leaves the background."""
+        (the first ``TOL.marker_history_frames`` of them) are revised to where it was in
+        each, and its footprint leaves the background."""
         height, width = image.shape[:2]
         scale = min(width / _SURFACE_FRAME[0], height / _SURFACE_FRAME[1])
         margin = math.ceil(scale * TOL.marker_window_px) + TOL.marker_rim_px + 1
         vx0, vy0, vx1, vy1 = self._view
         for suspect in self._suspects:
-            if len(suspect.history) >= TOL.marker_history_frames:
-                continue  # still for longer than the kept frames: the background's
             h, w = suspect.footprint.shape
             xa, ya = max(suspect.origin[0] - margin, vx0), max(suspect.origin[1] - margin, vy0)
             xb = min(suspect.origin[0] + w + margin, vx1)
             yb = min(suspect.origin[1] + h + margin, vy1)
-            kept = (self._frames - 1, xa, ya, image[ya:yb, xa:xb].copy())
-            suspect.history.append(kept)
+            kept = (self._frames - 1, xa, ya, image[ya:yb, xa:xb])
             blob = self._blob_at(kept, suspect.last)
+            if len(suspect.history) < TOL.marker_history_frames:
+                suspect.history.append((*kept[:3], kept[3].copy()))
             if blob is None:
                 continue
             u, v, area, _ = blob
@@ -487,6 +487,7 @@ class MarkerTracker:
                 continue
             # it moves: the tip, still where it stood in the first frames
             self._history = None  # the crops about the rest tip say nothing of it
+            self._suspects = None
             fx, fy = suspect.origin[0] - vx0, suspect.origin[1] - vy0
             footprint = np.zeros_like(self._static)
             footprint[fy : fy + h, fx : fx + w] = suspect.footprint
@@ -494,16 +495,17 @@ class MarkerTracker:
             self._static[cv2.dilate(footprint, self._rim) > 0] = 0
             self._static = self._static if self._static.any() else None
             previous = suspect.rest
-            for frame, *crop in suspect.history[:-1]:
+            for frame, *crop in suspect.history:
+                if frame == kept[0]:
+                    break
                 found = self._blob_at((frame, *crop), previous)
                 if found is not None:
                     previous = found[:2]
                     self.revised[frame] = (np.array(previous), found[3])
             found = self._search(image, (u, v), margin, (u, v))
-            if found is not None and len(suspect.history) > 1:
-                last = self.revised.get(suspect.history[-2][0])
-                if last is not None:
-                    self._last, self._since = (float(last[0][0]), float(last[0][1])), 1
+            last = self.revised.get(kept[0] - 1)
+            if found is not None and last is not None:
+                self._last, self._since = (float(last[0][0]), float(last[0][1])), 1
             return found
         return None
 
