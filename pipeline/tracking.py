@@ -192,6 +192,9 @@ class MarkerTracker:
         # then the round static blobs, one of which may be the still tip (the rig placed
         # wrongly): a :class:`_Suspect` each, until one moves or the tip is found elsewhere
         self._suspects: list[_Suspect] | None = None
+        # a learning frame's mask of the marker's colour (view px), and at the last of them,
+        # while nothing has been found, the static pixels before the tip is taken out
+        self._learning: tuple[np.ndarray, np.ndarray | None] | None = None
         #: frames whose position was revised once the marker was seen whole: {frame: (px,
         #: confidence)}; ``track_marker`` applies them
         self.revised: dict[int, tuple[np.ndarray, float]] = {}
@@ -241,7 +244,13 @@ class MarkerTracker:
             if found is None and not (learning and self._rest is not None):
                 found = self._search(image, ((x0 + x1) / 2, (y0 + y1) / 2), whole, None, clear=True)
             if found is not None:
-                self._seen = self._suspects = None
+                self._seen = self._suspects = self._learning = None
+            elif self._seen is not None and self._learning is not None:
+                mask, static = self._learning
+                self._seen.append(self._round_crops(image, mask))
+                if static is not None:
+                    self._suspects = self._find_suspects(static)
+                    self._seen = self._learning = None
         else:
             du, dv = self._velocity
             prediction = (
@@ -386,15 +395,13 @@ class MarkerTracker:
         if self._counts is None:
             self._counts = np.zeros(mask.shape, np.uint8)
         self._counts += mask > 0
-        if self._seen is not None:
-            self._seen.append(self._round_crops(image, mask))
+        self._learning = None if self._seen is None else (mask, None)
         if self._frames < TOL.marker_background_frames:
             return
         static = (self._counts * 2 > self._frames).view(np.uint8) * 255
         self._counts = None
         if self._seen is not None:
-            self._suspects = self._find_suspects(static)
-            self._seen = None
+            self._learning = (mask, static.copy())  # the still tip's pixels among them
         # the tip was still as well: its pixels, and a margin for its rim and a slight
         # sway, are not the background
         radius = math.sqrt(max(self._area, TOL.marker_min_area_px) / math.pi)
