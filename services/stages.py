@@ -168,7 +168,9 @@ def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress
 # 2: the marker tracker starts where the tip rests, refuses blobs that are not round or
 # belong to the still background; the markerless alignment leaves out the still background;
 # both keep to roi_px
-# 3: markerless aligns the strip's silhouette, by its colour read just behind the tip
+# 3: markerless aligns the strip's silhouette, by its colour read just behind the tip; the
+# marker's blob takes in pixels just past its hue range (H.264); a still tip the rig misplaces
+# is the static blob that moves, its first frames revised
 TRACK = Stage(
     "track", 3, TrackParams, VIDEO_INPUTS, ("side_track.json", "iso_track.json"), run_track
 )
