@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import re
 import time
@@ -36,6 +37,7 @@ from api.schemas import (
     ProvenanceRun,
     ReconstructionOut,
     ReproductionOut,
+    RunOut,
     RunRequest,
     TrackOut,
     errors,
@@ -43,7 +45,6 @@ from api.schemas import (
     job_out,
 )
 from api.web import router as web_router
-from pipeline.compare import to_csv_rows
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import experiments as ex
 from services.blobs import BlobStoreError
@@ -79,18 +80,36 @@ METADATA_SCHEMA_TYPE = "application/schema+json"
 ExperimentId = Annotated[str, Path(description="the experiment's id (from POST /experiments)")]
 JobId = Annotated[str, Path(description="the job's id (from a post, its Location header)")]
 Format = Annotated[str, Query(pattern="^(json|csv)$", description="json, or csv for a table")]
+Run = Annotated[
+    str | None,
+    Query(
+        max_length=36,
+        description="the run (a job id of GET .../runs) whose result to serve; default: the "
+        "newest succeeded run",
+    ),
+]
+#: the headers every result answer says its run and its bytes' digest in (docs/rest.md)
+RUN_HEADER, STAGE_HEADER, DIGEST_HEADER = "Helixlab-Run", "Helixlab-Stage", "Helixlab-Digest"
 
 
-def _json(artifact) -> Response:
-    return Response(artifact.data, media_type="application/json")
+def _made_by(found: ex.Result) -> dict[str, str]:
+    return {
+        RUN_HEADER: found.job_id,
+        STAGE_HEADER: found.stage,
+        DIGEST_HEADER: found.artifact.digest,
+    }
 
 
-def _download(artifact, filename: str) -> Response:
+def _json(found: ex.Result) -> Response:
+    return Response(found.artifact.data, media_type="application/json", headers=_made_by(found))
+
+
+def _download(found: ex.Result, filename: str) -> Response:
     """An artifact as a file to save (``filename`` is ours: a name or an id, never the user's)."""
     return Response(
-        artifact.data,
-        media_type=artifact.media_type,
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+        found.artifact.data,
+        media_type=found.artifact.media_type,
+        headers={"Content-Disposition": f'attachment; filename="{filename}"', **_made_by(found)},
     )
 
 
@@ -258,11 +277,13 @@ def get_track(
     session: SessionDep,
     _token: ReadToken,
     format: Format = "json",
+    run: Run = None,
 ) -> Response:
     """The 3D tip track (docs/rest.md shape); ``?format=csv`` for the CSV of ``helixlab track``."""
     if format == "csv":
-        return Response(ex.result(session, experiment_id, "track.csv").data, media_type="text/csv")
-    return _json(ex.result(session, experiment_id, "track.json"))
+        found = ex.run_result(session, experiment_id, "track.csv", run)
+        return Response(found.artifact.data, media_type="text/csv", headers=_made_by(found))
+    return _json(ex.run_result(session, experiment_id, "track.json", run))
 
 
 @router.get(
@@ -270,9 +291,11 @@ def get_track(
     tags=["results"],
     responses={200: {"model": FitOut}, **READ_ONE},
 )
-def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
+def get_fit(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken, run: Run = None
+) -> Response:
     """The quintic parameter set (docs/model.md)."""
-    return _json(ex.result(session, experiment_id, "fit.json"))
+    return _json(ex.run_result(session, experiment_id, "fit.json", run))
 
 
 @router.get(
@@ -281,10 +304,10 @@ def get_fit(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken)
     responses={200: {"model": ReconstructionOut}, **READ_ONE},
 )
 def get_reconstruction(
-    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken, run: Run = None
 ) -> Response:
     """Per-frame helix parameters (docs/model.md)."""
-    return _json(ex.result(session, experiment_id, "reconstruction.json"))
+    return _json(ex.run_result(session, experiment_id, "reconstruction.json", run))
 
 
 @router.get(
@@ -325,6 +348,7 @@ def get_mesh(
         float | None,
         Query(ge=0, le=100, allow_inf_nan=False, description="thicken the strip to at least, mm"),
     ] = None,
+    run: Run = None,
 ) -> Response:
     """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
     experiment = ex.get_experiment(session, experiment_id)
@@ -338,6 +362,7 @@ def get_mesh(
             "thickness_scale": thickness_scale,
             "min_thickness_mm": min_thickness_mm,
         },
+        run,
     )
     return _download(artifact, name)
 
@@ -348,9 +373,11 @@ def get_mesh(
     response_class=Response,
     responses={200: {"content": {RECORD_MEDIA_TYPE: {}}}, **READ_ONE},
 )
-def get_record(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> Response:
+def get_record(
+    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken, run: Run = None
+) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
-    artifact = ex.result(session, experiment_id, RECORD_NAME)
+    artifact = ex.run_result(session, experiment_id, RECORD_NAME, run)
     return _download(artifact, f"{experiment_id}.mcap")
 
 
@@ -369,14 +396,16 @@ def get_figure(
     session: SessionDep,
     _token: ReadToken,
     width: FigureWidth = "double",
+    run: Run = None,
 ) -> Response:
     """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``, for a journal's
     single or double column."""
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
-    return Response(
-        experiment_figure(session, experiment_id, name, width), media_type=media_type(name)
-    )
+    data, job_id = experiment_figure(session, experiment_id, name, width, run)
+    digest = hashlib.sha256(data).hexdigest()
+    headers = {RUN_HEADER: job_id, STAGE_HEADER: "export", DIGEST_HEADER: digest}
+    return Response(data, media_type=media_type(name), headers=headers)
 
 
 @router.get(
@@ -386,10 +415,28 @@ def get_figure(
     responses=READ_ONE,
 )
 def get_provenance(
-    experiment_id: ExperimentId, session: SessionDep, _token: ReadToken
+    experiment_id: ExperimentId,
+    session: SessionDep,
+    _token: ReadToken,
+    run: Annotated[
+        str | None,
+        Query(max_length=36, description="only this run's stages (a job id); default: every run"),
+    ] = None,
 ) -> list[dict]:
     """Every stage run behind the results: version, params, digests, libraries, timings."""
-    return ex.provenance(session, experiment_id)
+    return ex.provenance(session, experiment_id, run)
+
+
+@router.get(
+    "/experiments/{experiment_id}/runs",
+    tags=["experiments"],
+    response_model=list[RunOut],
+    responses=READ_ONE,
+)
+def get_runs(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> list[dict]:
+    """Every run (job) of the experiment, oldest first: params, status, quality, output
+    digests, times; ``current`` marks the one the result routes serve without ``?run=``."""
+    return ex.runs(session, experiment_id)
 
 
 @router.post(
@@ -486,10 +533,30 @@ def get_job(job_id: JobId, session: SessionDep, _token: ReadToken) -> dict:
     return job_out(session, ex.get_job(session, job_id))
 
 
+Limit = Annotated[int, Query(ge=1, le=ex.MAX_PAGE, description="most items on a page")]
+Cursor = Annotated[
+    str | None,
+    Query(
+        max_length=500,
+        description="where the page starts: the cursor of the Link header's next page (opaque)",
+    ),
+]
+
+
+def _paged(request: Request, body: Any, next_cursor: str | None) -> JSONResponse:
+    """``body`` with the next page's URL in a ``Link: <…>; rel="next"`` header."""
+    headers = {}
+    if next_cursor is not None:
+        url = request.url.include_query_params(cursor=next_cursor)
+        headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
+    return JSONResponse(body, headers=headers)
+
+
 @router.get(
     "/models", tags=["models"], responses={200: {"model": ModelsOut}, **errors(401, 422, 429)}
 )
 def get_models(
+    request: Request,
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[
@@ -500,9 +567,22 @@ def get_models(
         float | None, Query(gt=0, allow_inf_nan=False, description="only this voltage, V")
     ] = None,
     include_failed: IncludeFailed = False,
-) -> dict:
-    """Fitted parameter sets of a diameter; without ``outer_diameter_mm``, the diameters."""
-    return ex.models(session, outer_diameter_mm, voltage_v, include_failed)
+    detail: Annotated[
+        str,
+        Query(
+            pattern="^(compact|full)$",
+            description="compact: degree, coefficients, fit RMSE, quality; full: the whole fit",
+        ),
+    ] = "compact",
+    limit: Limit = 100,
+    cursor: Cursor = None,
+) -> JSONResponse:
+    """Fitted parameter sets of a diameter, one per experiment (its newest succeeded run's),
+    by voltage and paged; without ``outer_diameter_mm``, the diameters."""
+    body, following = ex.models(
+        session, outer_diameter_mm, voltage_v, include_failed, detail, limit, cursor
+    )
+    return _paged(request, body, following)
 
 
 @router.get(
@@ -537,13 +617,8 @@ def get_prediction(
     return ex.predict(session, outer_diameter_mm, voltage_v, include_failed)
 
 
-def _excluded_csv(excluded: list[dict[str, Any]]) -> dict[float, list[str]]:
-    """Per diameter, each left-out run as the CSV's ``excluded`` column describes it."""
-    by_diameter: dict[float, list[str]] = {}
-    for run in excluded:
-        text = f"{run['label']} ({run['experiment_id']}): {'; '.join(run['reasons'])}"
-        by_diameter.setdefault(run["outer_diameter_mm"], []).append(text)
-    return by_diameter
+Diameters = Annotated[list[Finite], Query(description="repeat for each diameter, mm; absent: all")]
+Voltages = Annotated[list[Finite], Query(description="repeat for each voltage, V; absent: all")]
 
 
 @router.get(
@@ -557,20 +632,21 @@ def _excluded_csv(excluded: list[dict[str, Any]]) -> dict[float, list[str]]:
 def get_comparisons(
     session: SessionDep,
     _token: ReadToken,
-    outer_diameter_mm: Annotated[
-        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
-    ] = [],  # noqa: B006 (FastAPI's idiom)
+    outer_diameter_mm: Diameters = [],  # noqa: B006 (FastAPI's idiom)
+    voltage_v: Voltages = [],  # noqa: B006
     format: Format = "json",
     include_failed: IncludeFailed = False,
 ) -> Response:
-    """Per diameter: runs, final displacement, height, rotation, t90, fit RMSE, coefficients
-    (mean ± sd); ordered by diameter; the runs left out for failing the quality gates."""
-    found, excluded = ex.comparisons(session, outer_diameter_mm, include_failed)
+    """One group per (diameter, voltage): n, and the mean, sd and 95 % interval of final
+    displacement, height, rotation, t90 and fit RMSE, those normalised by the diameter, mean
+    coefficients over runs of one degree; per diameter its voltage response; the runs left
+    out with their reasons."""
+    found = ex.comparisons(session, outer_diameter_mm, include_failed, voltage_v)
     if format == "csv":
         out = io.StringIO()
-        csv.writer(out).writerows(to_csv_rows(found, _excluded_csv(excluded)))
+        csv.writer(out).writerows(ex.comparison_csv_rows(found))
         return Response(out.getvalue(), media_type="text/csv")
-    return JSONResponse({"comparisons": [c.to_dict() for c in found], "excluded": excluded})
+    return JSONResponse(found)
 
 
 @router.get(
@@ -583,15 +659,17 @@ def get_comparison_figure(
     session: SessionDep,
     _token: ReadToken,
     fmt: Annotated[str, Path(pattern="^(png|svg)$", description="png or svg")],
-    outer_diameter_mm: Annotated[
-        list[Finite], Query(description="repeat for each diameter, mm; absent: all")
-    ] = [],  # noqa: B006 (FastAPI's idiom)
+    outer_diameter_mm: Diameters = [],  # noqa: B006 (FastAPI's idiom)
+    voltage_v: Voltages = [],  # noqa: B006
     include_failed: IncludeFailed = False,
     width: FigureWidth = "double",
 ) -> Response:
-    """The diameters side by side: tip displacement against time, and the final shapes; the
-    runs left out for failing the quality gates named under them."""
-    data = comparison_figure_bytes(session, outer_diameter_mm, fmt, include_failed, width)
+    """The groups side by side: tip displacement against time (diameters by colour, voltages
+    by line style), final displacement against voltage with 95 % intervals, the final shapes;
+    the runs left out named under them."""
+    data = comparison_figure_bytes(
+        session, outer_diameter_mm, fmt, include_failed, width, voltage_v
+    )
     return Response(data, media_type=media_type(f"figure.{fmt}"))
 
 

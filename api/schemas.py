@@ -148,6 +148,14 @@ class ExperimentOut(BaseModel):
     )
     created_at: UtcDatetime = Field(description="RFC 3339, UTC")
     latest_job_id: str | None = Field(description="its newest job; null before any")
+    results_job_id: str | None = Field(
+        description="the run the results, /models and /comparisons come from: the newest "
+        "succeeded run (an older one when the newest failed); null before any succeeded"
+    )
+    imported: bool = Field(
+        description="made from an imported tip track (POST /experiments with track): its runs "
+        "start at the fit"
+    )
     quality: RunQuality | None = Field(
         description="the quality verdict of the newest succeeded run; null when no run has "
         "succeeded yet"
@@ -191,9 +199,11 @@ def experiment_out(
     """The experiment as ``GET /experiments`` shows it, with its newest succeeded run's
     ``quality`` (:func:`services.experiments.experiment_qualities`)."""
     latest = ex.latest_job(session, experiment.id)
+    current = ex.latest_job(session, experiment.id, succeeded=True)
     base = f"{V1}/experiments/{experiment.id}"
     links = {
         "self": base,
+        "runs": f"{base}/runs",
         "track": f"{base}/track",
         "fit": f"{base}/fit",
         "reconstruction": f"{base}/reconstruction",
@@ -214,6 +224,8 @@ def experiment_out(
         base_frame=experiment.base_frame,
         created_at=experiment.created_at,
         latest_job_id=latest.id if latest else None,
+        results_job_id=current.id if current else None,
+        imported=experiment.track_digest is not None,
         quality=quality,
         links=links,
     ).model_dump(mode="json")
@@ -388,12 +400,35 @@ class ReconstructionOut(BaseModel):
 # -- the science: models, predictions, comparisons (quality: docs/rig-and-metadata.md) ----
 
 
+class RunOut(BaseModel):
+    """One run (job) of an experiment (``GET .../runs``)."""
+
+    job_id: str = Field(description="the run's id: ?run= of the result routes")
+    kind: str = Field(description="run (a post or POST .../runs) or reproduce")
+    status: str = Field(description="queued, running, succeeded or failed")
+    params: dict[str, Any] = Field(description="per stage, the params this run changed")
+    error: str | None = Field(description="why it failed; null otherwise")
+    quality: RunQuality | None = Field(
+        description="its track's quality verdict; null unless it succeeded"
+    )
+    imported: bool = Field(description="a run of an imported tip track (no videos)")
+    current: bool = Field(
+        description="the run the result routes, /models and /comparisons use by default"
+    )
+    outputs: dict[str, str] = Field(description="each output file's name → sha256 digest")
+    created_at: UtcDatetime = Field(description="when it was made, RFC 3339, UTC")
+    started_at: UtcDatetime | None = Field(description="when a worker took it last; null before")
+    finished_at: UtcDatetime | None = Field(description="when it ended; null until then")
+
+
 class ExcludedRun(BaseModel):
-    """A run left out of the answer because its track failed the quality gates."""
+    """A run left out of the answer: its track failed the quality gates, or (predictions and
+    voltage models) its fit is of another degree or anchoring than the others'."""
 
     experiment_id: str = Field(description="the experiment whose run was left out")
     job_id: str = Field(description="the run whose parameter set was left out")
     label: str = Field(description="the experiment's label")
+    imported: bool = Field(description="a run of an imported tip track")
     outer_diameter_mm: float = Field(description="its actuator's outer diameter, mm")
     voltage_v: float = Field(description="its step voltage, V")
     reasons: list[str] = Field(description="why its track failed, one sentence per gate")
@@ -407,9 +442,22 @@ EXCLUDED = Field(
 
 class ModelOut(BaseModel):
     experiment_id: str = Field(description="the experiment the parameter set is of")
-    job_id: str = Field(description="the run that made this parameter set")
+    job_id: str = Field(description="the run that made this parameter set (its newest succeeded)")
+    label: str = Field(description="the experiment's label")
+    imported: bool = Field(description="a run of an imported tip track")
     voltage_v: float = Field(description="its step voltage, V")
-    fit: FitOut = Field(description="the parameter set (docs/model.md), as GET .../fit gives it")
+    degree: int = Field(description="the degree of its fitted polynomials")
+    fit_digest: str = Field(description="sha256 of its fit.json, as GET .../fit serves it")
+    reconstruction_digest: str = Field(description="sha256 of its reconstruction.json")
+    coefficients_u: CoefficientsXYZ | None = Field(
+        None, description="compact: the u-coefficients per axis, mm, constant term first"
+    )
+    fit_rmse_mm: float | None = Field(
+        None, description="compact: RMS of every residual component, pooled over the axes, mm"
+    )
+    fit: FitOut | None = Field(
+        None, description="detail=full: the parameter set (docs/model.md), as GET .../fit"
+    )
     quality: RunQuality | None = Field(
         description="the run's quality verdict; failed only with include_failed=true"
     )
@@ -424,7 +472,10 @@ class ModelsOut(BaseModel):
     """``GET /models``: a diameter's parameter sets, or without one the diameters there are."""
 
     outer_diameter_mm: float | None = Field(None, description="the diameter asked for")
-    models: list[ModelOut] | None = Field(None, description="with outer_diameter_mm")
+    detail: str | None = Field(None, description="compact or full, as asked")
+    models: list[ModelOut] | None = Field(
+        None, description="with outer_diameter_mm: a page of them (next page: the Link header)"
+    )
     diameters: list[DiameterRuns] | None = Field(None, description="without outer_diameter_mm")
     excluded: list[ExcludedRun] = EXCLUDED
 
@@ -436,6 +487,7 @@ class PredictionOut(BaseModel):
     voltage_v: float = Field(description="the voltage predicted for, V")
     extrapolated: bool = Field(description="outside the voltages of the runs")
     runs: int = Field(description="runs the voltage model was fitted to")
+    job_ids: list[str] = Field(description="those runs' ids")
     voltage_model: dict[str, Any] = Field(
         description="each coefficient as a polynomial of the voltage (docs/model.md, A_n(V))"
     )
@@ -449,11 +501,24 @@ class PredictionOut(BaseModel):
 
 
 class ComparisonsOut(BaseModel):
-    """``GET /comparisons``: per diameter, its runs' figures as mean and sd."""
+    """``GET /comparisons``: one group per (diameter, voltage), per diameter its voltage
+    response (docs/rest.md "Comparisons")."""
 
+    filters: dict[str, list[float]] = Field(
+        description="outer_diameter_mm and voltage_v as asked (empty: all)"
+    )
     comparisons: list[dict[str, Any]] = Field(
-        description="per diameter: its runs, their final displacement, height, rotation, t90 "
-        "and fit RMSE (mean and sd), mean coefficients"
+        description="per (outer_diameter_mm, voltage_v), ordered so: n, runs (each with its "
+        "job_id and digests, imported or not), imported_runs, final_displacement_mm, "
+        "final_height_mm, final_rotation_rad, t90_s and fit_rmse_mm each as {mean, sd, ci95} "
+        "(95 % Student t; sd and ci95 null for n = 1), normalised_by_diameter (the lengths "
+        "over the diameter), coefficients_u {degree, runs, mean, sd, excluded}: the mean over "
+        "the runs of one degree, the others listed with the reason"
+    )
+    diameters: list[dict[str, Any]] = Field(
+        description="per diameter: n, voltages_v, voltage_response (each figure's group means "
+        "by voltage and their slope per V), voltage_model (docs/model.md A_n(V)) with the runs "
+        "it is made of and those left out of it"
     )
     excluded: list[ExcludedRun] = EXCLUDED
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy import optimize
+from scipy import optimize, stats
 
 from pipeline.actuator import Actuator
 from pipeline.fit import AXES, TrajectoryFit, fit_voltage_model
@@ -55,7 +55,7 @@ RISE_FRACTION = 0.9
 #: window.
 T90_GRID = 1001
 
-#: the figures of a run, each compared as mean ± sd; the names carry the unit
+#: the figures of a run, each compared as mean, sd and 95 % interval; the names carry the unit
 QUANTITIES = (
     "final_displacement_mm",
     "final_height_mm",
@@ -316,116 +316,191 @@ def run_summary(fit_doc: Mapping[str, Any], reconstruction_doc: Mapping[str, Any
     )
 
 
-# -- across diameters -----------------------------------------------------------------------
+# -- per diameter and voltage --------------------------------------------------------------
+
+#: the level of the confidence intervals
+CONFIDENCE = 0.95
+
+#: the quantities that are lengths, compared across diameters as fractions of the diameter
+#: (``<name without _mm>_per_diameter``); rotation and t90 do not scale with size by units
+LENGTHS = ("final_displacement_mm", "final_height_mm", "fit_rmse_mm")
+
+#: the degree that wins a tie for the coefficients: Eq. 18's quintic
+PREFERRED_DEGREE = 5
+
+
+def normalised_name(name: str) -> str:
+    """``final_height_mm`` → ``final_height_per_diameter``.
+
+    >>> normalised_name("fit_rmse_mm")
+    'fit_rmse_per_diameter'
+    """
+    return name.removesuffix("_mm") + "_per_diameter"
 
 
 class Spread(NamedTuple):
-    """Mean and sample standard deviation (ddof = 1; None for a single run)."""
+    """Mean, sample standard deviation (ddof = 1) and the 95 % confidence interval of the
+    mean (Student t with n − 1 degrees of freedom); sd and interval are None for n = 1."""
 
     mean: float
     sd: float | None
+    ci95: tuple[float, float] | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": self.mean,
+            "sd": self.sd,
+            "ci95": None if self.ci95 is None else list(self.ci95),
+        }
+
+
+def spread(values: Sequence[float]) -> Spread:
+    """The :class:`Spread` of one or more values.
+
+    Examples
+    --------
+    >>> s = spread([1.0, 2.0, 3.0])
+    >>> s.mean, s.sd, [round(x, 4) for x in s.ci95]
+    (2.0, 1.0, [-0.4841, 4.4841])
+    >>> spread([4.0])
+    Spread(mean=4.0, sd=None, ci95=None)
+    """
+    a = np.asarray(values, dtype=np.float64)
+    if a.ndim != 1 or len(a) == 0:
+        raise ValueError("spread needs one or more values")
+    mean = float(a.mean())
+    if len(a) == 1:
+        return Spread(mean, None, None)
+    sd = float(a.std(ddof=1))
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, len(a) - 1)) * sd / math.sqrt(len(a))
+    return Spread(mean, sd, (mean - half, mean + half))
+
+
+def coefficient_degree(degrees: Sequence[int]) -> int:
+    """The degree whose runs' coefficients are averaged: the one most runs have; on a tie the
+    one nearest :data:`PREFERRED_DEGREE`, then the lower.
+
+    >>> coefficient_degree([5, 4]), coefficient_degree([3, 3, 5]), coefficient_degree([4, 6])
+    (5, 3, 4)
+    """
+    if not degrees:
+        raise ValueError("no runs to choose a degree from")
+    counts: dict[int, int] = {}
+    for d in degrees:
+        counts[d] = counts.get(d, 0) + 1
+    return max(counts, key=lambda d: (counts[d], -abs(d - PREFERRED_DEGREE), -d))
 
 
 @dataclass(frozen=True, eq=False)
-class DiameterComparison:
-    """One diameter's runs, as mean ± sd of each figure and coefficient.
+class GroupComparison:
+    """The runs of one (outer diameter, voltage), as mean, sd and 95 % interval of each figure;
+    the coefficients averaged over the runs of one degree.
 
     Attributes
     ----------
     outer_diameter_mm : float, mm
+    voltage_v : float, V
     runs : int
-        Number of runs, at least 1.
-    voltages_v : tuple of float, V
-        The distinct voltages of the runs that carry one, ascending.
-    degree : int
-        Degree of every run's polynomials.
+        n, at least 1.
     quantities : dict of str to Spread
         Keyed by the names of :data:`QUANTITIES`, units as their names say.
+    normalised : dict of str to Spread
+        The :data:`LENGTHS` divided by the diameter, keyed by :func:`normalised_name`.
+    degree : int
+        The degree of the runs whose coefficients are averaged (:func:`coefficient_degree`).
+    coefficient_runs : tuple of int
+        Positions (in the runs given) of those runs.
     coefficients_mean_u : (3, degree + 1) float, mm
-    coefficients_sd_u : (3, degree + 1) float, mm, or None for a single run
+    coefficients_sd_u : (3, degree + 1) float, mm, or None for a single run of that degree
     """
 
     outer_diameter_mm: float
+    voltage_v: float
     runs: int
-    voltages_v: tuple[float, ...]
-    degree: int
     quantities: dict[str, Spread]
+    normalised: dict[str, Spread]
+    degree: int
+    coefficient_runs: tuple[int, ...]
     coefficients_mean_u: np.ndarray
     coefficients_sd_u: np.ndarray | None
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form: each figure as ``{"mean", "sd"}``, the coefficients likewise with
-        one list per axis (``sd`` null for a single run)."""
+        """Plain-JSON form: each figure as ``{"mean", "sd", "ci95"}``, the coefficients as
+        ``{"degree", "runs", "mean", "sd"}`` with one list per axis (``sd`` null for one run)."""
 
         def per_axis(a: np.ndarray | None) -> dict[str, list[float]] | None:
             return None if a is None else {x: a[i].tolist() for i, x in enumerate(AXES)}
 
         return {
             "outer_diameter_mm": self.outer_diameter_mm,
-            "runs": self.runs,
-            "voltages_v": list(self.voltages_v),
-            "degree": self.degree,
-            **{name: s._asdict() for name, s in self.quantities.items()},
+            "voltage_v": self.voltage_v,
+            "n": self.runs,
+            **{name: s.to_dict() for name, s in self.quantities.items()},
+            "normalised_by_diameter": {name: s.to_dict() for name, s in self.normalised.items()},
             "coefficients_u": {
+                "degree": self.degree,
+                "runs": len(self.coefficient_runs),
                 "mean": per_axis(self.coefficients_mean_u),
                 "sd": per_axis(self.coefficients_sd_u),
             },
         }
 
 
-def _spread(values: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Mean and sample sd over the leading axis of ``(n, ...)`` values; no sd for n = 1."""
-    return values.mean(axis=0), values.std(axis=0, ddof=1) if len(values) > 1 else None
+def _positive(value: float, name: str) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value}")
+    return v
 
 
-def compare(runs_by_diameter: Mapping[float, Sequence[RunSummary]]) -> list[DiameterComparison]:
-    """Mean ± sd of every figure and coefficient per diameter, ordered by diameter.
+def compare(
+    runs_by_group: Mapping[tuple[float, float], Sequence[RunSummary]],
+) -> list[GroupComparison]:
+    """Mean, sd and 95 % interval of every figure per (outer diameter, voltage), ordered by
+    diameter, then voltage; voltages are never pooled.
 
     Parameters
     ----------
-    runs_by_diameter : mapping of float to sequence of RunSummary
-        Outer diameter (mm) → its runs, in any order.
+    runs_by_group : mapping of (float, float) to sequence of RunSummary
+        (outer diameter mm, voltage V) → its runs, in any order.
 
     Returns
     -------
-    list of DiameterComparison
-        Ascending in diameter.
+    list of GroupComparison
 
     Raises
     ------
     ValueError
-        If a diameter is not a positive finite number, has no runs (the caller decides what a
-        diameter without runs answers), or its runs differ in degree (their coefficients do
-        not line up).
+        If a diameter or voltage is not a positive finite number, or a group has no runs (the
+        caller decides what a group without runs answers).
     """
     out = []
-    for diameter, runs in sorted(runs_by_diameter.items()):
-        d = float(diameter)
-        if not (math.isfinite(d) and d > 0):
-            raise ValueError(f"outer_diameter_mm must be positive and finite, got {diameter}")
+    for (diameter, voltage), runs in sorted(runs_by_group.items()):
+        d = _positive(diameter, "outer_diameter_mm")
+        v = _positive(voltage, "voltage_v")
         if not runs:
-            raise ValueError(f"no runs for outer_diameter_mm = {d:g}")
-        degrees = sorted({run.degree for run in runs})
-        if len(degrees) > 1:
-            raise ValueError(
-                f"the runs of outer_diameter_mm = {d:g} differ in degree ({degrees}): "
-                "their coefficients cannot be averaged"
-            )
-        quantities = {}
-        for name in QUANTITIES:
-            mean, sd = _spread(np.array([getattr(run, name) for run in runs], dtype=np.float64))
-            quantities[name] = Spread(float(mean), None if sd is None else float(sd))
-        mean, sd = _spread(np.stack([run.coefficients_u for run in runs]))
+            raise ValueError(f"no runs for outer_diameter_mm = {d:g}, voltage_v = {v:g}")
+        quantities = {name: spread([getattr(r, name) for r in runs]) for name in QUANTITIES}
+        normalised = {
+            normalised_name(name): spread([getattr(r, name) / d for r in runs]) for name in LENGTHS
+        }
+        degree = coefficient_degree([r.degree for r in runs])
+        chosen = tuple(i for i, r in enumerate(runs) if r.degree == degree)
+        stack = np.stack([runs[i].coefficients_u for i in chosen])
+        mean = stack.mean(axis=0)
+        sd = stack.std(axis=0, ddof=1) if len(chosen) > 1 else None
         for a in (mean, sd):
             if a is not None:
                 a.setflags(write=False)
         out.append(
-            DiameterComparison(
+            GroupComparison(
                 outer_diameter_mm=d,
+                voltage_v=v,
                 runs=len(runs),
-                voltages_v=tuple(sorted({r.voltage_v for r in runs if r.voltage_v is not None})),
-                degree=degrees[0],
                 quantities=quantities,
+                normalised=normalised,
+                degree=degree,
+                coefficient_runs=chosen,
                 coefficients_mean_u=mean,
                 coefficients_sd_u=sd,
             )
@@ -433,39 +508,64 @@ def compare(runs_by_diameter: Mapping[float, Sequence[RunSummary]]) -> list[Diam
     return out
 
 
+def voltage_response(groups: Sequence[GroupComparison]) -> dict[str, Any]:
+    """How one diameter's figures change with the voltage, across its groups.
+
+    Per figure (:data:`QUANTITIES` and the normalised lengths), the group means in voltage
+    order and, with two voltages or more, the least-squares slope of the means against the
+    voltage (per V; None with one voltage).
+
+    >>> runs = {(8.5, v): [RunSummary(v, 5, v, -v, 0.1, 2.0, 0.01, np.zeros((3, 6)))]
+    ...         for v in (1.0, 1.5)}
+    >>> round(voltage_response(compare(runs))["final_displacement_mm"]["slope_per_v"], 12)
+    1.0
+    """
+    groups = sorted(groups, key=lambda g: g.voltage_v)
+    if len({g.outer_diameter_mm for g in groups}) > 1:
+        raise ValueError("voltage_response takes the groups of one diameter")
+    volts = np.array([g.voltage_v for g in groups])
+    out: dict[str, Any] = {"voltages_v": volts.tolist()}
+    for name in (*QUANTITIES, *(normalised_name(n) for n in LENGTHS)):
+        means = np.array(
+            [(g.quantities.get(name) or g.normalised[name]).mean for g in groups], dtype=float
+        )
+        slope = float(np.polyfit(volts, means, 1)[0]) if len(volts) > 1 else None
+        out[name] = {"means": means.tolist(), "slope_per_v": slope}
+    return out
+
+
 def to_csv_rows(
-    comparisons: Sequence[DiameterComparison],
-    excluded: Mapping[float, Sequence[str]] | None = None,
+    comparisons: Sequence[GroupComparison],
+    excluded: Mapping[tuple[float, float], Sequence[str]] | None = None,
 ) -> list[list[Any]]:
-    """A header and one row per diameter, for ``GET /comparisons?format=csv``.
+    """A header and one row per (diameter, voltage), for ``GET /comparisons?format=csv``.
 
-    Columns: ``outer_diameter_mm``, ``runs``, then ``<figure>_mean`` and ``<figure>_sd`` for
-    each of :data:`QUANTITIES` (``final_height_mm_mean``, …), then ``coef_<axis>_u<n>_mean``
-    and ``coef_<axis>_u<n>_sd`` (mm) for each axis and power up to the largest degree, then
-    ``excluded_runs`` and ``excluded``: how many of the diameter's runs were left out of it and
-    why, one description per run joined by `` | ``. Cells without a value — an sd of a single
-    run, a power beyond a diameter's degree — are None, which ``csv.writer`` writes as an empty
-    cell. A diameter whose runs were all left out has a row of its own with 0 runs and only
-    those two cells filled.
-
-    Parameters
-    ----------
-    comparisons : sequence of DiameterComparison
-        Ascending in diameter, as :func:`compare` makes them.
-    excluded : mapping of float to sequence of str, optional
-        Outer diameter (mm) → a description of each of its runs left out.
+    Columns: ``outer_diameter_mm``, ``voltage_v``, ``n``, then ``<figure>_mean``,
+    ``<figure>_sd``, ``<figure>_ci95_low`` and ``<figure>_ci95_high`` for each of
+    :data:`QUANTITIES` and each normalised length (``final_height_per_diameter_mean``, …), then
+    ``coef_degree``, ``coef_runs`` and ``coef_<axis>_u<n>_mean`` and ``coef_<axis>_u<n>_sd``
+    (mm) for each axis and power up to the largest degree, then ``excluded_runs`` and
+    ``excluded``: how many runs were left out of the group (or of its coefficients) and why,
+    one description per run joined by `` | ``. Cells without a value — an sd or interval of a
+    single run, a power beyond a group's degree — are None, which ``csv.writer`` writes as an
+    empty cell. A group whose runs were all left out has a row of its own with n = 0 and only
+    the exclusion cells filled.
 
     Examples
     --------
-    >>> to_csv_rows([])[0][:4]
-    ['outer_diameter_mm', 'runs', 'final_displacement_mm_mean', 'final_displacement_mm_sd']
-    >>> to_csv_rows([], {8.5: ["run 3: reprojection RMS 40 px is over 2 px"]})[1][-3:]
+    >>> to_csv_rows([])[0][:5]
+    ['outer_diameter_mm', 'voltage_v', 'n', 'final_displacement_mm_mean', \
+'final_displacement_mm_sd']
+    >>> to_csv_rows([], {(8.5, 1.5): ["run 3: reprojection RMS 40 px is over 2 px"]})[1][-3:]
     [None, 1, 'run 3: reprojection RMS 40 px is over 2 px']
     """
-    excluded = {float(d): list(runs) for d, runs in (excluded or {}).items()}
+    excluded = {(float(d), float(v)): list(r) for (d, v), r in (excluded or {}).items()}
     degree = max((c.degree for c in comparisons), default=0)
-    header = ["outer_diameter_mm", "runs"]
-    header += [f"{name}_{stat}" for name in QUANTITIES for stat in ("mean", "sd")]
+    figures = (*QUANTITIES, *(normalised_name(n) for n in LENGTHS))
+    stats_ = ("mean", "sd", "ci95_low", "ci95_high")
+    header = ["outer_diameter_mm", "voltage_v", "n"]
+    header += [f"{name}_{stat}" for name in figures for stat in stats_]
+    header += ["coef_degree", "coef_runs"]
     header += [
         f"coef_{axis}_u{n}_{stat}"
         for axis in AXES
@@ -473,17 +573,21 @@ def to_csv_rows(
         for stat in ("mean", "sd")
     ]
     header += ["excluded_runs", "excluded"]
-    by_diameter = {c.outer_diameter_mm: c for c in comparisons}
+    by_group = {(c.outer_diameter_mm, c.voltage_v): c for c in comparisons}
     rows: list[list[Any]] = [header]
-    for d in sorted(by_diameter.keys() | excluded.keys()):
-        c = by_diameter.get(d)
-        left_out = excluded.get(d, [])
+    for key in sorted(by_group.keys() | excluded.keys()):
+        c = by_group.get(key)
+        left_out = excluded.get(key, [])
         if c is None:
-            rows.append([d, 0] + [None] * (len(header) - 4) + [len(left_out), " | ".join(left_out)])
+            rows.append(
+                [*key, 0] + [None] * (len(header) - 5) + [len(left_out), " | ".join(left_out)]
+            )
             continue
-        row: list[Any] = [c.outer_diameter_mm, c.runs]
-        for name in QUANTITIES:
-            row += [c.quantities[name].mean, c.quantities[name].sd]
+        row: list[Any] = [c.outer_diameter_mm, c.voltage_v, c.runs]
+        for name in figures:
+            s = c.quantities.get(name) or c.normalised[name]
+            row += [s.mean, s.sd, *(s.ci95 if s.ci95 is not None else (None, None))]
+        row += [c.degree, len(c.coefficient_runs)]
         for i in range(3):
             for n in range(degree + 1):
                 if n > c.degree:

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import threading
 import uuid
 from collections import Counter, OrderedDict, defaultdict
-from collections.abc import Callable, Hashable, Mapping
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
@@ -18,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
+from pipeline.fit import fit_voltage_model
 from pipeline.serialize import canonical_json
 from pipeline.stages import TRIANGULATE, ExportParams, mesh_files, params_from_dict
 from services.blobs import BlobStore
@@ -285,7 +288,8 @@ def latest_job(session: Session, experiment_id: str, succeeded: bool = False) ->
     query = select(Job).where(Job.experiment_id == experiment_id)
     if succeeded:
         query = query.where(Job.status == "succeeded", Job.kind == "run")
-    return session.scalar(query.order_by(Job.created_at.desc(), Job.id).limit(1))
+    # ties of created_at go to the larger id, as every "newest run" of this module does
+    return session.scalar(query.order_by(Job.created_at.desc(), Job.id.desc()).limit(1))
 
 
 def stage_runs(session: Session, job_id: str) -> list[StageRun]:
@@ -313,68 +317,168 @@ def list_experiments(
 # -- results --------------------------------------------------------------------------------
 
 
-def result(session: Session, experiment_id: str, name: str) -> Artifact:
-    """The artifact ``name`` of the experiment's newest succeeded run."""
+@dataclass(frozen=True)
+class Result:
+    """A stored output of one run: its bytes, the run (``job_id``) and the stage that made it."""
+
+    artifact: Artifact
+    job_id: str
+    stage: str
+
+
+def run_of(session: Session, experiment_id: str, run: str | None = None) -> Job:
+    """The run whose results are served: ``run`` (a job id of this experiment), or the
+    experiment's newest succeeded run.
+
+    Raises
+    ------
+    NotFound
+        No such experiment; a run of another experiment or none at all; a run that has not
+        succeeded (it has no results to serve); no succeeded run yet.
+    """
     get_experiment(session, experiment_id)
-    job = latest_job(session, experiment_id, succeeded=True)
-    if job is None:
-        raise NotFound(f"experiment {experiment_id} has no finished run yet")
-    for run in stage_runs(session, job.id):
-        if name in run.outputs:
-            return session.get(Artifact, run.outputs[name])
+    if run is None:
+        job = latest_job(session, experiment_id, succeeded=True)
+        if job is None:
+            raise NotFound(f"experiment {experiment_id} has no finished run yet")
+        return job
+    job = session.get(Job, run)
+    if job is None or job.experiment_id != experiment_id:
+        raise NotFound(f"experiment {experiment_id} has no run {run}")
+    if job.status != "succeeded":
+        raise NotFound(f"run {run} is {job.status}: it has no results")
+    return job
+
+
+def run_result(session: Session, experiment_id: str, name: str, run: str | None = None) -> Result:
+    """The output ``name`` of the run :func:`run_of` chooses."""
+    job = run_of(session, experiment_id, run)
+    for stage_run in stage_runs(session, job.id):
+        if name in stage_run.outputs:
+            return Result(session.get(Artifact, stage_run.outputs[name]), job.id, stage_run.name)
     raise NotFound(f"experiment {experiment_id} has no {name}")
 
 
+def result(session: Session, experiment_id: str, name: str, run: str | None = None) -> Artifact:
+    """The artifact ``name`` of the experiment's newest succeeded run (or of ``run``)."""
+    return run_result(session, experiment_id, name, run).artifact
+
+
 def mesh(
-    session: Session, experiment: Experiment, name: str, options: Mapping[str, Any]
-) -> Artifact:
-    """A mesh file of the newest run, for export options other than the stage's if asked."""
+    session: Session,
+    experiment: Experiment,
+    name: str,
+    options: Mapping[str, Any],
+    run: str | None = None,
+) -> Result:
+    """A mesh file of the run, for export options other than the run's if asked.
+
+    The options not given are the run's own export params (a run at ``thickness_scale: 4``
+    stays that thick when only ``min_thickness_mm`` is asked for); the variant is cached by
+    every option it was made with.
+    """
     if name not in MESH_NAMES:
         raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
     given = {k: v for k, v in options.items() if v is not None}
     if not given:
-        return result(session, experiment.id, name)
-    reconstruction = result(session, experiment.id, "reconstruction.json")
+        return run_result(session, experiment.id, name, run)
+    reconstruction = run_result(session, experiment.id, "reconstruction.json", run)
+    export = next(
+        (r for r in stage_runs(session, reconstruction.job_id) if r.name == "export"), None
+    )
+    made_with = export.params if export is not None else experiment.stage_defaults["export"]
     try:
-        params = params_from_dict(
-            ExportParams, {**experiment.stage_defaults["export"], **given}, "query"
-        )
+        params = params_from_dict(ExportParams, {**made_with, **given}, "query")
     except ValueError as e:
         raise Invalid(str(e)) from None
-    key = hashlib.sha256(canonical_json(given)).hexdigest()
+    key = hashlib.sha256(
+        canonical_json(
+            {
+                "actuator": params.actuator,
+                "links": params.links,
+                "thickness_scale": params.thickness_scale,
+                "min_thickness_mm": params.min_thickness_mm,
+                "time_s": params.time_s,
+            }
+        )
+    ).hexdigest()
+    digest = reconstruction.artifact.digest
     cached = session.scalar(
         select(Mesh).where(
             Mesh.experiment_id == experiment.id,
-            Mesh.reconstruction_digest == reconstruction.digest,
+            Mesh.reconstruction_digest == digest,
             Mesh.name == name,
             Mesh.options_key == key,
         )
     )
     if cached is not None:
-        return session.get(Artifact, cached.artifact_digest)
-    files = mesh_files(reconstruction.data, params)
+        return Result(
+            session.get(Artifact, cached.artifact_digest), reconstruction.job_id, "export"
+        )
+    files = mesh_files(reconstruction.artifact.data, params)
     for file_name, data in files.items():
-        digest = store_artifact(session, file_name, data)
+        made = store_artifact(session, file_name, data)
         session.execute(
             _insert(session)(Mesh)
             .values(
                 experiment_id=experiment.id,
-                reconstruction_digest=reconstruction.digest,
+                reconstruction_digest=digest,
                 name=file_name,
                 options_key=key,
-                artifact_digest=digest,
+                artifact_digest=made,
             )
             .on_conflict_do_nothing()
         )
     session.flush()
-    return session.get(Artifact, hashlib.sha256(files[name]).hexdigest())
+    artifact = session.get(Artifact, hashlib.sha256(files[name]).hexdigest())
+    return Result(artifact, reconstruction.job_id, "export")
 
 
-def provenance(session: Session, experiment_id: str) -> list[dict[str, Any]]:
-    get_experiment(session, experiment_id)
+def runs(session: Session, experiment_id: str) -> list[dict[str, Any]]:
+    """Every job of the experiment, oldest first: kind, params, status, quality, each stage's
+    output digests and times; ``current`` marks the run whose results are served by default."""
+    experiment = get_experiment(session, experiment_id)
     jobs = session.scalars(
-        select(Job).where(Job.experiment_id == experiment_id).order_by(Job.created_at)
+        select(Job).where(Job.experiment_id == experiment_id).order_by(Job.created_at, Job.id)
     ).all()
+    current = latest_job(session, experiment_id, succeeded=True)
+    qualities = run_qualities(session, [j.id for j in jobs if j.status == "succeeded"])
+    out = []
+    for job in jobs:
+        outputs: dict[str, str] = {}
+        for stage_run in stage_runs(session, job.id):
+            outputs.update(stage_run.outputs)
+        out.append(
+            {
+                "job_id": job.id,
+                "kind": job.kind,
+                "status": job.status,
+                "params": job.params,
+                "error": job.error,
+                "quality": qualities.get(job.id),
+                "imported": experiment.track_digest is not None,
+                "current": current is not None and job.id == current.id,
+                "outputs": outputs,
+                "created_at": job.created_at,
+                "started_at": job.started_at,
+                "finished_at": job.finished_at,
+            }
+        )
+    return out
+
+
+def provenance(
+    session: Session, experiment_id: str, run: str | None = None
+) -> list[dict[str, Any]]:
+    """Every stage run of every job of the experiment; of one job only when ``run`` names it."""
+    get_experiment(session, experiment_id)
+    query = select(Job).where(Job.experiment_id == experiment_id)
+    if run is not None:
+        job = session.get(Job, run)
+        if job is None or job.experiment_id != experiment_id:
+            raise NotFound(f"experiment {experiment_id} has no run {run}")
+        query = query.where(Job.id == run)
+    jobs = session.scalars(query.order_by(Job.created_at, Job.id)).all()
     out = []
     for job in jobs:
         for run in stage_runs(session, job.id):
@@ -402,16 +506,25 @@ def provenance(session: Session, experiment_id: str) -> list[dict[str, Any]]:
 
 
 def _latest_parameter_sets(
-    session: Session, outer_diameter_mm: float | None = None, voltage_v: float | None = None
+    session: Session,
+    outer_diameter_mm: float | Sequence[float] | None = None,
+    voltage_v: float | Sequence[float] | None = None,
 ) -> list[ParameterSet]:
-    """One parameter set per experiment: its newest run's."""
-    query = select(ParameterSet)
-    if outer_diameter_mm is not None:
-        query = query.where(ParameterSet.outer_diameter_mm == outer_diameter_mm)
-    if voltage_v is not None:
-        query = query.where(ParameterSet.voltage_v == voltage_v)
+    """One parameter set per experiment: its newest succeeded run's (as :func:`latest_job`
+    chooses it, so that /models and /comparisons use what ``.../fit`` serves); the filters
+    take one value or several."""
+    query = select(ParameterSet).join(Job, Job.id == ParameterSet.job_id)
+    for column, wanted in (
+        (ParameterSet.outer_diameter_mm, outer_diameter_mm),
+        (ParameterSet.voltage_v, voltage_v),
+    ):
+        if wanted is None:
+            continue
+        values = [wanted] if isinstance(wanted, int | float) else list(wanted)
+        if values:
+            query = query.where(column.in_(values))
     newest: dict[str, ParameterSet] = {}
-    for row in session.scalars(query.order_by(ParameterSet.created_at, ParameterSet.id)):
+    for row in session.scalars(query.order_by(Job.created_at, Job.id)):
         newest[row.experiment_id] = row
     return sorted(newest.values(), key=lambda r: (r.outer_diameter_mm, r.voltage_v, r.id))
 
@@ -514,7 +627,7 @@ def experiment_qualities(
             select(Job.experiment_id, Job.id)
             .where(Job.experiment_id.in_(chunk), Job.status == "succeeded", Job.kind == "run")
             # as latest_job orders them, the newest last
-            .order_by(Job.created_at, Job.id.desc())
+            .order_by(Job.created_at, Job.id)
         )
         newest.update(jobs.all())
     verdicts = run_qualities(session, list(newest.values()))
@@ -535,11 +648,14 @@ class Selection:
         ``voltage_v``, ``reasons``; empty when failed runs were asked for.
     quality : dict of str to dict
         Every selected or excluded run's verdict by job id (see :func:`run_qualities`).
+    facts : dict of str to (str, bool)
+        Each experiment's label and whether it is an imported track, by experiment id.
     """
 
     runs: list[ParameterSet]
     excluded: list[dict[str, Any]]
     quality: dict[str, dict[str, Any]]
+    facts: dict[str, tuple[str, bool]]
 
     def none_left(self, of: str = "") -> NotFound:
         """The refusal when only failed runs are there (``of`` says of what: "of a 17 mm
@@ -553,10 +669,34 @@ class Selection:
         )
 
 
+def experiment_facts(session: Session, experiment_ids: list[str]) -> dict[str, tuple[str, bool]]:
+    """Each experiment's label and whether its runs start from an imported track."""
+    facts: dict[str, tuple[str, bool]] = {}
+    for chunk in _chunks(experiment_ids):
+        query = select(Experiment.id, Experiment.label, Experiment.track_digest).where(
+            Experiment.id.in_(chunk)
+        )
+        facts.update((i, (label, track is not None)) for i, label, track in session.execute(query))
+    return facts
+
+
+def _excluded(row: ParameterSet, facts: Mapping[str, tuple[str, bool]], reasons: list[str]):
+    label, imported = facts[row.experiment_id]
+    return {
+        "experiment_id": row.experiment_id,
+        "job_id": row.job_id,
+        "label": label,
+        "imported": imported,
+        "outer_diameter_mm": row.outer_diameter_mm,
+        "voltage_v": row.voltage_v,
+        "reasons": reasons,
+    }
+
+
 def select_runs(
     session: Session,
-    outer_diameter_mm: float | None = None,
-    voltage_v: float | None = None,
+    outer_diameter_mm: float | Sequence[float] | None = None,
+    voltage_v: float | Sequence[float] | None = None,
     include_failed: bool = False,
 ) -> Selection:
     """The experiments' newest parameter sets, without the runs that failed the quality
@@ -568,25 +708,48 @@ def select_runs(
         if include_failed
         else [r for r in rows if not quality.get(r.job_id, {}).get("passed", True)]
     )
-    if not failed:
-        return Selection(rows, [], quality)
-    labels: dict[str, str] = {}
-    for chunk in _chunks([r.experiment_id for r in failed]):
-        query = select(Experiment.id, Experiment.label).where(Experiment.id.in_(chunk))
-        labels.update(session.execute(query).all())
-    excluded = [
-        {
-            "experiment_id": r.experiment_id,
-            "job_id": r.job_id,
-            "label": labels[r.experiment_id],
-            "outer_diameter_mm": r.outer_diameter_mm,
-            "voltage_v": r.voltage_v,
-            "reasons": quality[r.job_id]["reasons"],
-        }
-        for r in failed
-    ]
+    facts = experiment_facts(session, [r.experiment_id for r in rows])
+    excluded = [_excluded(r, facts, quality[r.job_id]["reasons"]) for r in failed]
     left_out = {id(r) for r in failed}
-    return Selection([r for r in rows if id(r) not in left_out], excluded, quality)
+    return Selection([r for r in rows if id(r) not in left_out], excluded, quality, facts)
+
+
+# -- pages ------------------------------------------------------------------------------------
+
+#: the largest page a list answers with
+MAX_PAGE = 500
+
+
+def encode_cursor(key: Sequence[Any]) -> str:
+    """An opaque cursor: where the next page starts after (base64url of the last key)."""
+    return base64.urlsafe_b64encode(json.dumps(list(key)).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str, types: Sequence[type]) -> list[Any]:
+    """The key a cursor of :func:`encode_cursor` holds; 422 for one not made here."""
+    try:
+        padded = cursor + "=" * (-len(cursor) % 4)
+        key = json.loads(base64.urlsafe_b64decode(padded.encode()).decode())
+        if (
+            isinstance(key, list)
+            and len(key) == len(types)
+            and all(
+                isinstance(k, t) and not isinstance(k, bool)
+                for k, t in zip(key, types, strict=True)
+            )
+        ):
+            return key
+    except (ValueError, UnicodeDecodeError):
+        pass
+    raise Invalid("cursor: not a cursor of this list (take it from the Link header)")
+
+
+@dataclass(frozen=True)
+class Page:
+    """One page of a list and the cursor of the next (None on the last page)."""
+
+    items: list[Any]
+    next_cursor: str | None
 
 
 def models(
@@ -594,30 +757,56 @@ def models(
     outer_diameter_mm: float | None,
     voltage_v: float | None,
     include_failed: bool = False,
-) -> dict[str, Any]:
-    """Fitted parameter sets of a diameter; without one, the diameters there are. Runs that
-    failed the quality gates are listed under ``excluded`` instead, unless ``include_failed``."""
+    detail: str = "compact",
+    limit: int = 100,
+    cursor: str | None = None,
+) -> tuple[dict[str, Any], str | None]:
+    """Fitted parameter sets of a diameter (a page of them, by voltage), compact or with
+    their whole fits; without a diameter, the diameters there are. Runs that failed the
+    quality gates are listed under ``excluded`` instead, unless ``include_failed``. The
+    cursor of the next page comes second."""
     chosen = select_runs(session, outer_diameter_mm, voltage_v, include_failed)
     if outer_diameter_mm is None:
         counts = Counter(r.outer_diameter_mm for r in chosen.runs)
-        return {
+        answer = {
             "diameters": [{"outer_diameter_mm": d, "runs": n} for d, n in sorted(counts.items())],
             "excluded": chosen.excluded,
         }
-    return {
+        return answer, None
+    rows = chosen.runs
+    if cursor is not None:
+        after = tuple(decode_cursor(cursor, (float | int, int)))
+        rows = [r for r in rows if (r.voltage_v, r.id) > after]
+    page, rest = rows[:limit], rows[limit:]
+    out = []
+    for r in page:
+        label, imported = chosen.facts[r.experiment_id]
+        model: dict[str, Any] = {
+            "experiment_id": r.experiment_id,
+            "job_id": r.job_id,
+            "label": label,
+            "imported": imported,
+            "voltage_v": r.voltage_v,
+            "degree": r.degree,
+            "fit_digest": r.fit_digest,
+            "reconstruction_digest": r.reconstruction_digest,
+            "quality": chosen.quality.get(r.job_id),
+        }
+        if detail == "full":
+            model["fit"] = _document(session, r.fit_digest)
+        else:
+            summary = _run_summary(session, r)
+            model["coefficients_u"] = summary.to_dict()["coefficients_u"]
+            model["fit_rmse_mm"] = summary.fit_rmse_mm
+        out.append(model)
+    following = encode_cursor((page[-1].voltage_v, page[-1].id)) if rest and page else None
+    answer = {
         "outer_diameter_mm": outer_diameter_mm,
-        "models": [
-            {
-                "experiment_id": r.experiment_id,
-                "job_id": r.job_id,
-                "voltage_v": r.voltage_v,
-                "fit": _document(session, r.fit_digest),
-                "quality": chosen.quality.get(r.job_id),
-            }
-            for r in chosen.runs
-        ],
+        "detail": detail,
+        "models": out,
         "excluded": chosen.excluded,
     }
+    return answer, following
 
 
 def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry:
@@ -634,15 +823,51 @@ def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry
     )
 
 
+#: each fit document's (degree, anchored), by fit digest: documents never change
+_FIT_KINDS: _Cache[tuple[int, bool]] = _Cache(10_000)
+
+
+def _fit_kind(session: Session, row: ParameterSet) -> tuple[int, bool]:
+    def read() -> tuple[int, bool]:
+        doc = _document(session, row.fit_digest)
+        return int(doc["degree"]), bool(doc["anchored"])
+
+    return _FIT_KINDS.get(row.fit_digest, read)
+
+
+def one_kind_of_fit(
+    session: Session, rows: list[ParameterSet], facts: Mapping[str, tuple[str, bool]]
+) -> tuple[list[ParameterSet], list[dict[str, Any]], tuple[int, bool] | None]:
+    """The runs a voltage model can be made of: those of one degree
+    (:func:`pipeline.compare.coefficient_degree`) and, among them, of the anchoring most have;
+    the others as excluded runs with their reason; and that (degree, anchored)."""
+    if not rows:
+        return [], [], None
+    kinds = {r.job_id: _fit_kind(session, r) for r in rows}
+    degree = compare.coefficient_degree([kinds[r.job_id][0] for r in rows])
+    anchorings = Counter(kinds[r.job_id][1] for r in rows if kinds[r.job_id][0] == degree)
+    anchored = max(anchorings, key=lambda a: (anchorings[a], not a))
+    kept, left_out = [], []
+    for r in rows:
+        d, a = kinds[r.job_id]
+        if (d, a) == (degree, anchored):
+            kept.append(r)
+            continue
+        why = f"fitted at degree {d}" if d != degree else f"fitted with anchored={a}"
+        reason = f"{why}; the voltage model uses the runs of degree {degree}, anchored={anchored}"
+        left_out.append(_excluded(r, facts, [reason]))
+    return kept, left_out, (degree, anchored)
+
+
 def predict(
     session: Session, outer_diameter_mm: float, voltage_v: float, include_failed: bool = False
 ) -> dict[str, Any]:
     chosen = select_runs(session, outer_diameter_mm, include_failed=include_failed)
-    rows = chosen.runs
-    if not rows and chosen.excluded:
+    if not chosen.runs and chosen.excluded:
         raise chosen.none_left(f"of a {outer_diameter_mm:g} mm actuator")
-    if not rows:
+    if not chosen.runs:
         raise NotFound(f"no fitted runs of a {outer_diameter_mm:g} mm actuator")
+    rows, other_fits, _ = one_kind_of_fit(session, chosen.runs, chosen.facts)
     fits = [(_document(session, r.fit_digest), r.voltage_v) for r in rows]
     try:
         prediction = compare.predict(fits, _actuator_of(session, rows), voltage_v)
@@ -651,41 +876,162 @@ def predict(
     return {
         "outer_diameter_mm": outer_diameter_mm,
         "runs": len(rows),
+        "job_ids": [r.job_id for r in rows],
         **prediction,
-        "excluded": chosen.excluded,
+        "excluded": chosen.excluded + other_fits,
     }
 
 
 def comparison_selection(
-    session: Session, diameters: list[float], include_failed: bool = False
+    session: Session,
+    diameters: Sequence[float],
+    include_failed: bool = False,
+    voltages: Sequence[float] = (),
 ) -> Selection:
-    """The runs ``/comparisons`` and its figure compare: of ``diameters`` (every diameter when
-    empty); a diameter asked for whose runs all failed, or that has none, is a 404."""
-    chosen = select_runs(session, include_failed=include_failed)
-    if diameters:
-        wanted = set(diameters)
-        chosen = Selection(
-            [r for r in chosen.runs if r.outer_diameter_mm in wanted],
-            [r for r in chosen.excluded if r["outer_diameter_mm"] in wanted],
-            chosen.quality,
-        )
+    """The runs ``/comparisons`` and its figure compare: of ``diameters`` and ``voltages``
+    (every one when empty); a diameter asked for whose runs all failed, or that has none, is
+    a 404, and so is a voltage asked for that none of them has."""
+    chosen = select_runs(session, list(diameters), list(voltages), include_failed)
     present = {r.outer_diameter_mm for r in chosen.runs}
     for d in diameters:
         failed = [r for r in chosen.excluded if r["outer_diameter_mm"] == d]
         if d not in present and failed:
-            raise Selection([], failed, chosen.quality).none_left(f"of a {d:g} mm actuator")
+            raise Selection([], failed, chosen.quality, chosen.facts).none_left(
+                f"of a {d:g} mm actuator"
+            )
     missing = [d for d in diameters if d not in present]
     if missing:
-        raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators")
+        at = f" at {', '.join(f'{v:g}' for v in voltages)} V" if voltages else ""
+        raise NotFound(f"no fitted runs of {', '.join(f'{d:g}' for d in missing)} mm actuators{at}")
+    volts = {r.voltage_v for r in chosen.runs}
+    absent = [v for v in voltages if v not in volts]
+    if absent and not any(r["voltage_v"] in absent for r in chosen.excluded):
+        raise NotFound(f"no fitted runs at {', '.join(f'{v:g}' for v in absent)} V")
     return chosen
 
 
+#: whole /comparisons answers by what they summarise: the runs' ids and digests, the runs
+#: left out and the filters; the documents behind a digest never change, so neither does
+#: the answer
+_COMPARISONS: _Cache[dict[str, Any]] = _Cache(200)
+
+
+def _run_ref(row: ParameterSet, facts: Mapping[str, tuple[str, bool]]) -> dict[str, Any]:
+    label, imported = facts[row.experiment_id]
+    return {
+        "experiment_id": row.experiment_id,
+        "job_id": row.job_id,
+        "label": label,
+        "imported": imported,
+        "degree": row.degree,
+        "fit_digest": row.fit_digest,
+        "reconstruction_digest": row.reconstruction_digest,
+    }
+
+
 def comparisons(
-    session: Session, diameters: list[float], include_failed: bool = False
-) -> tuple[list[compare.DiameterComparison], list[dict[str, Any]]]:
-    """Per diameter, its runs compared; and the runs left out for failing the quality gates."""
-    chosen = comparison_selection(session, diameters, include_failed)
-    by_diameter: dict[float, list[compare.RunSummary]] = defaultdict(list)
+    session: Session,
+    diameters: Sequence[float],
+    include_failed: bool = False,
+    voltages: Sequence[float] = (),
+) -> dict[str, Any]:
+    """The ``/comparisons`` answer: one group per (diameter, voltage) with its runs compared
+    (pipeline.compare), per diameter the voltage response across its groups and its voltage
+    model, and the runs left out with their reasons."""
+    chosen = comparison_selection(session, diameters, include_failed, voltages)
+    key = (
+        tuple(sorted(diameters)),
+        tuple(sorted(voltages)),
+        include_failed,
+        tuple((r.job_id, r.fit_digest, r.reconstruction_digest) for r in chosen.runs),
+        tuple(r["job_id"] for r in chosen.excluded),
+    )
+    return _COMPARISONS.get(key, lambda: _comparisons(session, chosen, diameters, voltages))
+
+
+def _comparisons(
+    session: Session, chosen: Selection, diameters: Sequence[float], voltages: Sequence[float]
+) -> dict[str, Any]:
+    by_group: dict[tuple[float, float], list[ParameterSet]] = defaultdict(list)
     for r in chosen.runs:
-        by_diameter[r.outer_diameter_mm].append(_run_summary(session, r))
-    return compare.compare(by_diameter), chosen.excluded
+        by_group[(r.outer_diameter_mm, r.voltage_v)].append(r)
+    summaries = {k: [_run_summary(session, r) for r in rows] for k, rows in by_group.items()}
+    groups = compare.compare(summaries)
+    out_groups, excluded = [], list(chosen.excluded)
+    for group in groups:
+        rows = by_group[(group.outer_diameter_mm, group.voltage_v)]
+        body = group.to_dict()
+        body["imported_runs"] = sum(chosen.facts[r.experiment_id][1] for r in rows)
+        body["runs"] = [_run_ref(r, chosen.facts) for r in rows]
+        left = [r for i, r in enumerate(rows) if i not in group.coefficient_runs]
+        body["coefficients_u"]["excluded"] = [
+            {
+                **_run_ref(r, chosen.facts),
+                "reason": f"fitted at degree {r.degree}; the mean coefficients are of the "
+                f"{len(group.coefficient_runs)} run(s) of degree {group.degree}",
+            }
+            for r in left
+        ]
+        out_groups.append(body)
+    per_diameter = []
+    for d in sorted({g.outer_diameter_mm for g in groups}):
+        mine = [g for g in groups if g.outer_diameter_mm == d]
+        rows = [r for r in chosen.runs if r.outer_diameter_mm == d]
+        kept, other_fits, _ = one_kind_of_fit(session, rows, chosen.facts)
+        try:
+            fits = [compare.fit_from_document(_document(session, r.fit_digest)) for r in kept]
+            model = fit_voltage_model(fits, [r.voltage_v for r in kept]).to_dict()
+        except ValueError as e:  # documents the model cannot be made of: said, not a 500
+            model = {"error": str(e)}
+        per_diameter.append(
+            {
+                "outer_diameter_mm": d,
+                "n": len(rows),
+                "voltages_v": [g.voltage_v for g in mine],
+                "voltage_response": compare.voltage_response(mine),
+                "voltage_model": model,
+                "voltage_model_runs": [r.job_id for r in kept],
+                "voltage_model_excluded": other_fits,
+            }
+        )
+    return {
+        "filters": {"outer_diameter_mm": list(diameters), "voltage_v": list(voltages)},
+        "comparisons": out_groups,
+        "diameters": per_diameter,
+        "excluded": excluded,
+    }
+
+
+def comparison_csv_rows(answer: Mapping[str, Any]) -> list[list[Any]]:
+    """The CSV of a :func:`comparisons` answer: the same groups, figures and exclusions."""
+    groups = [_group_from_dict(g) for g in answer["comparisons"]]
+    excluded: dict[tuple[float, float], list[str]] = defaultdict(list)
+    for run in answer["excluded"]:
+        text = f"{run['label']} ({run['experiment_id']}): {'; '.join(run['reasons'])}"
+        excluded[(run["outer_diameter_mm"], run["voltage_v"])].append(text)
+    for g in answer["comparisons"]:
+        for run in g["coefficients_u"]["excluded"]:
+            text = f"{run['label']} ({run['experiment_id']}), coefficients only: {run['reason']}"
+            excluded[(g["outer_diameter_mm"], g["voltage_v"])].append(text)
+    return compare.to_csv_rows(groups, excluded)
+
+
+def _group_from_dict(body: Mapping[str, Any]) -> compare.GroupComparison:
+    def spread(d: Mapping[str, Any]) -> compare.Spread:
+        return compare.Spread(d["mean"], d["sd"], None if d["ci95"] is None else tuple(d["ci95"]))
+
+    def per_axis(d: Mapping[str, list[float]] | None) -> Any:
+        return None if d is None else np.array([d[a] for a in ("x", "y", "z")])
+
+    coefficients = body["coefficients_u"]
+    return compare.GroupComparison(
+        outer_diameter_mm=body["outer_diameter_mm"],
+        voltage_v=body["voltage_v"],
+        runs=body["n"],
+        quantities={n: spread(body[n]) for n in compare.QUANTITIES},
+        normalised={n: spread(v) for n, v in body["normalised_by_diameter"].items()},
+        degree=coefficients["degree"],
+        coefficient_runs=tuple(range(coefficients["runs"])),
+        coefficients_mean_u=per_axis(coefficients["mean"]),
+        coefficients_sd_u=per_axis(coefficients["sd"]),
+    )

@@ -9,7 +9,14 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from pipeline import figures
-from services.experiments import Invalid, NotFound, _document, comparison_selection, result
+from services.experiments import (
+    Invalid,
+    NotFound,
+    _document,
+    comparison_selection,
+    result,
+    run_of,
+)
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2
@@ -38,25 +45,31 @@ def excluded_footnote(excluded: list[dict[str, Any]]) -> list[str]:
 
 
 def experiment_figure(
-    session: Session, experiment_id: str, file_name: str, width: str = figures.DEFAULT_WIDTH
-) -> bytes:
-    """A figure of the experiment's newest run (``trajectory.png`` …) at a column ``width``.
+    session: Session,
+    experiment_id: str,
+    file_name: str,
+    width: str = figures.DEFAULT_WIDTH,
+    run: str | None = None,
+) -> tuple[bytes, str]:
+    """A figure of the experiment's newest run, or of ``run`` (``trajectory.png`` …) at a
+    column ``width``, and the run's id.
 
     The export stage stored the default width; another is drawn from the run's documents when
     asked (a second or two: figures are not worth a cache of their own).
     """
+    job_id = run_of(session, experiment_id, run).id
     if width == figures.DEFAULT_WIDTH:
-        return result(session, experiment_id, file_name).data
+        return result(session, experiment_id, file_name, job_id).data, job_id
     name, fmt = file_name.rsplit(".", 1)
     documents = {
-        key: json.loads(result(session, experiment_id, f"{key}.json").data)
+        key: json.loads(result(session, experiment_id, f"{key}.json", job_id).data)
         for key in ("track", "fit", "reconstruction")
     }
     try:
         drawn = figures.experiment_figures(**documents, formats=(fmt,), width=width, names=(name,))
     except ValueError as e:
         raise Invalid(str(e)) from None
-    return drawn[file_name]
+    return drawn[file_name], job_id
 
 
 def comparison_figure_bytes(
@@ -65,6 +78,7 @@ def comparison_figure_bytes(
     fmt: str = "png",
     include_failed: bool = False,
     width: str = figures.DEFAULT_WIDTH,
+    voltages: list[float] | None = None,
 ) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
@@ -84,7 +98,7 @@ def comparison_figure_bytes(
     """
     if fmt not in figures.FORMATS:
         raise Invalid(f"format must be one of {', '.join(figures.FORMATS)}, got {fmt!r}")
-    chosen = comparison_selection(session, diameters, include_failed)
+    chosen = comparison_selection(session, diameters, include_failed, voltages or ())
     by_diameter: dict[float, list[figures.ComparisonRun]] = defaultdict(list)
     for r in chosen.runs:
         by_diameter[r.outer_diameter_mm].append(

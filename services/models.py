@@ -120,8 +120,12 @@ class Experiment(Base):
     metadata_doc: Mapped[dict[str, Any]] = mapped_column("metadata", JSON)
     # each stage's params as the metadata (and its calibration) set them
     stage_defaults: Mapped[dict[str, Any]] = mapped_column(JSON)
-    side_upload_id: Mapped[int] = mapped_column(ForeignKey("uploads.id"))
-    iso_upload_id: Mapped[int] = mapped_column(ForeignKey("uploads.id"))
+    #: the two videos; null for an imported track (``track_digest``)
+    side_upload_id: Mapped[int | None] = mapped_column(ForeignKey("uploads.id"))
+    iso_upload_id: Mapped[int | None] = mapped_column(ForeignKey("uploads.id"))
+    #: a tip track the lab already had (SPEC §6 ``track``), as the ``track.json`` artifact made
+    #: of its CSV at upload; its runs start at the fit. Null for videos and recordings.
+    track_digest: Mapped[str | None] = mapped_column(ForeignKey("artifacts.digest"))
     calibration_id: Mapped[str | None] = mapped_column(ForeignKey("calibrations.id"))
     #: the base frame the cameras were moved by at upload, ``{"source", "R", "t_mm"}``
     #: (docs/rig-and-metadata.md: the metadata's base_points_px or base_frame, or the
@@ -130,7 +134,8 @@ class Experiment(Base):
     base_frame: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True)
     request_digest: Mapped[str] = mapped_column(DIGEST)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=now)
+    #: indexed: the lists page newest first by (created_at, id)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=now, index=True)
 
     actuator: Mapped[Actuator] = relationship(lazy="raise")
     side_upload: Mapped[Upload] = relationship(foreign_keys=[side_upload_id], lazy="raise")
@@ -199,14 +204,15 @@ class Artifact(Base):
 
 
 class ParameterSet(Base):
-    """A fitted model (fit.json) of an experiment, indexed for ``GET /models``."""
+    """The fitted model (fit.json) and reconstruction of one succeeded run, indexed for
+    ``GET /models`` and ``/comparisons``: one row per run, so every run's results stay
+    addressable; what an experiment contributes is the row of its newest succeeded run."""
 
     __tablename__ = "parameter_sets"
-    __table_args__ = (UniqueConstraint("experiment_id", "fit_digest"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     experiment_id: Mapped[str] = mapped_column(ForeignKey("experiments.id"), index=True)
-    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"))
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), unique=True)
     fit_digest: Mapped[str] = mapped_column(ForeignKey("artifacts.digest"))
     reconstruction_digest: Mapped[str] = mapped_column(ForeignKey("artifacts.digest"))
     outer_diameter_mm: Mapped[float] = mapped_column(Float, index=True)

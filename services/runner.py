@@ -344,7 +344,7 @@ def _run_stage(
 
 
 def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> None:
-    """Index the job's fitted model and meshes, once however often they are made."""
+    """Index the run's fitted model and reconstruction (one row per run) and its meshes."""
     experiment = session.get(Experiment, job.experiment_id)
     dialect = session.get_bind().dialect.name
     insert = pg_insert if dialect == "postgresql" else sqlite_insert
@@ -358,21 +358,12 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
         degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
         created_at=utcnow(),
     )
-    if job.kind == "run":
-        # a run that fits what an earlier one did makes the set its own and the newest: the
-        # experiment's newest run is what /models and /comparisons use, and its track's quality
-        # (other gates, same fit) is what admits the set to them
-        made = made.on_conflict_do_update(
-            index_elements=["experiment_id", "fit_digest"],
-            set_={
-                "job_id": job.id,
-                "reconstruction_digest": made.excluded.reconstruction_digest,
-                "created_at": made.excluded.created_at,
-            },
-        )
-    else:
-        made = made.on_conflict_do_nothing()
-    session.execute(made)
+    # one row per run, made once however often the job's last step is retried; a reproduce
+    # job only checks digests and enters no list
+    if job.kind != "run":
+        made = None
+    if made is not None:
+        session.execute(made.on_conflict_do_nothing(index_elements=["job_id"]))
     options_key = DEFAULT_OPTIONS_KEY
     for name in ("final.stl", "final.glb", "animated.glb", "rest.stl"):
         session.execute(
