@@ -50,7 +50,7 @@ import threading
 import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import matplotlib
@@ -764,8 +764,24 @@ class ComparisonRun:
         )
 
 
+#: per voltage of the comparison, in ascending order: the line style of its runs and the
+#: marker of its group (told apart in print without colour)
+VOLTAGE_LINESTYLES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)))
+VOLTAGE_MARKERS = ("o", "s", "^", "D", "v")
+
+
+def _voltage_styles(runs: list[tuple[float, Sequence[ComparisonRun]]]) -> dict[Any, int]:
+    volts = sorted({r.voltage_v for _, rs in runs for r in rs if r.voltage_v is not None})
+    styles: dict[Any, int] = {v: k for k, v in enumerate(volts)}
+    styles[None] = len(volts)
+    return styles
+
+
 def _draw_comparison(
-    figure: Figure, runs: list[tuple[float, Sequence[ComparisonRun]]], footnote: Sequence[str]
+    figure: Figure,
+    runs: list[tuple[float, Sequence[ComparisonRun]]],
+    footnote: Sequence[str],
+    groups: Mapping[tuple[float, float], GroupInterval],
 ) -> None:
     # the footnote's lines, wrapped to the figure's width, take room from the plots below the
     # x axis' label
@@ -773,13 +789,44 @@ def _draw_comparison(
     columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
     lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
     note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
+    styles = _voltage_styles(runs)
+    # the key, under the title and over the plots, where it hides no data: the diameters'
+    # colours, then the voltages' line styles and markers (in grey: they mean no diameter)
+    keys = [
+        Line2D([], [], color=DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)], label=f"{d:g} mm")
+        for k, (d, _) in enumerate(runs)
+    ]
+    keys += [
+        Line2D(
+            [],
+            [],
+            color=NEUTRAL_COLOUR,
+            linestyle=VOLTAGE_LINESTYLES[i % len(VOLTAGE_LINESTYLES)],
+            marker=VOLTAGE_MARKERS[i % len(VOLTAGE_MARKERS)],
+            markersize=4,
+            label=f"{v:g} V" if v is not None else "no voltage",
+        )
+        for v, i in sorted(styles.items(), key=lambda item: item[1])
+        if v is not None or any(r.voltage_v is None for _, rs in runs for r in rs)
+    ]
+    per_row = 4 if _single(figure) else 8
+    key_rows = math.ceil(len(keys) / per_row)
     grid = _grid(
         figure,
         2,
         len(runs),
-        margins_pt=(40, 8, 36, 28 + note_pt),
+        margins_pt=(40, 8, 36 + 13 * key_rows, 28 + note_pt),
         gaps_pt=(34 if _single(figure) else 44, 44),
         height_ratios=(1.2, 1.0),
+    )
+    figure.legend(
+        handles=keys,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 1.0 - 20 / height_pt),
+        ncol=min(len(keys), per_row),
+        frameon=False,
+        handlelength=2.6,
+        borderaxespad=0.0,
     )
     if lines:
         figure.text(
@@ -791,22 +838,15 @@ def _draw_comparison(
             color=NEUTRAL_COLOUR,
             verticalalignment="bottom",
         )
-    trend = figure.add_subplot(grid[0, :])
+    top = grid[0, :].subgridspec(1, 2, wspace=0.3, width_ratios=(1.5, 1.0))
+    trend = figure.add_subplot(top[0, 0])
+    response = figure.add_subplot(top[0, 1])
     views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
     for k, (diameter, diameter_runs) in enumerate(runs):
         colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
-        volts = sorted({r.voltage_v for r in diameter_runs if r.voltage_v is not None})
-        at = f" at {', '.join(f'{v:g}' for v in volts)} V" if volts else ""
-        plural = "s" if len(diameter_runs) > 1 else ""
-        for j, run in enumerate(diameter_runs):
-            label = f"{diameter:g} mm, {len(diameter_runs)} run{plural}{at}"
-            trend.plot(
-                run.tau_s,
-                run.displacement_mm,
-                color=colour,
-                linewidth=1.0,
-                label=label if j == 0 else "_nolegend_",
-            )
+        for run in diameter_runs:
+            style = VOLTAGE_LINESTYLES[styles[run.voltage_v] % len(VOLTAGE_LINESTYLES)]
+            trend.plot(run.tau_s, run.displacement_mm, color=colour, linestyle=style, linewidth=1.0)
             keep = _thin(len(run.measured_tau_s))
             trend.plot(
                 run.measured_tau_s[keep],
@@ -822,6 +862,7 @@ def _draw_comparison(
                 run.final_backbone_mm[:, 0],
                 run.final_backbone_mm[:, 2],
                 color=colour,
+                linestyle=style,
                 linewidth=1.0,
             )
         rest = diameter_runs[0].rest_backbone_mm
@@ -829,11 +870,50 @@ def _draw_comparison(
         views[k].set_title(f"{diameter:g} mm")
         views[k].set_xlabel("x (mm)")
         views[k].set_ylabel("z (mm)")
+        # the voltage response: each group's mean final displacement with its 95 % interval
+        mine = sorted((v, g) for (d, v), g in groups.items() if d == diameter)
+        if mine:
+            response.plot(
+                [v for v, _ in mine],
+                [g.mean for _, g in mine],
+                color=colour,
+                linewidth=0.8,
+                label=f"{diameter:g} mm",
+            )
+        for v, g in mine:
+            marker = VOLTAGE_MARKERS[styles.get(v, len(styles)) % len(VOLTAGE_MARKERS)]
+            low, high = g.ci95 if g.ci95 is not None else (g.mean, g.mean)
+            response.errorbar(
+                [v],
+                [g.mean],
+                yerr=[[g.mean - low], [high - g.mean]],
+                color=colour,
+                marker=marker,
+                markersize=4,
+                capsize=2.5,
+                linewidth=0.8,
+            )
+            response.annotate(
+                f"n={g.runs}",
+                (v, g.mean),
+                xytext=(4, -3),
+                textcoords="offset points",
+                fontsize=MIN_FONT_PT,
+                color=colour,
+                verticalalignment="top",
+            )
     trend.set_xlabel("time since onset τ (s)")
     trend.set_ylabel("tip displacement |Δp| (mm)")
     measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
-    trend.set_title("Fitted tip displacement per run" + (", measured as dots" if measured else ""))
-    trend.legend(loc="lower right")
+    trend.set_title("Fitted per run" + (", measured as dots" if measured else ""))
+    response.set_xlabel("voltage (V)")
+    response.set_ylabel("final |Δp| (mm)")
+    response.set_title("Mean, 95 % CI")
+    if groups:
+        volts = sorted({v for _, v in groups})
+        pad = 0.15 * (volts[-1] - volts[0]) if len(volts) > 1 else 0.25
+        # room on the right for the last voltage's n
+        response.set_xlim(volts[0] - pad, volts[-1] + (3 if _single(figure) else 2) * pad)
 
     # one scale for every diameter's view, so that their sizes compare: limits that span
     # every shape, widened to the boxes' proportions so that x and z are at equal scale
@@ -851,11 +931,21 @@ def _draw_comparison(
     _title(figure, "Runs across diameters (rest shapes in black)")
 
 
+class GroupInterval(NamedTuple):
+    """A (diameter, voltage) group's number of runs, mean final displacement (mm) and its
+    95 % interval (None for a single run), as ``GET /comparisons`` reports them."""
+
+    runs: int
+    mean: float
+    ci95: tuple[float, float] | None
+
+
 def comparison_figure(
     runs_by_diameter: Mapping[float, Sequence[ComparisonRun]],
     fmt: str = "png",
     footnote: Sequence[str] = (),
     width: str = DEFAULT_WIDTH,
+    groups: Mapping[tuple[float, float], GroupInterval] | None = None,
 ) -> bytes:
     """The comparison figure of ``GET /comparisons/figure.png``, of size
     ``FIGURE_SIZES_PX[width]["comparison"]``.
@@ -870,6 +960,10 @@ def comparison_figure(
         Lines written under the plots (the runs left out, say), at most
         :data:`FOOTNOTE_MAX_LINES`, wrapped to the width; the plots give up the room they take.
     width : {"double", "single"}
+    groups : mapping of (float, float) to GroupInterval, optional
+        (diameter, voltage) → the group's mean final displacement and interval, drawn against
+        the voltage; without it, each group's mean of its runs' fitted final displacement
+        (no interval).
 
     Returns
     -------
@@ -898,5 +992,14 @@ def comparison_figure(
         if not diameter_runs:
             raise ValueError(f"no runs for outer_diameter_mm = {d:g}")
         runs.append((d, list(diameter_runs)))
-    files = _render("comparison", lambda f: _draw_comparison(f, runs, footnote), (fmt,), width)
+    if groups is None:
+        finals: dict[tuple[float, float], list[float]] = {}
+        for d, rs in runs:
+            for r in rs:
+                if r.voltage_v is not None:
+                    finals.setdefault((d, r.voltage_v), []).append(float(r.displacement_mm[-1]))
+        groups = {k: GroupInterval(len(v), float(np.mean(v)), None) for k, v in finals.items()}
+    files = _render(
+        "comparison", lambda f: _draw_comparison(f, runs, footnote, groups), (fmt,), width
+    )
     return files[f"comparison.{fmt}"]

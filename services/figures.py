@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import defaultdict
 from typing import Any
@@ -14,6 +15,7 @@ from services.experiments import (
     NotFound,
     _document,
     comparison_selection,
+    comparisons,
     result,
     run_of,
 )
@@ -82,8 +84,9 @@ def comparison_figure_bytes(
 ) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
-    Every experiment counts once, with its newest run's parameter set; ``diameters`` empty
-    means every diameter there is. Runs whose track failed the quality gates are left out
+    Every experiment counts once, with its newest succeeded run's parameter set; ``diameters``
+    (and ``voltages``) empty means every one there is. The groups' intervals are those of
+    :func:`services.experiments.comparisons`. Runs whose track failed the quality gates are left out
     unless ``include_failed``, and named in a footnote. Each run is drawn from its fit and
     reconstruction documents: the fitted |Δp| over time and the final shape (its measured
     points are not drawn: a parameter set does not name its track).
@@ -101,17 +104,26 @@ def comparison_figure_bytes(
     chosen = comparison_selection(session, diameters, include_failed, voltages or ())
     by_diameter: dict[float, list[figures.ComparisonRun]] = defaultdict(list)
     for r in chosen.runs:
-        by_diameter[r.outer_diameter_mm].append(
-            figures.ComparisonRun.from_documents(
-                _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
-            )
+        run = figures.ComparisonRun.from_documents(
+            _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
         )
+        # the experiment's voltage, as the groups of /comparisons have it
+        by_diameter[r.outer_diameter_mm].append(dataclasses.replace(run, voltage_v=r.voltage_v))
+    groups = {}
+    if chosen.runs:
+        answer = comparisons(session, diameters, include_failed, voltages or ())
+        for g in answer["comparisons"]:
+            final = g["final_displacement_mm"]
+            ci95 = None if final["ci95"] is None else tuple(final["ci95"])
+            groups[(g["outer_diameter_mm"], g["voltage_v"])] = figures.GroupInterval(
+                g["n"], final["mean"], ci95
+            )
     if not by_diameter and chosen.excluded:
         raise chosen.none_left()
     if not by_diameter:
         raise NotFound("no fitted runs to compare yet")
     footnote = excluded_footnote(chosen.excluded)
     try:
-        return figures.comparison_figure(by_diameter, fmt, footnote, width)
+        return figures.comparison_figure(by_diameter, fmt, footnote, width, groups)
     except ValueError as e:  # a width the route let through
         raise Invalid(str(e)) from None

@@ -176,3 +176,93 @@ def test_calibrations_made_before_0003_keep_their_cameras_with_no_base_frame(
         assert "base_frame" in {c["name"] for c in inspect(connection).get_columns("experiments")}
     cameras = row[0] if isinstance(row[0], dict) else json.loads(row[0])
     assert cameras == {"side": {}} and row[1] is None
+
+
+def _rows_before_0004(connection: Connection) -> None:
+    """An experiment with two succeeded runs of the same fit, as 0003 kept them: one
+    parameter set, taken over by the second run."""
+    statements = [
+        "INSERT INTO actuators (id, outer_diameter_mm, width_mm, inner_radius_mm, coils, "
+        "thickness_mm, handedness) VALUES (1, 17, 1, 1.5, 3, 0.17, 'left')",
+        "INSERT INTO uploads (id, digest, size, media_type, created_at) "
+        "VALUES (1, 'v', 1, 'video/mp4', '2026-12-01')",
+        "INSERT INTO experiments (id, label, actuator_id, voltage_v, metadata, stage_defaults, "
+        "side_upload_id, iso_upload_id, request_digest, created_at) VALUES ('e', 'old', 1, 1.5, "
+        "'{\"actuator\": {\"outer_diameter_mm\": 17}}', '{}', 1, 1, 'r', '2026-12-01')",
+        *(
+            f"INSERT INTO artifacts (digest, media_type, size, data) "
+            f"VALUES ('{d}', 'application/json', 2, :blob)"
+            for d in ("fit", "rec")
+        ),
+    ]
+    for statement in statements:
+        connection.execute(sql(statement), {"blob": b"{}"})
+    for n, job in enumerate(("j1", "j2")):
+        connection.execute(
+            sql(
+                "INSERT INTO jobs (id, experiment_id, kind, status, params, attempts, "
+                "created_at, queued_at, finished_at) VALUES (:job, 'e', 'run', 'succeeded', "
+                "'{}', 1, :at, :at, :at)"
+            ),
+            {"job": job, "at": f"2026-12-0{n + 1}"},
+        )
+        for position, (stage, params, outputs) in enumerate(
+            (
+                ("fit", '{"degree": 5}', '{"fit.json": "fit"}'),
+                ("reconstruct", "{}", '{"reconstruction.json": "rec"}'),
+            )
+        ):
+            connection.execute(
+                sql(
+                    "INSERT INTO stage_runs (job_id, name, position, version, status, progress, "
+                    "cache_key, cache_hit, params, inputs, outputs, library_versions) VALUES "
+                    "(:job, :stage, :position, 1, 'succeeded', 1, 'k', false, :params, '{}', "
+                    ":outputs, '{}')"
+                ),
+                {
+                    "job": job,
+                    "stage": stage,
+                    "position": position,
+                    "params": params,
+                    "outputs": outputs,
+                },
+            )
+    connection.execute(
+        sql(
+            "INSERT INTO parameter_sets (experiment_id, job_id, fit_digest, "
+            "reconstruction_digest, outer_diameter_mm, voltage_v, degree, created_at) "
+            "VALUES ('e', 'j2', 'fit', 'rec', 17, 1.5, 5, '2026-12-02')"
+        )
+    )
+
+
+def test_0004_gives_every_succeeded_run_its_parameter_set_and_downgrades(fresh_url: str) -> None:
+    from alembic import command
+
+    config = alembic_config(fresh_url)
+    command.upgrade(config, "0003")
+    with connected(fresh_url) as connection:
+        before = schema(connection)
+        _rows_before_0004(connection)
+        connection.commit()
+    migrate(fresh_url)
+    with connected(fresh_url) as connection:
+        rows = connection.execute(
+            sql("SELECT job_id, fit_digest, degree FROM parameter_sets ORDER BY job_id")
+        ).all()
+        assert [tuple(r) for r in rows] == [("j1", "fit", 5), ("j2", "fit", 5)]
+        # an imported track: no videos, the track as an artifact
+        connection.execute(
+            sql(
+                "INSERT INTO experiments (id, label, actuator_id, voltage_v, metadata, "
+                "stage_defaults, track_digest, request_digest, created_at) VALUES ('t', "
+                "'imported', 1, 1.5, '{}', '{}', 'rec', 'r2', '2026-12-03')"
+            )
+        )
+        connection.commit()
+    command.downgrade(config, "0003")
+    with connected(fresh_url) as connection:
+        assert schema(connection) == before
+        experiments = connection.execute(sql("SELECT id FROM experiments")).scalars().all()
+        kept = connection.execute(sql("SELECT job_id FROM parameter_sets")).scalars().all()
+    assert experiments == ["e"] and kept == ["j2"]

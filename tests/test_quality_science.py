@@ -33,7 +33,15 @@ CAMERA_OFF_MM = 6.0
 #: and the frames its iso view loses (the marker tracker looks for the tip where the misplaced
 #: camera puts it at rest, and learns the still tip as background there)
 RELAXED = {"triangulate": {"max_rms_px": 1000, "max_rest_fraction": 100, "max_lost_fraction": 1.0}}
-EXCLUDED_KEYS = {"experiment_id", "job_id", "label", "outer_diameter_mm", "voltage_v", "reasons"}
+EXCLUDED_KEYS = {
+    "experiment_id",
+    "job_id",
+    "label",
+    "imported",
+    "outer_diameter_mm",
+    "voltage_v",
+    "reasons",
+}
 
 
 def misplaced(folder, label: str) -> str:
@@ -181,12 +189,12 @@ def test_comparisons_leave_failed_runs_out_and_list_them(lab):
     server, posted, _ = lab
     answer = server.client.get("/comparisons").json()
     ComparisonsOut.model_validate(answer)
-    assert [(c["outer_diameter_mm"], c["runs"]) for c in answer["comparisons"]] == [(17.0, 3)]
+    assert [(c["outer_diameter_mm"], c["n"]) for c in answer["comparisons"]] == [(17.0, 3)]
     assert ids(answer["excluded"]) == ids([posted["misplaced"], posted["lossy"]])
     assert all(set(e) == EXCLUDED_KEYS and e["reasons"] for e in answer["excluded"])
 
     every = server.client.get("/comparisons", params={"include_failed": True}).json()
-    assert [(c["outer_diameter_mm"], c["runs"]) for c in every["comparisons"]] == [
+    assert [(c["outer_diameter_mm"], c["n"]) for c in every["comparisons"]] == [
         (8.5, 1),
         (17.0, 4),
     ]
@@ -207,18 +215,18 @@ def test_comparison_csv_counts_and_names_the_runs_left_out(lab):
     text = server.client.get("/comparisons", params={"format": "csv"}).text
     rows = {float(r["outer_diameter_mm"]): r for r in csv.DictReader(io.StringIO(text))}
     assert set(rows) == {8.5, 17.0}
-    assert (rows[17.0]["runs"], rows[17.0]["excluded_runs"]) == ("3", "1")
+    assert (rows[17.0]["n"], rows[17.0]["excluded_runs"]) == ("3", "1")
     assert (
         "misplaced iso" in rows[17.0]["excluded"] and "reprojection RMS" in rows[17.0]["excluded"]
     )
     assert posted["misplaced"]["experiment_id"] in rows[17.0]["excluded"]
     # a diameter whose runs all failed: counted and named, no figures
-    assert (rows[8.5]["runs"], rows[8.5]["excluded_runs"]) == ("0", "1")
+    assert (rows[8.5]["n"], rows[8.5]["excluded_runs"]) == ("0", "1")
     assert rows[8.5]["t90_s_mean"] == "" and "lossy 8.5" in rows[8.5]["excluded"]
 
     every = server.client.get("/comparisons", params={"format": "csv", "include_failed": True})
     rows = {float(r["outer_diameter_mm"]): r for r in csv.DictReader(io.StringIO(every.text))}
-    assert [(rows[d]["runs"], rows[d]["excluded_runs"]) for d in (8.5, 17.0)] == [
+    assert [(rows[d]["n"], rows[d]["excluded_runs"]) for d in (8.5, 17.0)] == [
         ("1", "0"),
         ("4", "0"),
     ]

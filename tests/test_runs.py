@@ -45,9 +45,9 @@ def agree(server, experiment: str) -> dict:
     comparisons = server.client.get("/comparisons")
     assert comparisons.status_code == 200, comparisons.text
     members = [r for g in comparisons.json()["comparisons"] for r in g["runs"]]
-    assert {(r["job_id"], r["fit_digest"]) for r in members if r["experiment_id"] == experiment} == {
-        (run, digest)
-    }
+    assert {
+        (r["job_id"], r["fit_digest"]) for r in members if r["experiment_id"] == experiment
+    } == {(run, digest)}
     for path in ("/comparisons/figure.png", "/comparisons/figure.svg"):
         assert server.client.get(path).status_code == 200, path
     assert server.client.get("/comparisons", params={"format": "csv"}).status_code == 200
@@ -74,9 +74,12 @@ def test_refits_at_other_degrees_and_back_keep_every_answer_in_agreement(service
         assert (mine["degree"], mine["job_id"]) == (degree, job["job_id"])
     # back at 5 with the first run's very fit: the newest run's row, not the first's
     assert jobs[5] != posted["job_id"]
-    assert agree(server, experiment)["fit_digest"] == server.client.get(
-        f"/experiments/{experiment}/fit", params={"run": posted["job_id"]}
-    ).headers["Helixlab-Digest"]
+    assert (
+        agree(server, experiment)["fit_digest"]
+        == server.client.get(
+            f"/experiments/{experiment}/fit", params={"run": posted["job_id"]}
+        ).headers["Helixlab-Digest"]
+    )
     # every run stays readable
     for degree, job_id in jobs.items():
         fit = server.client.get(f"/experiments/{experiment}/fit", params={"run": job_id})

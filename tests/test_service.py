@@ -210,11 +210,11 @@ def test_models_by_diameter_and_comparisons_in_diameter_order(service):
     comparisons = server.client.get(
         "/comparisons", params=[("outer_diameter_mm", 17), ("outer_diameter_mm", 8.5)]
     ).json()
-    assert [c["outer_diameter_mm"] for c in comparisons["comparisons"]] == [8.5, 17.0]
-    runs = {c["outer_diameter_mm"]: c["runs"] for c in comparisons["comparisons"]}
-    assert runs == {8.5: 1, 17.0: 2}
+    # one group per diameter and voltage: the 17 mm runs at 1.0 and 1.5 V are not pooled
+    groups = [(c["outer_diameter_mm"], c["voltage_v"], c["n"]) for c in comparisons["comparisons"]]
+    assert groups == [(8.5, 1.5, 1), (17.0, 1.0, 1), (17.0, 1.5, 1)]
     csv = server.client.get("/comparisons", params={"format": "csv"})
-    assert csv.text.splitlines()[0].startswith("outer_diameter_mm,runs")
+    assert csv.text.splitlines()[0].startswith("outer_diameter_mm,voltage_v,n,")
     prediction = server.client.get(
         "/models/predict", params={"outer_diameter_mm": 17, "voltage_v": 1.25}
     ).json()

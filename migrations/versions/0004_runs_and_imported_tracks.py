@@ -102,10 +102,14 @@ def downgrade() -> None:
         f"DELETE FROM stage_runs WHERE job_id IN ({jobs})",
         f"DELETE FROM jobs WHERE experiment_id IN ({imported})",
         "DELETE FROM experiments WHERE track_digest IS NOT NULL",
-        # the newest row of each (experiment, fit digest) stays, as the old schema kept one
+        # the row of the newest run of each (experiment, fit digest) stays, as 0003 kept it
         "DELETE FROM parameter_sets WHERE EXISTS (SELECT 1 FROM parameter_sets newer "
+        "JOIN jobs newer_job ON newer_job.id = newer.job_id "
+        "JOIN jobs this_job ON this_job.id = parameter_sets.job_id "
         "WHERE newer.experiment_id = parameter_sets.experiment_id "
-        "AND newer.fit_digest = parameter_sets.fit_digest AND newer.id > parameter_sets.id)",
+        "AND newer.fit_digest = parameter_sets.fit_digest AND (newer_job.created_at > "
+        "this_job.created_at OR (newer_job.created_at = this_job.created_at "
+        "AND newer.job_id > parameter_sets.job_id)))",
     ):
         connection.execute(sa.text(statement))
     with op.batch_alter_table("experiments", schema=None) as batch_op:

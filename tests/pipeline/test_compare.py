@@ -13,19 +13,23 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy import optimize
+from scipy import optimize, stats
 
 from pipeline.compare import (
     FIT_KEYS,
+    LENGTHS,
     QUANTITIES,
-    DiameterComparison,
+    GroupComparison,
     RunSummary,
+    coefficient_degree,
     compare,
     fit_from_document,
+    normalised_name,
     predict,
     rise_time,
     run_summary,
     to_csv_rows,
+    voltage_response,
 )
 from pipeline.fit import TrajectoryFit, fit_trajectory
 from pipeline.kinematics import backbone
@@ -240,62 +244,81 @@ def test_t90_is_zero_for_a_curve_that_starts_there():
 
 
 @functools.cache
-def paper_summaries() -> dict[float, list[RunSummary]]:
+def paper_summaries() -> dict[tuple[float, float], list[RunSummary]]:
     return {
-        d: [run_summary(*measured_run(d, v, seed)[:2]) for v in VOLTAGES for seed in SEEDS]
+        (d, v): [run_summary(*measured_run(d, v, seed)[:2]) for seed in SEEDS]
         for d in DIAMETERS
+        for v in VOLTAGES
     }
 
 
-def test_comparisons_are_ordered_by_diameter_with_mean_and_sample_sd():
+def test_comparisons_are_per_diameter_and_voltage_with_mean_sd_and_student_t_interval():
     summaries = paper_summaries()
     comparisons = compare(dict(reversed(list(summaries.items()))))
-    assert [c.outer_diameter_mm for c in comparisons] == DIAMETERS
+    assert [(c.outer_diameter_mm, c.voltage_v) for c in comparisons] == [
+        (d, v) for d in DIAMETERS for v in VOLTAGES
+    ]
     for c in comparisons:
-        runs = summaries[c.outer_diameter_mm]
-        assert c.runs == len(VOLTAGES) * len(SEEDS) and c.voltages_v == VOLTAGES
-        assert c.degree == 5
+        runs = summaries[(c.outer_diameter_mm, c.voltage_v)]
+        assert c.runs == len(SEEDS) and c.degree == 5 and c.coefficient_runs == (0, 1, 2)
         for name in QUANTITIES:
             values = [getattr(r, name) for r in runs]
-            assert c.quantities[name].mean == pytest.approx(statistics.mean(values), rel=1e-12)
-            assert c.quantities[name].sd == pytest.approx(statistics.stdev(values), rel=1e-9)
+            s = c.quantities[name]
+            assert s.mean == pytest.approx(statistics.mean(values), rel=1e-12)
+            assert s.sd == pytest.approx(statistics.stdev(values), rel=1e-9)
+            # t(0.975, 2) = 4.302652729911275 (two degrees of freedom: three runs)
+            half = 4.302652729911275 * statistics.stdev(values) / math.sqrt(len(values))
+            assert s.ci95 == pytest.approx((s.mean - half, s.mean + half), rel=1e-9, abs=1e-12)
+        for name in LENGTHS:
+            values = [getattr(r, name) / c.outer_diameter_mm for r in runs]
+            mean = c.normalised[normalised_name(name)].mean
+            assert mean == pytest.approx(statistics.mean(values), rel=1e-12)
         stack = np.stack([r.coefficients_u for r in runs])
         np.testing.assert_allclose(c.coefficients_mean_u, stack.mean(axis=0), rtol=1e-12)
         np.testing.assert_allclose(c.coefficients_sd_u, stack.std(axis=0, ddof=1), rtol=1e-9)
-    # larger spirals move further and bend lower, at the same voltages
-    displacement = [c.quantities["final_displacement_mm"].mean for c in comparisons]
-    height = [c.quantities["final_height_mm"].mean for c in comparisons]
-    assert displacement == sorted(displacement) and height == sorted(height, reverse=True)
+    # larger spirals move further and bend lower, at the same voltage; more voltage, further
+    for v in VOLTAGES:
+        at = [c for c in comparisons if c.voltage_v == v]
+        displacement = [c.quantities["final_displacement_mm"].mean for c in at]
+        height = [c.quantities["final_height_mm"].mean for c in at]
+        assert displacement == sorted(displacement) and height == sorted(height, reverse=True)
+    for d in DIAMETERS:
+        response = voltage_response([c for c in comparisons if c.outer_diameter_mm == d])
+        assert response["voltages_v"] == list(VOLTAGES)
+        assert response["final_displacement_mm"]["slope_per_v"] > 0
 
 
 def test_comparison_json_and_csv():
     comparisons = compare(paper_summaries())
     body = json.loads(json.dumps([c.to_dict() for c in comparisons], allow_nan=False))
-    assert [b["outer_diameter_mm"] for b in body] == DIAMETERS
     first = body[0]
     assert set(first) == {
         "outer_diameter_mm",
-        "runs",
-        "voltages_v",
-        "degree",
+        "voltage_v",
+        "n",
         *QUANTITIES,
+        "normalised_by_diameter",
         "coefficients_u",
     }
-    assert set(first["t90_s"]) == {"mean", "sd"}
+    assert set(first["t90_s"]) == {"mean", "sd", "ci95"} and len(first["t90_s"]["ci95"]) == 2
+    assert set(first["normalised_by_diameter"]) == {normalised_name(n) for n in LENGTHS}
+    assert first["coefficients_u"]["degree"] == 5 and first["coefficients_u"]["runs"] == 3
     assert len(first["coefficients_u"]["mean"]["z"]) == 6
 
     rows = to_csv_rows(comparisons)
     header = rows[0]
-    assert len(rows) == 1 + len(DIAMETERS) and all(len(r) == len(header) for r in rows)
-    assert header[:2] == ["outer_diameter_mm", "runs"]
-    for name in ("final_height_mm_mean", "final_height_mm_sd", "t90_s_mean", "coef_x_u3_mean"):
+    assert len(rows) == 1 + len(DIAMETERS) * len(VOLTAGES)
+    assert all(len(r) == len(header) for r in rows)
+    assert header[:3] == ["outer_diameter_mm", "voltage_v", "n"]
+    for name in ("final_height_mm_ci95_low", "t90_s_sd", "fit_rmse_per_diameter_mean"):
         assert name in header
     assert header[-3:] == ["coef_z_u5_sd", "excluded_runs", "excluded"]
-    assert len(header) == 2 + 2 * 5 + 2 * 3 * 6 + 2
-    row = dict(zip(header, rows[3], strict=True))
-    c = comparisons[2]
-    assert row["outer_diameter_mm"] == 17.0 and row["runs"] == 6
+    assert len(header) == 3 + 4 * 8 + 2 + 2 * 3 * 6 + 2
+    row = dict(zip(header, rows[-1], strict=True))
+    c = comparisons[-1]
+    assert (row["outer_diameter_mm"], row["voltage_v"], row["n"]) == (17.0, 1.5, 3)
     assert row["final_height_mm_sd"] == c.quantities["final_height_mm"].sd
+    assert row["final_height_mm_ci95_high"] == c.quantities["final_height_mm"].ci95[1]
     assert row["coef_y_u4_mean"] == c.coefficients_mean_u[1, 4]
     assert (row["excluded_runs"], row["excluded"]) == (0, "")
 
@@ -313,13 +336,15 @@ def one_run(degree: int = 5, value: float = 1.0, voltage_v: float | None = 1.5) 
     )
 
 
-def test_a_single_run_has_no_sd_and_empty_csv_cells():
-    comparisons = compare({10.5: [one_run(degree=3, voltage_v=None)], 8.5: [one_run(), one_run()]})
+def test_a_single_run_has_no_sd_nor_interval_and_empty_csv_cells():
+    comparisons = compare(
+        {(10.5, 1.0): [one_run(degree=3, voltage_v=None)], (8.5, 1.5): [one_run(), one_run()]}
+    )
     single = comparisons[1]
-    assert single.runs == 1 and single.voltages_v == () and single.coefficients_sd_u is None
-    assert all(s.sd is None for s in single.quantities.values())
+    assert single.runs == 1 and single.coefficients_sd_u is None
+    assert all(s.sd is None and s.ci95 is None for s in single.quantities.values())
     body = single.to_dict()
-    assert body["final_height_mm"] == {"mean": -1.0, "sd": None}
+    assert body["final_height_mm"] == {"mean": -1.0, "sd": None, "ci95": None}
     assert body["coefficients_u"]["sd"] is None
     assert comparisons[0].quantities["t90_s"].sd == 0.0
 
@@ -327,52 +352,73 @@ def test_a_single_run_has_no_sd_and_empty_csv_cells():
     text = io.StringIO()
     csv.writer(text).writerows(rows)
     parsed = list(csv.DictReader(io.StringIO(text.getvalue())))
-    assert parsed[1]["t90_s_sd"] == "" and parsed[1]["coef_x_u3_mean"] == "1.0"
-    # a degree-3 diameter has no u⁴, u⁵ coefficients to show next to a degree-5 one
+    assert parsed[1]["t90_s_sd"] == "" and parsed[1]["t90_s_ci95_low"] == ""
+    assert parsed[1]["coef_x_u3_mean"] == "1.0"
+    # a degree-3 group has no u⁴, u⁵ coefficients to show next to a degree-5 one
     assert parsed[1]["coef_x_u4_mean"] == "" and parsed[0]["coef_x_u4_mean"] == "1.0"
 
 
+def test_voltages_are_never_pooled_and_coefficients_are_of_one_degree():
+    comparisons = compare(
+        {
+            (17.0, 1.0): [one_run(value=1.0)],
+            (17.0, 1.5): [one_run(degree=5, value=2.0), one_run(degree=4, value=4.0)],
+        }
+    )
+    low, high = comparisons
+    assert (low.voltage_v, low.runs, high.voltage_v, high.runs) == (1.0, 1, 1.5, 2)
+    # every run enters the figures, only the degree-5 one the coefficients (5 wins the tie)
+    assert high.quantities["final_displacement_mm"].mean == 3.0
+    assert (high.degree, high.coefficient_runs) == (5, (0,))
+    np.testing.assert_array_equal(high.coefficients_mean_u, np.full((3, 6), 2.0))
+    assert high.coefficients_sd_u is None
+    assert coefficient_degree([3, 4, 4, 5]) == 4
+
+
 def test_csv_counts_and_names_the_runs_left_out():
-    comparisons = compare({17.0: [one_run(), one_run(value=2.0)]})
-    left_out = {17.0: ["run 3: reprojection RMS 40 px is over 2 px"], 8.5: ["a: lost", "b: lost"]}
+    comparisons = compare({(17.0, 1.5): [one_run(), one_run(value=2.0)]})
+    left_out = {
+        (17.0, 1.5): ["run 3: reprojection RMS 40 px is over 2 px"],
+        (8.5, 1.5): ["a: lost", "b: lost"],
+    }
     rows = to_csv_rows(comparisons, left_out)
     header = rows[0]
     assert all(len(r) == len(header) for r in rows)
-    # in diameter order, a diameter of only left-out runs too, with no figures of its own
+    # in diameter order, a group of only left-out runs too, with no figures of its own
     small, large = (dict(zip(header, r, strict=True)) for r in rows[1:])
-    assert (small["outer_diameter_mm"], small["runs"], small["excluded_runs"]) == (8.5, 0, 2)
+    assert (small["outer_diameter_mm"], small["n"], small["excluded_runs"]) == (8.5, 0, 2)
     assert small["excluded"] == "a: lost | b: lost"
     assert small["t90_s_mean"] is None and small["coef_x_u0_mean"] is None
-    assert (large["runs"], large["excluded_runs"]) == (2, 1)
+    assert (large["n"], large["excluded_runs"]) == (2, 1)
     assert large["t90_s_mean"] == pytest.approx(3.0)
     assert large["excluded"] == "run 3: reprojection RMS 40 px is over 2 px"
 
 
 def test_compare_refuses_what_cannot_be_compared():
     with pytest.raises(ValueError, match=r"no runs for outer_diameter_mm = 8\.5"):
-        compare({8.5: []})
-    with pytest.raises(ValueError, match=r"differ in degree \(\[3, 5\]\)"):
-        compare({8.5: [one_run(degree=5), one_run(degree=3)]})
+        compare({(8.5, 1.5): []})
     with pytest.raises(ValueError, match="positive and finite"):
-        compare({-1.0: [one_run()]})
+        compare({(-1.0, 1.5): [one_run()]})
+    with pytest.raises(ValueError, match="voltage_v must be positive"):
+        compare({(8.5, 0.0): [one_run()]})
     assert compare({}) == []
 
 
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-100.0, 100.0), min_size=1, max_size=8))
-def test_mean_and_sd_agree_with_statistics(values):
-    (c,) = compare({17.0: [one_run(value=v) for v in values]})
-    assert isinstance(c, DiameterComparison)
+def test_mean_sd_and_interval_agree_with_statistics(values):
+    (c,) = compare({(17.0, 1.5): [one_run(value=v) for v in values]})
+    assert isinstance(c, GroupComparison)
     height = [-v for v in values]
-    assert c.quantities["final_height_mm"].mean == pytest.approx(
-        statistics.fmean(height), abs=1e-12
-    )
+    s = c.quantities["final_height_mm"]
+    assert s.mean == pytest.approx(statistics.fmean(height), abs=1e-12)
     if len(values) == 1:
-        assert c.quantities["final_height_mm"].sd is None
+        assert s.sd is None and s.ci95 is None
     else:
-        assert c.quantities["final_height_mm"].sd == pytest.approx(
-            statistics.stdev(height), rel=1e-9, abs=1e-12
-        )
+        assert s.sd == pytest.approx(statistics.stdev(height), rel=1e-9, abs=1e-12)
+        half = stats.t.ppf(0.975, len(values) - 1) * statistics.stdev(height) / len(values) ** 0.5
+        assert s.ci95[1] - s.ci95[0] == pytest.approx(2 * half, rel=1e-9, abs=1e-9)
+        assert s.ci95[0] <= s.mean <= s.ci95[1]
 
 
 # -- predictions at new voltages ------------------------------------------------------------

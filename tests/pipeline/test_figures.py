@@ -430,13 +430,13 @@ def test_comparison_figure_of_the_stated_size_in_both_formats(comparison_runs):
         f"{v:g}pt" for v in FIGURE_SIZES_PT["double"]["comparison"]
     )
     texts = svg_texts(svg)
-    assert {"8.5 mm, 1 run at 1.5 V", "10.5 mm, 1 run at 1.5 V", "17 mm, 1 run at 1.5 V"} <= set(
-        texts
-    )
+    # the key: diameters by colour, voltages by line style and marker; n beside each group
+    assert {"8.5 mm", "10.5 mm", "17 mm", "1.5 V", "n=1"} <= set(texts)
     numbered = [labels for ticks, labels in svg_axis_labels(svg) if any(ticks)]
-    assert len(numbered) == 2 * (1 + len(comparison_runs))
+    # the trend, the voltage response and one view per diameter
+    assert len(numbered) == 2 * (2 + len(comparison_runs))
     for labels in numbered:
-        assert len(labels) == 1 and re.search(r"\((mm|s)\)$", labels[0]), labels
+        assert len(labels) == 1 and re.search(r"\((mm|s|V)\)$", labels[0]), labels
 
 
 def test_comparison_figure_colours_by_diameter_and_changes_with_the_runs(comparison_runs):
@@ -460,3 +460,30 @@ def test_comparison_figure_refuses_what_it_cannot_draw(comparison_runs):
         comparison_figure({-1.0: [run]})
     with pytest.raises(ValueError, match="fmt must be one of png, svg"):
         comparison_figure({17.0: [run]}, fmt="pdf")
+
+
+def test_comparison_figure_draws_the_groups_intervals(comparison_runs):
+    from pipeline.figures import GroupInterval
+
+    means = {(d, 1.5): float(rs[0].displacement_mm[-1]) for d, rs in comparison_runs.items()}
+    bare = comparison_figure(
+        comparison_runs, groups={k: GroupInterval(1, m, None) for k, m in means.items()}
+    )
+    wide = comparison_figure(
+        comparison_runs,
+        groups={k: GroupInterval(3, m, (0.5 * m, 1.5 * m)) for k, m in means.items()},
+    )
+    assert bare != wide
+    # each interval's whisker, in its diameter's colour, reaches half the mean below it
+    image = png_pixels(wide)
+    for k in range(len(comparison_runs)):
+        assert pixels_of(image, DIAMETER_COLOURS[k]) > pixels_of(
+            png_pixels(bare), DIAMETER_COLOURS[k]
+        )
+    assert "n=3" in svg_texts(
+        comparison_figure(
+            comparison_runs,
+            "svg",
+            groups={k: GroupInterval(3, m, (0.5 * m, 1.5 * m)) for k, m in means.items()},
+        )
+    )
