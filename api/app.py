@@ -46,6 +46,7 @@ from api.schemas import (
 )
 from api.web import router as web_router
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
+from services import deletion
 from services import experiments as ex
 from services.blobs import BlobStoreError
 from services.context import Services
@@ -265,6 +266,27 @@ def get_experiment(experiment_id: ExperimentId, session: SessionDep, _token: Rea
     experiment = ex.get_experiment(session, experiment_id)
     quality = ex.experiment_qualities(session, [experiment.id])[experiment.id]
     return experiment_out(session, experiment, quality)
+
+
+@router.delete(
+    "/experiments/{experiment_id}",
+    status_code=204,
+    response_class=Response,
+    tags=["experiments"],
+    responses=errors(401, 403, 404, 422, 429, 503),
+)
+def delete_experiment(
+    experiment_id: ExperimentId, services: ServicesDep, _token: WriteToken
+) -> Response:
+    """Remove the experiment with its runs and results from every list, model and
+    comparison (a queued or running job of it is cancelled first); then collect the
+    artifacts and blobs nothing refers to any more."""
+    with session_scope(services.sessions) as session:
+        deletion.delete_experiment(session, experiment_id)
+    with session_scope(services.sessions) as session:
+        deletion.collect_artifacts(session)
+        deletion.collect_blobs(session, services.blobs, services.settings.blob_grace_s)
+    return Response(status_code=204)
 
 
 @router.get(

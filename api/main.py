@@ -22,7 +22,11 @@ def create_from_env() -> FastAPI:
     app = create_app(services)
     if settings.embedded_worker:
         worker = Worker(
-            services.queue, settings.requeue_s, settings.sweep_s, settings.worker_threads
+            services.queue,
+            settings.requeue_s,
+            settings.sweep_s,
+            settings.worker_threads,
+            blob_grace_s=settings.blob_grace_s,
         )
 
         @asynccontextmanager

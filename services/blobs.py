@@ -227,6 +227,38 @@ class BlobStore:
                 continue
         return removed
 
+    def stored(self) -> list[tuple[str, float]]:
+        """Every stored blob's digest and when it was last written (``st_mtime``)."""
+        found = []
+        try:
+            prefixes = list(os.scandir(self.blobs_dir))
+        except FileNotFoundError:
+            return []
+        for prefix in prefixes:
+            try:
+                entries = list(os.scandir(prefix.path))
+            except (FileNotFoundError, NotADirectoryError):
+                continue
+            for entry in entries:
+                digest = prefix.name + entry.name
+                if not _DIGEST.fullmatch(digest):
+                    continue
+                try:
+                    found.append((digest, entry.stat(follow_symlinks=False).st_mtime))
+                except FileNotFoundError:
+                    continue
+        return found
+
+    def remove(self, digest: str) -> bool:
+        """Remove the blob ``digest``; whether it was there."""
+        try:
+            self.path(digest).unlink()
+            return True
+        except FileNotFoundError:
+            return False
+        except OSError as e:
+            raise _store_error(e, "removing") from e
+
 
 class BlobWriter:
     """One blob being written: hashed and counted chunk by chunk, never held whole.
@@ -318,6 +350,8 @@ class BlobWriter:
             self._file.close()
             if final.is_file():
                 self._tmp.unlink()
+                # written again just now: the garbage collector's grace starts over
+                os.utime(final)
             else:
                 final.parent.mkdir(parents=True, exist_ok=True)
                 # a concurrent writer of the same digest may win the race: its bytes are equal

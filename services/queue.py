@@ -4,7 +4,8 @@ The queue only carries job ids; the job rows are the truth. A worker runs Huey's
 the ``run_job`` task and, beside it, a sweeper that hands the queue again every job whose
 lease lapsed (its worker died) or that waited too long queued (the queue lost it, say when
 Redis restarted); duplicates are harmless, since a worker claims a job by an atomic update.
-The sweeper also removes the blob store's temporary files that a killed upload left behind.
+The sweeper also removes the blob store's temporary files that a killed upload left behind,
+and now and then the stored blobs no upload refers to (a refused upload's videos).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ TASK = "helixlab.run_job"
 # a blob store's temporary file untouched this long was left by an upload whose process died
 # (a live upload writes to its file with every megabyte it receives)
 TEMPORARY_MAX_AGE_S = 3600.0
+#: sweeps between two collections of the blobs no upload refers to (a refused upload's)
+BLOB_SWEEP_EVERY = 60
 
 
 def make_huey(settings: Settings) -> Huey:
@@ -104,9 +107,17 @@ def requeue_stale(context: RunnerContext, queue: Queue, requeue_s: float) -> int
 class Worker:
     """Huey's consumer for ``run_job`` plus the sweeper, in threads of this process."""
 
-    def __init__(self, queue: Queue, requeue_s: float, sweep_s: float, threads: int) -> None:
+    def __init__(
+        self,
+        queue: Queue,
+        requeue_s: float,
+        sweep_s: float,
+        threads: int,
+        blob_grace_s: float | None = None,
+    ) -> None:
         self.queue = queue
         self.requeue_s, self.sweep_s = requeue_s, sweep_s
+        self.blob_grace_s = blob_grace_s
         # a SQLite queue is polled: Huey's default backoff lets an idle worker sleep up to
         # 10 s before it looks again; a job should start within a second of its upload
         self.consumer = queue.huey.create_consumer(
@@ -121,8 +132,22 @@ class Worker:
         self._stop = threading.Event()
         self._sweeper = threading.Thread(target=self._sweep, name="sweeper", daemon=True)
 
+    def _collect_blobs(self) -> None:
+        from services.deletion import collect_blobs  # the science's imports, not the CLI's
+
+        context = self.queue.context
+        with session_scope(context.sessions) as session:
+            collect_blobs(session, context.blobs, self.blob_grace_s)
+
     def _sweep(self) -> None:
+        sweeps = 0
         while not self._stop.wait(self.sweep_s):
+            sweeps += 1
+            if self.blob_grace_s is not None and sweeps % BLOB_SWEEP_EVERY == 0:
+                try:
+                    self._collect_blobs()
+                except Exception:  # the database or the store is away: the next one retries
+                    log.exception("collecting unreferenced blobs failed")
             try:
                 requeue_stale(self.queue.context, self.queue, self.requeue_s)
             except Exception:  # the database or the queue is away: the next sweep retries

@@ -81,7 +81,13 @@ def run_worker(args: argparse.Namespace) -> None:
     migrate(settings.resolved_database_url)
     services = build(settings)
     print(f"helixlab worker {services.runner.worker_id} taking jobs", flush=True)
-    Worker(services.queue, settings.requeue_s, settings.sweep_s, settings.worker_threads).run()
+    Worker(
+        services.queue,
+        settings.requeue_s,
+        settings.sweep_s,
+        settings.worker_threads,
+        blob_grace_s=settings.blob_grace_s,
+    ).run()
 
 
 DEMO_RUNS = ((8.5, 1.0), (8.5, 1.5), (10.5, 1.0), (10.5, 1.5), (17.0, 1.0), (17.0, 1.5))

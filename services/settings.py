@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     max_active_jobs_per_token : int
         ``HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN`` (200): jobs a token may have queued or running;
         one more is refused with 429.
+    blob_grace_s : float
+        ``HELIXLAB_BLOB_GRACE_S`` (3600): a stored blob no upload refers to (the videos of a
+        deleted experiment, or of a refused upload) is collected once it has not been written
+        for this long; a request that writes one is done with it well within that.
     rate_limit_per_s, rate_limit_burst : float, int
         ``HELIXLAB_RATE_LIMIT_PER_S`` (50) and ``HELIXLAB_RATE_LIMIT_BURST`` (500): each token's
         requests, as a token bucket of ``burst`` refilled at ``per_s``; past it, 429 with
@@ -69,6 +73,7 @@ class Settings(BaseSettings):
     max_active_jobs_per_token: int = Field(default=200, ge=1)
     rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
     rate_limit_burst: int = Field(default=500, ge=1)
+    blob_grace_s: float = Field(default=3600.0, ge=0, allow_inf_nan=False)
 
     @field_validator("database_url", "redis_url", mode="before")
     @classmethod

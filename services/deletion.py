@@ -1,0 +1,102 @@
+"""Removing an experiment, and collecting what nothing refers to any more (SPEC §6 DELETE).
+
+An experiment goes with its jobs, stage runs, parameter sets and meshes. Its outputs are
+content-addressed artifacts that other experiments' runs may share (a cache hit reuses them),
+and its videos are blobs another upload may share: both are removed only when no row refers
+to them. A blob no upload refers to — a deleted experiment's video, or one a refused upload
+left — is removed once it has not been written for a grace period, so that a request still
+between writing a blob and recording its upload keeps it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+
+from sqlalchemy import delete, select, update
+from sqlalchemy.orm import Session
+
+from services.blobs import BlobStore
+from services.experiments import get_experiment
+from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
+from services.runner import utcnow
+
+#: what a job of a deleted experiment that was still queued or running says, while it lasts
+CANCELLED = "cancelled: its experiment was deleted"
+
+
+def delete_experiment(session: Session, experiment_id: str) -> list[str]:
+    """Remove the experiment and every row of its runs; the ids of its jobs that were still
+    queued or running (cancelled first: a worker holding one loses its lease and stops).
+
+    Raises
+    ------
+    NotFound
+        No such experiment.
+    """
+    experiment = get_experiment(session, experiment_id)
+    jobs = select(Job.id).where(Job.experiment_id == experiment_id)
+    active = list(session.scalars(jobs.where(Job.status.in_(("queued", "running")))).all())
+    if active:
+        # the heartbeat of the worker that holds one finds its lease gone and stops the job
+        session.execute(
+            update(Job)
+            .where(Job.id.in_(active))
+            .values(status="failed", error=CANCELLED, lease_owner=None, finished_at=utcnow())
+        )
+        session.flush()
+    session.execute(delete(Mesh).where(Mesh.experiment_id == experiment_id))
+    session.execute(delete(ParameterSet).where(ParameterSet.experiment_id == experiment_id))
+    session.execute(delete(StageRun).where(StageRun.job_id.in_(jobs)))
+    session.execute(delete(Job).where(Job.experiment_id == experiment_id))
+    uploads = {experiment.side_upload_id, experiment.iso_upload_id} - {None}
+    session.delete(experiment)
+    session.flush()
+    for upload_id in uploads:
+        uses = (Experiment.side_upload_id == upload_id) | (Experiment.iso_upload_id == upload_id)
+        used = session.scalar(select(Experiment.id).where(uses).limit(1))
+        if used is None:
+            session.execute(delete(Upload).where(Upload.id == upload_id))
+    return active
+
+
+def _referenced_artifacts(session: Session) -> set[str]:
+    """Every artifact digest a row refers to: stage outputs, meshes, parameter sets, imported
+    tracks."""
+    digests: set[str] = set()
+    for (outputs,) in session.execute(select(StageRun.outputs)):
+        digests.update((outputs or {}).values())
+    for column in (
+        Mesh.artifact_digest,
+        Mesh.reconstruction_digest,
+        ParameterSet.fit_digest,
+        ParameterSet.reconstruction_digest,
+        Experiment.track_digest,
+    ):
+        digests.update(d for (d,) in session.execute(select(column).distinct()) if d)
+    return digests
+
+
+def _chunks(values: list[str], size: int = 500) -> Iterable[list[str]]:
+    return (values[i : i + size] for i in range(0, len(values), size))
+
+
+def collect_artifacts(session: Session) -> int:
+    """Remove the artifacts no row refers to; how many."""
+    keep = _referenced_artifacts(session)
+    unused = [d for (d,) in session.execute(select(Artifact.digest)) if d not in keep]
+    for chunk in _chunks(unused):
+        session.execute(delete(Artifact).where(Artifact.digest.in_(chunk)))
+    return len(unused)
+
+
+def collect_blobs(session: Session, blobs: BlobStore, grace_s: float) -> int:
+    """Remove the stored blobs no upload refers to and nothing wrote for ``grace_s``; how
+    many."""
+    keep = set(session.scalars(select(Upload.digest)))
+    cutoff = time.time() - grace_s
+    removed = 0
+    for digest, written in blobs.stored():
+        if digest not in keep and written <= cutoff and blobs.remove(digest):
+            removed += 1
+    return removed
