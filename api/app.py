@@ -77,6 +77,8 @@ IncludeFailed = Annotated[
     ),
 ]
 RECORD_MEDIA_TYPE = media_type(RECORD_NAME)
+#: the largest imported track (64 MiB: hours of frames at 1 kHz), read whole to parse it
+MAX_TRACK_BYTES = 64 * 1024**2
 METADATA_SCHEMA_TYPE = "application/schema+json"
 ExperimentId = Annotated[str, Path(description="the experiment's id (from POST /experiments)")]
 JobId = Annotated[str, Path(description="the job's id (from a post, its Location header)")]
@@ -91,6 +93,25 @@ Run = Annotated[
 ]
 #: the headers every result answer says its run and its bytes' digest in (docs/rest.md)
 RUN_HEADER, STAGE_HEADER, DIGEST_HEADER = "Helixlab-Run", "Helixlab-Stage", "Helixlab-Digest"
+
+
+Limit = Annotated[int, Query(ge=1, le=ex.MAX_PAGE, description="most items on a page")]
+Cursor = Annotated[
+    str | None,
+    Query(
+        max_length=500,
+        description="where the page starts: the cursor of the Link header's next page (opaque)",
+    ),
+]
+
+
+def _paged(request: Request, body: Any, next_cursor: str | None) -> JSONResponse:
+    """``body`` with the next page's URL in a ``Link: <…>; rel="next"`` header."""
+    headers = {}
+    if next_cursor is not None:
+        url = request.url.include_query_params(cursor=next_cursor)
+        headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
+    return JSONResponse(body, headers=headers)
 
 
 def _made_by(found: ex.Result) -> dict[str, str]:
@@ -173,31 +194,48 @@ async def post_experiment(
         ),
     ] = None,
 ) -> JSONResponse:
-    """Upload the side and iso videos, or one MCAP recording of both, with their metadata
-    (multipart); queue the job."""
+    """Upload the side and iso videos, or one MCAP recording of both, or a tip track the lab
+    already has, with their metadata (multipart); queue the job."""
     upload = await read_multipart(
         request,
         services.blobs,
-        file_fields={"side", "iso", "recording"},
+        file_fields={"side", "iso", "recording", "track"},
         json_fields={"metadata"},
         max_file_bytes=services.settings.max_upload_bytes,
         max_json_bytes=services.settings.max_metadata_bytes,
-        # two videos or one recording: create_experiment says which is missing
-        optional_fields={"side", "iso", "recording"},
+        # two videos or one recording or a track: create_experiment says which is missing
+        optional_fields={"side", "iso", "recording", "track"},
     )
+    track = upload.files.get("track")
+    if track is not None:
+        others = sorted(set(upload.files) - {"track"})
+        if others:
+            raise ex.Invalid(f"give a track or videos, not both ({', '.join(others)} too)")
+        if track.blob.size > MAX_TRACK_BYTES:
+            raise ex.ServiceError(f"track: larger than {MAX_TRACK_BYTES} bytes", 413)
 
     def create() -> tuple[str, str, bool]:
         with session_scope(services.sessions) as session:
-            experiment, job, created = ex.create_experiment(
-                session,
-                services.blobs,
-                upload.fields["metadata"],
-                upload.files.get("side"),
-                upload.files.get("iso"),
-                idempotency_key,
-                recording=upload.files.get("recording"),
-                token_id=slot.token_id,
-            )
+            if track is not None:
+                experiment, job, created = ex.create_imported_experiment(
+                    session,
+                    upload.fields["metadata"],
+                    track,
+                    services.blobs.path(track.blob.digest).read_bytes(),
+                    idempotency_key,
+                    token_id=slot.token_id,
+                )
+            else:
+                experiment, job, created = ex.create_experiment(
+                    session,
+                    services.blobs,
+                    upload.fields["metadata"],
+                    upload.files.get("side"),
+                    upload.files.get("iso"),
+                    idempotency_key,
+                    recording=upload.files.get("recording"),
+                    token_id=slot.token_id,
+                )
             slot.bind(job.id)  # before the commit: the job counts once against the token
             return experiment.id, job.id, created
 
@@ -236,9 +274,20 @@ async def post_preview(request: Request, services: ServicesDep, _token: WriteTok
     "/experiments",
     response_model=list[ExperimentOut],
     tags=["experiments"],
-    responses=errors(401, 422, 429),
+    responses={
+        200: {
+            "headers": {
+                "Link": {
+                    "description": 'the next page: <URL>; rel="next" (absent on the last)',
+                    "schema": {"type": "string"},
+                }
+            }
+        },
+        **errors(401, 422, 429),
+    },
 )
 def get_experiments(
+    request: Request,
     session: SessionDep,
     _token: ReadToken,
     outer_diameter_mm: Annotated[
@@ -248,11 +297,15 @@ def get_experiments(
         float | None, Query(allow_inf_nan=False, description="only this step voltage, V")
     ] = None,
     label: Annotated[str | None, Query(max_length=500, description="only this label")] = None,
-) -> list[dict[str, Any]]:
-    """Experiments, filtered by diameter, voltage or label."""
-    experiments = ex.list_experiments(session, outer_diameter_mm, voltage_v, label)
-    qualities = ex.experiment_qualities(session, [e.id for e in experiments])
-    return [experiment_out(session, e, qualities[e.id]) for e in experiments]
+    limit: Limit = 100,
+    cursor: Cursor = None,
+) -> JSONResponse:
+    """Experiments, newest first, filtered by diameter, voltage or label; a page at a time
+    (the next page's URL in the ``Link`` header)."""
+    page = ex.list_experiments(session, outer_diameter_mm, voltage_v, label, limit, cursor)
+    qualities = ex.experiment_qualities(session, [e.id for e in page.items])
+    body = [experiment_out(session, e, qualities[e.id]) for e in page.items]
+    return _paged(request, body, page.next_cursor)
 
 
 @router.get(
@@ -553,25 +606,6 @@ async def post_reproduce(
 def get_job(job_id: JobId, session: SessionDep, _token: ReadToken) -> dict:
     """A job's status and, per stage: version, status, progress, cache hit, times, error."""
     return job_out(session, ex.get_job(session, job_id))
-
-
-Limit = Annotated[int, Query(ge=1, le=ex.MAX_PAGE, description="most items on a page")]
-Cursor = Annotated[
-    str | None,
-    Query(
-        max_length=500,
-        description="where the page starts: the cursor of the Link header's next page (opaque)",
-    ),
-]
-
-
-def _paged(request: Request, body: Any, next_cursor: str | None) -> JSONResponse:
-    """``body`` with the next page's URL in a ``Link: <…>; rel="next"`` header."""
-    headers = {}
-    if next_cursor is not None:
-        url = request.url.include_query_params(cursor=next_cursor)
-        headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
-    return JSONResponse(body, headers=headers)
 
 
 @router.get(

@@ -97,7 +97,10 @@ class RunRequest(BaseModel):
 
 
 class StageOut(BaseModel):
-    name: str = Field(description="ingest, track, triangulate, fit, reconstruct or export")
+    name: str = Field(
+        description="ingest, track, triangulate, fit, reconstruct or export; import, fit, "
+        "reconstruct and export for an imported track"
+    )
     version: int = Field(description="the stage's version; a new one changes its outputs")
     status: str = Field(description="pending, running, succeeded or failed")
     progress: float = Field(description="0–1")
@@ -166,7 +169,8 @@ class ExperimentOut(BaseModel):
 def job_out(session: Session, job: Job) -> dict[str, Any]:
     runs = {r.name: r for r in ex.stage_runs(session, job.id)}
     stages = []
-    for stage in ex.PIPELINE:
+    experiment = session.get(Experiment, job.experiment_id)
+    for stage in ex.pipeline_of_experiment(experiment):
         run = runs.get(stage.name)
         stages.append(
             {
@@ -568,14 +572,19 @@ EXPERIMENT_UPLOAD = multipart_body(
             "instead of side and iso: one MCAP file with both cameras' images "
             "(metadata.recording names their topics)"
         ),
+        "track": _file(
+            "instead of videos: tip positions a lab already has, a CSV t_s,x_mm,y_mm,z_mm in "
+            "the base frame or an anipose pose-3d CSV (metadata.track_import says which); only "
+            "fit, reconstruct and export run"
+        ),
         "metadata": {
             "type": "string",
             "description": "JSON: the metadata (docs/rig-and-metadata.md): label, actuator, "
             "voltage_v, onset_s, cameras or calibration_id, base_frame or base_points_px, "
-            "roi_px, tracking, reconstruct, recording",
+            "roi_px, tracking, reconstruct, recording, track_import",
         },
     },
-    description="side and iso, or recording, with metadata",
+    description="side and iso, or recording, or track, with metadata",
 )
 
 

@@ -10,6 +10,7 @@ import uuid
 from collections import Counter, OrderedDict, defaultdict
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -43,7 +44,16 @@ from services.models import (
 )
 from services.recording import RecordingError, split_recording
 from services.runner import store_artifact, utcnow
-from services.stages import PIPELINE, stage_params
+from services.stages import (
+    IMPORT,
+    IMPORTED_PIPELINE,
+    IMPORTED_TRACK,
+    PIPELINE,
+    Stage,
+    pipeline_of,
+    stage_params,
+)
+from services.tracks import TrackError, import_track
 from services.uploads import UploadedFile
 from services.video import VideoError, check_start
 
@@ -231,6 +241,85 @@ def create_experiment(
     return experiment, job, True
 
 
+def create_imported_experiment(
+    session: Session,
+    metadata_text: str,
+    track: UploadedFile,
+    track_bytes: bytes,
+    idempotency_key: str | None,
+    token_id: int | None = None,
+) -> tuple[Experiment, Job, bool]:
+    """An experiment of a tip track the lab already has (``services.tracks``), and its first
+    job (queued), and whether they are new: only fit, reconstruct and export run.
+
+    The metadata needs ``track_import`` (``{}`` for a ``t_s,x_mm,y_mm,z_mm`` CSV, the body
+    part and frame rate for anipose); cameras are not needed. An ``Idempotency-Key`` is
+    honoured as for videos.
+    """
+    try:
+        metadata = parse_metadata(metadata_text)
+    except ValueError as e:
+        raise Invalid(f"metadata: {e}") from None
+    if metadata.track_import is None:
+        raise Invalid(
+            "metadata.track_import: required with a track ({} for a t_s,x_mm,y_mm,z_mm CSV, "
+            '{"bodypart": …, "fps": …} for anipose pose-3d)'
+        )
+    if metadata.recording is not None:
+        raise Invalid("metadata.recording: only with a recording, not with a track")
+    document = json.loads(metadata.model_dump_json(exclude={"recording"}))
+    request_digest = hashlib.sha256(
+        canonical_json({"metadata": document, "track": track.blob.digest})
+    ).hexdigest()
+    if idempotency_key is not None:
+        existing = session.scalar(
+            select(Experiment).where(Experiment.idempotency_key == idempotency_key)
+        )
+        if existing is not None:
+            if existing.request_digest != request_digest:
+                raise Conflict("Idempotency-Key was used for a different request")
+            first = session.scalar(
+                select(Job).where(Job.experiment_id == existing.id).order_by(Job.created_at)
+            )
+            return existing, first, False
+    options = metadata.track_import
+    base_frame = metadata.base_frame.model_dump() if metadata.base_frame is not None else None
+    try:
+        imported = import_track(track_bytes, options.bodypart, options.fps, base_frame)
+    except TrackError as e:
+        raise Invalid(str(e)) from None
+    actuator_doc = metadata.actuator.model_dump()
+    defaults = {
+        "import": {},
+        "fit": {"voltage_v": metadata.voltage_v, "onset_s": metadata.onset_s},
+        "reconstruct": {"actuator": actuator_doc, **metadata.reconstruct.model_dump()},
+        "export": {"actuator": actuator_doc, "cameras": None, "record_images": False},
+    }
+    try:
+        stage_params(defaults, pipeline=IMPORTED_PIPELINE)
+    except ValueError as e:
+        raise Invalid(f"metadata: {e}") from None
+    digest = store_artifact(session, IMPORTED_TRACK, canonical_json(imported))
+    actuator = _get_or_create(session, Actuator, actuator_doc, {})
+    experiment = Experiment(
+        id=str(uuid.uuid4()),
+        label=metadata.label,
+        actuator_id=actuator.id,
+        voltage_v=metadata.voltage_v,
+        metadata_doc=document,
+        stage_defaults=defaults,
+        track_digest=digest,
+        base_frame=None if base_frame is None else {"source": "base_frame", **base_frame},
+        idempotency_key=idempotency_key,
+        request_digest=request_digest,
+        created_at=utcnow(),
+    )
+    session.add(experiment)
+    session.flush()
+    job = new_job(session, experiment, "run", {}, token_id)
+    return experiment, job, True
+
+
 def new_job(
     session: Session,
     experiment: Experiment,
@@ -240,7 +329,7 @@ def new_job(
 ) -> Job:
     """A queued job; the caller commits, then hands its id to the queue."""
     try:
-        stage_params(experiment.stage_defaults, params)
+        stage_params(experiment.stage_defaults, params, pipeline_of_experiment(experiment))
     except ValueError as e:
         raise Invalid(str(e)) from None
     job = Job(
@@ -292,9 +381,14 @@ def latest_job(session: Session, experiment_id: str, succeeded: bool = False) ->
     return session.scalar(query.order_by(Job.created_at.desc(), Job.id.desc()).limit(1))
 
 
+def pipeline_of_experiment(experiment: Experiment) -> tuple[Stage, ...]:
+    """The stages of the experiment's runs: from the fit on for an imported track."""
+    return pipeline_of(experiment.track_digest is not None)
+
+
 def stage_runs(session: Session, job_id: str) -> list[StageRun]:
     runs = session.scalars(select(StageRun).where(StageRun.job_id == job_id)).all()
-    order = {stage.name: i for i, stage in enumerate(PIPELINE)}
+    order = {stage.name: i for i, stage in enumerate((IMPORT, *PIPELINE))}
     return sorted(runs, key=lambda r: order.get(r.name, len(order)))
 
 
@@ -303,7 +397,10 @@ def list_experiments(
     outer_diameter_mm: float | None,
     voltage_v: float | None,
     label: str | None,
-) -> list[Experiment]:
+    limit: int | None = None,
+    cursor: str | None = None,
+) -> Page:
+    """Experiments, newest first, a page of at most ``limit`` from ``cursor`` on."""
     query = select(Experiment).join(Actuator, Experiment.actuator_id == Actuator.id)
     if outer_diameter_mm is not None:
         query = query.where(Actuator.outer_diameter_mm == outer_diameter_mm)
@@ -311,7 +408,29 @@ def list_experiments(
         query = query.where(Experiment.voltage_v == voltage_v)
     if label is not None:
         query = query.where(Experiment.label == label)
-    return list(session.scalars(query.order_by(Experiment.created_at, Experiment.id)))
+    if cursor is not None:
+        created, last = decode_cursor(cursor, (str, str))
+        try:
+            at = datetime.fromisoformat(created)
+        except ValueError:
+            raise Invalid(
+                "cursor: not a cursor of this list (take it from the Link header)"
+            ) from None
+        query = query.where(
+            (Experiment.created_at < at) | ((Experiment.created_at == at) & (Experiment.id < last))
+        )
+    query = query.order_by(Experiment.created_at.desc(), Experiment.id.desc())
+    if limit is None:
+        return Page(list(session.scalars(query)), None)
+    found = list(session.scalars(query.limit(limit + 1)))
+    page = found[:limit]
+    if len(found) <= limit:
+        return Page(page, None)
+    last_row = page[-1]
+    created_at = last_row.created_at
+    if created_at.tzinfo is None:  # SQLite hands back naive datetimes for what was UTC
+        created_at = created_at.replace(tzinfo=UTC)
+    return Page(page, encode_cursor((created_at.isoformat(), last_row.id)))
 
 
 # -- results --------------------------------------------------------------------------------
@@ -716,6 +835,7 @@ def select_runs(
 
 # -- pages ------------------------------------------------------------------------------------
 
+BAD_CURSOR = "cursor: not a cursor of this list (take it from the Link header)"
 #: the largest page a list answers with
 MAX_PAGE = 500
 
@@ -741,7 +861,7 @@ def decode_cursor(cursor: str, types: Sequence[type]) -> list[Any]:
             return key
     except (ValueError, UnicodeDecodeError):
         pass
-    raise Invalid("cursor: not a cursor of this list (take it from the Link header)")
+    raise Invalid(BAD_CURSOR)
 
 
 @dataclass(frozen=True)

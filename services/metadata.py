@@ -243,6 +243,19 @@ class RecordingModel(Strict):
         return self
 
 
+class TrackImportModel(Strict):
+    bodypart: str | None = Field(
+        None,
+        min_length=1,
+        max_length=200,
+        description="an anipose pose-3d CSV's body part that is the tip (its <bodypart>_x, _y, "
+        "_z columns); null for a t_s,x_mm,y_mm,z_mm CSV",
+    )
+    fps: Finite | None = Field(
+        None, gt=0, le=1e6, description="with bodypart: the frame rate of anipose's videos, 1/s"
+    )
+
+
 class ExperimentMetadata(Strict):
     """The ``metadata`` part of an upload (docs/rig-and-metadata.md)."""
 
@@ -280,6 +293,11 @@ class ExperimentMetadata(Strict):
         None, description="the base frame from pixels clicked on a rest frame of both views"
     )
     roi_px: RoiModel | None = Field(None, description="where the actuator moves in each view")
+    track_import: TrackImportModel | None = Field(
+        None,
+        description="with a track upload (tip positions a lab already has; required then, "
+        "{} for a t_s,x_mm,y_mm,z_mm CSV): how to read it; cameras are not needed",
+    )
 
     @field_validator("label")
     @classmethod
@@ -288,7 +306,9 @@ class ExperimentMetadata(Strict):
 
     @model_validator(mode="after")
     def _one_calibration(self) -> ExperimentMetadata:
-        if (self.cameras is None) == (self.calibration_id is None):
+        if self.cameras is not None and self.calibration_id is not None:
+            raise ValueError("give either cameras or calibration_id")
+        if self.cameras is None and self.calibration_id is None and self.track_import is None:
             raise ValueError("give either cameras or calibration_id")
         if self.base_frame is not None and self.base_points_px is not None:
             raise ValueError("give base_frame or base_points_px, not both")

@@ -26,7 +26,7 @@ from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type
 from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
-from services.stages import PIPELINE, stage_params
+from services.stages import IMPORTED_TRACK, pipeline_of, stage_params
 from services.version import commit
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
@@ -227,17 +227,21 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
         experiment = session.get(Experiment, job.experiment_id)
-        side = session.get(Upload, experiment.side_upload_id)
-        iso = session.get(Upload, experiment.iso_upload_id)
-        params = stage_params(experiment.stage_defaults, job.params)
+        pipeline = pipeline_of(experiment.track_digest is not None)
+        params = stage_params(experiment.stage_defaults, job.params, pipeline)
         force = job.kind == "reproduce"
-        digests = {"side.video": side.digest, "iso.video": iso.digest}
+        if experiment.track_digest is not None:  # a track the lab had: from the fit on
+            digests = {IMPORTED_TRACK: experiment.track_digest}
+        else:
+            side = session.get(Upload, experiment.side_upload_id)
+            iso = session.get(Upload, experiment.iso_upload_id)
+            digests = {"side.video": side.digest, "iso.video": iso.digest}
         done = {
             run.name: run
             for run in session.scalars(select(StageRun).where(StageRun.job_id == job_id))
         }
 
-    for position, stage in enumerate(PIPELINE):
+    for position, stage in enumerate(pipeline):
         if heartbeat.lost.is_set():
             raise LeaseLost("the job's lease was taken over")
         stage_params_ = params[stage.name]
@@ -355,7 +359,11 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
         reconstruction_digest=digests["reconstruction.json"],
         outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
         voltage_v=experiment.voltage_v,
-        degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
+        degree=stage_params(
+            experiment.stage_defaults,
+            job.params,
+            pipeline_of(experiment.track_digest is not None),
+        )["fit"].degree,
         created_at=utcnow(),
     )
     # one row per run, made once however often the job's last step is retried; a reproduce
@@ -389,7 +397,8 @@ def _reproduction(session: Session, job: Job) -> dict[str, Any]:
         runs = session.scalars(select(StageRun).where(StageRun.job_id == reference.id))
         theirs = {r.name: r for r in runs}
     artifacts = []
-    for stage in PIPELINE:
+    experiment = session.get(Experiment, job.experiment_id)
+    for stage in pipeline_of(experiment.track_digest is not None):
         run = mine[stage.name]
         before = theirs.get(stage.name)
         for name in stage.outputs:

@@ -7,7 +7,10 @@ every stage's validated params.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +31,7 @@ from pipeline.stages import (
     export_files,
     params_from_dict,
 )
-from pipeline.stereo import camera_track_document
+from pipeline.stereo import camera_track_document, track_csv
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
 from services.video import VideoError, frame_count_hint, probe_video, read_frames
 
@@ -145,20 +148,82 @@ PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXP
 STAGES = {stage.name: stage for stage in PIPELINE}
 
 
+# -- imported tracks (services.tracks) --------------------------------------------------------
+
+#: the input of an imported track's run: the document ``services.tracks`` made at upload
+IMPORTED_TRACK = "imported_track.json"
+
+
+@dataclass(frozen=True)
+class ImportParams:
+    """The import stage has nothing to set: the upload's metadata said how to read the CSV."""
+
+
+def run_import(inputs: Mapping[str, Any], params: ImportParams, progress: Progress) -> dict:
+    """The imported track as ``triangulate`` would have written it, and camera tracks without
+    pixels (the record's image channels stay empty)."""
+    document = json.loads(inputs[IMPORTED_TRACK])
+    times = [f["t_s"] for f in document["frames"]]
+    cameras = {
+        f"{camera}_track.json": canonical_json(
+            {
+                "camera": camera,
+                "t_s": times,
+                "px": [None] * len(times),
+                "confidence": [0.0] * len(times),
+                "lost": [True] * len(times),
+                "interpolated": [False] * len(times),
+                "timestamps_source": "imported",
+            }
+        )
+        for camera in ("side", "iso")
+    }
+    progress(1.0)
+    return {
+        "track.json": canonical_json(document),
+        "track.csv": track_csv(document),
+        **cameras,
+    }
+
+
+IMPORT = Stage(
+    "import",
+    1,
+    ImportParams,
+    (IMPORTED_TRACK,),
+    ("track.json", "track.csv", "side_track.json", "iso_track.json"),
+    run_import,
+)
+#: export without the videos: the record has no images (``record_images`` is false)
+IMPORTED_EXPORT = dataclasses.replace(
+    EXPORT, inputs=tuple(name for name in EXPORT_INPUTS if name not in VIDEO_INPUTS)
+)
+#: the stages of an imported track's run, in order: the science from the fit on
+IMPORTED_PIPELINE: tuple[Stage, ...] = (IMPORT, FIT, RECONSTRUCT, IMPORTED_EXPORT)
+
+
+def pipeline_of(imported: bool) -> tuple[Stage, ...]:
+    """The stages of a run: of an imported track, or of videos."""
+    return IMPORTED_PIPELINE if imported else PIPELINE
+
+
 def stage_params(
-    defaults: Mapping[str, Mapping[str, Any]], overrides: Mapping[str, Any] | None = None
+    defaults: Mapping[str, Mapping[str, Any]],
+    overrides: Mapping[str, Any] | None = None,
+    pipeline: tuple[Stage, ...] = PIPELINE,
 ) -> dict[str, Any]:
     """Every stage's params: ``defaults`` (from the metadata) with ``overrides`` on top.
 
     ``overrides`` maps stage names to partial params (``{"fit": {"degree": 4}}``); an unknown
     stage or field, or a wrong value, raises ValueError naming it (``params.fit.degree …``).
+    ``pipeline`` is the run's stages (:func:`pipeline_of`).
     """
     overrides = dict(overrides or {})
-    unknown = sorted(set(overrides) - set(STAGES))
+    unknown = sorted(set(overrides) - {stage.name for stage in pipeline})
     if unknown:
         raise ValueError(f"params: unknown stage(s) {', '.join(unknown)}")
     params = {}
-    for stage in PIPELINE:
+    for stage in pipeline:
         given = overrides.get(stage.name, {})
         if not isinstance(given, Mapping):
             raise ValueError(f"params.{stage.name} must be an object")
