@@ -721,7 +721,8 @@ def run_qualities(session: Session, job_ids: list[str]) -> dict[str, dict[str, A
         outputs = session.execute(
             select(StageRun.job_id, StageRun.outputs).where(
                 StageRun.job_id.in_(chunk),
-                StageRun.name == TRIANGULATE.name,
+                # an imported track's verdict is its import stage's
+                StageRun.name.in_((TRIANGULATE.name, IMPORT.name)),
                 StageRun.status == "succeeded",
             )
         )

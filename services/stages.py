@@ -32,6 +32,7 @@ from pipeline.stages import (
     params_from_dict,
 )
 from pipeline.stereo import camera_track_document, track_csv
+from pipeline.tolerances import TOL
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
 from services.video import VideoError, frame_count_hint, probe_video, read_frames
 
@@ -156,13 +157,28 @@ IMPORTED_TRACK = "imported_track.json"
 
 @dataclass(frozen=True)
 class ImportParams:
-    """The import stage has nothing to set: the upload's metadata said how to read the CSV."""
+    """The import stage's one quality gate: the share of rows without a tip (the lab's own
+    tracker judged the rest); as ``triangulate``'s."""
+
+    max_lost_fraction: float = TOL.quality_max_lost_fraction
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.max_lost_fraction <= 1:
+            raise ValueError("params.import.max_lost_fraction must be 0 to 1")
 
 
 def run_import(inputs: Mapping[str, Any], params: ImportParams, progress: Progress) -> dict:
-    """The imported track as ``triangulate`` would have written it, and camera tracks without
-    pixels (the record's image channels stay empty)."""
+    """The imported track as ``triangulate`` would have written it, with its quality gate,
+    and camera tracks without pixels (the record's image channels stay empty)."""
     document = json.loads(inputs[IMPORTED_TRACK])
+    quality = document["quality"]
+    lost, most = quality["lost_fraction"], params.max_lost_fraction
+    passed = lost <= most
+    reason = f"{100 * lost:.3g} % of frames lost, more than {100 * most:.3g} %"
+    quality["gates"] = [
+        {"name": "lost_fraction", "value": lost, "threshold": most, "passed": passed}
+    ]
+    quality["passed"], quality["reasons"] = passed, [] if passed else [reason]
     times = [f["t_s"] for f in document["frames"]]
     cameras = {
         f"{camera}_track.json": canonical_json(

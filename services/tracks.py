@@ -208,7 +208,7 @@ def import_track(
         "quality": {
             "reprojection_rms_px": float(np.sqrt(np.mean(np.square(errors)))) if errors else None,
             "lost_fraction": float(lost),
-            # the lab's own tracker judged its track; the service has no gates for it
+            # the lab's own tracker judged its track; the import stage gates the lost rows
             "passed": True,
             "reasons": [],
             "gates": [],

@@ -17,13 +17,20 @@ from services.files import format_tip_csv
 from tests.service import serve
 
 FPS = 30.0
+#: long enough for the step's rise to flatten; short enough that a run's export takes seconds
+DURATION_S = 5.0
 
 
 def track_of(diameter: float, voltage_v: float, seed: int = 0, noise_mm: float = 0.01):
     """A synthetic run's tip track, base frame: (t_s, tip_mm)."""
     actuator = PAPER_ACTUATORS[diameter]
     t, tip, _ = tip_track(
-        actuator, StepResponse(voltage_v=voltage_v), fps=FPS, noise_mm=noise_mm, seed=seed
+        actuator,
+        StepResponse(voltage_v=voltage_v),
+        duration_s=DURATION_S,
+        fps=FPS,
+        noise_mm=noise_mm,
+        seed=seed,
     )
     return t, tip
 
