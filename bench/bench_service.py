@@ -273,10 +273,12 @@ def under_load(server: Server, run: Path, have: int) -> None:
         f"concurrent clients (threads, one httpx client each), {REQUESTS_EACH} requests each"
     )
     fill(server, run, have)
-    listed = len(server.client.get("/experiments").json())
+    listed = len(server.client.get("/experiments", params={"limit": 500}).json())
     comparisons = server.client.get("/comparisons").json()["comparisons"]
     body = len(server.client.get("/models", params={"outer_diameter_mm": 17}).content)
-    runs = ", ".join(f"{c['outer_diameter_mm']:g} mm: {c['runs']} runs" for c in comparisons)
+    runs = ", ".join(
+        f"{c['outer_diameter_mm']:g} mm {c['voltage_v']:g} V: {c['n']} runs" for c in comparisons
+    )
     print(
         f"  the database holds {listed} experiments; /comparisons reports {runs}; "
         f"/models?outer_diameter_mm=17 is {body / 1e3:.0f} kB"

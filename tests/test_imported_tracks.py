@@ -183,3 +183,40 @@ def test_a_track_needs_track_import_and_no_videos(server):
     assert first.status_code == again.status_code == 202 and first.json() == again.json()
     other = post_track(server, format_tip_csv(t, tip[::-1]), metadata(8.5, 1.5, "k"), key=key)
     assert other.status_code == 409
+
+
+def test_lists_page_newest_first_with_a_link_to_the_next_page(server):
+    for seed in (11, 12, 13):
+        t, tip = track_of(8.5, 1.5, seed=seed)
+        created = post_track(server, format_tip_csv(t, tip), metadata(8.5, 1.5, f"page {seed}"))
+        assert server.wait(created.json()["job_id"])["status"] == "succeeded"
+    everything = server.client.get("/experiments", params={"limit": 500}).json()
+    made = [e["created_at"] for e in everything]
+    assert (
+        made == sorted(made, reverse=True)
+        and "link" not in server.client.get("/experiments", params={"limit": 500}).headers
+    )
+    seen, url = [], "/experiments?limit=2&outer_diameter_mm=8.5"
+    while url:
+        page = server.client.get(url)
+        assert page.status_code == 200 and len(page.json()) <= 2
+        seen += [e["experiment_id"] for e in page.json()]
+        link = page.headers.get("link")
+        assert link is None or link.endswith('>; rel="next"')
+        url = link.split(">")[0].removeprefix("</api/v1") if link else None
+    assert seen == [e["experiment_id"] for e in everything if e["outer_diameter_mm"] == 8.5]
+
+    models, url = [], "/models?outer_diameter_mm=8.5&limit=1"
+    while url:
+        page = server.client.get(url)
+        assert page.status_code == 200 and len(page.json()["models"]) <= 1
+        models += page.json()["models"]
+        link = page.headers.get("link")
+        url = link.split(">")[0].removeprefix("</api/v1") if link else None
+    assert len({m["experiment_id"] for m in models}) == len(models) >= 3
+    assert all("fit" not in m and "coefficients_u" in m for m in models)
+    full = server.client.get("/models", params={"outer_diameter_mm": 8.5, "detail": "full"})
+    assert all(m["fit"]["degree"] == m["degree"] for m in full.json()["models"])
+    for path in ("/experiments", "/models?outer_diameter_mm=8.5"):
+        bad = server.client.get(path, params={"cursor": "not-a-cursor"})
+        assert bad.status_code == 422 and "cursor" in bad.json()["detail"]

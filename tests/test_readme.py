@@ -39,7 +39,10 @@ def test_the_walkthrough_runs_as_written(tmp_path):
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert "t_s,x_mm,y_mm,z_mm,side_u_px,side_v_px,iso_u_px,iso_v_px," in result.stdout
-    assert any(line.startswith("17.0,1,") for line in lines), result.stdout
+    # the CSV's group of 17 mm at 1.5 V: the run and its imported track
+    assert any(line.startswith("17.0,1.5,2,") for line in lines), result.stdout
+    assert "first run: degree 5" in result.stdout and "n 2 imported 1" in result.stdout
+    assert lines[-2:] == ["204", "404"], result.stdout
     final = trimesh.load(io.BytesIO((tmp_path / "final.stl").read_bytes()), file_type="stl")
     thick = trimesh.load(io.BytesIO((tmp_path / "thick.stl").read_bytes()), file_type="stl")
     assert final.is_watertight and thick.volume / final.volume > 3.9

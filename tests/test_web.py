@@ -248,10 +248,16 @@ def test_the_page_from_token_to_results(server, run, browser):
     # the listing after the job finished brings its quality
     row.locator(".quality[data-quality=passed]").wait_for()
 
-    # the experiment: stages, 3D view, figures, coefficients, downloads
+    # the experiment: stages, its runs, 3D view, figures, coefficients, downloads
+    experiment_id = row.get_attribute("data-experiment-id")
     row.locator("a").click()
     page.wait_for_selector("#stages table[data-job-status=succeeded]")
     assert page.locator("#stages tbody tr").count() >= 6
+    shown = page.locator("#runs-table tbody tr[data-shown=true]")
+    shown.wait_for()
+    assert page.locator("#runs-table tbody tr").count() == 1
+    assert shown.get_attribute("data-current") == "true"
+    assert shown.get_attribute("data-job-id") in page.locator("#results-run").inner_text()
     viewer = page.locator("#viewer")
     page.wait_for_selector("#viewer[data-state=ready]")
     assert problems == []
@@ -321,6 +327,19 @@ def test_the_page_from_token_to_results(server, run, browser):
         assert comparison.get_attribute("data-state") == "loaded", comparison.inner_text()
     else:
         assert comparison.get_attribute("data-state") == "missing"
+
+    # deleting asks first; declined, nothing goes; accepted, the experiment is gone
+    page.goto(f"{server.url}/#/experiments/{experiment_id}")
+    page.locator("#delete-experiment").wait_for()
+    page.once("dialog", lambda dialog: dialog.dismiss())
+    page.click("#delete-experiment")
+    assert server.client.get(f"/experiments/{experiment_id}").status_code == 200
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#delete-experiment")
+    page.wait_for_function("() => location.hash === '#/'")
+    page.wait_for_selector("#experiments")
+    assert page.locator(f"#experiments tr[data-experiment-id='{experiment_id}']").count() == 0
+    assert server.client.get(f"/experiments/{experiment_id}").status_code == 404
 
     context.close()
     assert problems == []
@@ -676,6 +695,7 @@ def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
         )
         left_out.wait_for()
         assert "misplaced run" in left_out.inner_text() and reasons[0] in left_out.inner_text()
-        assert page.locator("#comparisons tbody tr[data-diameter]").inner_text().split()[1] == "1"
+        # diameter, voltage, n
+        assert page.locator("#comparisons tbody tr[data-diameter]").inner_text().split()[2] == "1"
         context.close()
     assert problems == []

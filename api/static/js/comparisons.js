@@ -1,4 +1,5 @@
-// #/comparisons : per diameter, the runs' figures as mean ± sd, and the comparison figure.
+// #/comparisons : per diameter and voltage, the runs' figures as mean ± sd with the 95 %
+// interval, and the comparison figure.
 
 import { ApiError, download, getJson } from "./api.js";
 import { h, num } from "./dom.js";
@@ -34,6 +35,12 @@ export async function comparisonsView(main, signal) {
     return;
   }
   main.append(
+    h(
+      "p",
+      { class: "note" },
+      "One row per diameter and voltage: mean ± sd over the runs, the 95 % interval of the " +
+        "mean under it (Student t; none for a single run).",
+    ),
     h("div", { class: "scroll" }, table(found)),
     ...leftOut(excluded),
     h("p", {}, "Download: ", csv),
@@ -76,7 +83,11 @@ const spread = (s, digits) =>
     ? "–"
     : s.sd == null
       ? num(s.mean, digits)
-      : `${num(s.mean, digits)} ± ${num(s.sd, digits)}`;
+      : [
+          `${num(s.mean, digits)} ± ${num(s.sd, digits)}`,
+          h("br"),
+          h("span", { class: "note" }, `[${num(s.ci95[0], digits)}, ${num(s.ci95[1], digits)}]`),
+        ];
 
 function table(found) {
   return h(
@@ -89,8 +100,8 @@ function table(found) {
         "tr",
         {},
         h("th", { class: "num" }, "Diameter (mm)"),
-        h("th", { class: "num" }, "Runs"),
-        h("th", {}, "Voltages (V)"),
+        h("th", { class: "num" }, "Voltage (V)"),
+        h("th", { class: "num" }, "n"),
         QUANTITIES.map(([, label]) => h("th", { class: "num" }, label)),
         h("th", {}, "Mean coefficients (u)"),
       ),
@@ -101,10 +112,15 @@ function table(found) {
       found.map((c) =>
         h(
           "tr",
-          { dataset: { diameter: c.outer_diameter_mm } },
+          { dataset: { diameter: c.outer_diameter_mm, voltage: c.voltage_v } },
           h("td", { class: "num" }, num(c.outer_diameter_mm, 2)),
-          h("td", { class: "num" }, c.runs),
-          h("td", {}, c.voltages_v.map((v) => num(v, 2)).join(", ")),
+          h("td", { class: "num" }, num(c.voltage_v, 2)),
+          h(
+            "td",
+            { class: "num" },
+            c.n,
+            c.imported_runs ? h("span", { class: "note" }, ` (${c.imported_runs} imported)`) : "",
+          ),
           QUANTITIES.map(([key, , digits]) => h("td", { class: "num" }, spread(c[key], digits))),
           h("td", {}, coefficients(c.coefficients_u)),
         ),
@@ -113,11 +129,11 @@ function table(found) {
   );
 }
 
-function coefficients({ mean, sd }) {
+function coefficients({ mean, sd, degree, runs }) {
   return h(
     "details",
     {},
-    h("summary", {}, "x, y, z"),
+    h("summary", {}, `degree ${degree}, ${runs} run${runs === 1 ? "" : "s"}`),
     h(
       "table",
       {},

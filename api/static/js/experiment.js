@@ -1,5 +1,6 @@
-// #/experiments/<id> : metadata, the job's stages, and once it succeeded the results: the 3D
-// viewer, the figures, the fitted coefficients and the downloads.
+// #/experiments/<id> : metadata, the job's stages, its runs, and the results of the run shown
+// (the newest succeeded by default): the 3D viewer, the figures, the fitted coefficients and
+// the downloads; a delete button that asks first.
 
 import { ApiError, download, finished, getJson, objectUrl, request } from "./api.js";
 import { h, num, qualityBadge, sleep, status } from "./dom.js";
@@ -24,9 +25,11 @@ export async function experimentView(main, signal, id) {
     return;
   }
   const stages = h("section", { id: "stages" });
+  const runs = h("section", { id: "runs" });
   const results = h("section", { id: "results" });
   main.append(
     h("h1", {}, experiment.label || experiment.experiment_id),
+    deleteButton(experiment, problem),
     metadataList(experiment),
     h(
       "details",
@@ -36,6 +39,7 @@ export async function experimentView(main, signal, id) {
     ),
     h("h2", {}, "Stages"),
     stages,
+    runs,
     results,
   );
   if (!experiment.latest_job_id) {
@@ -49,13 +53,93 @@ export async function experimentView(main, signal, id) {
     if (!signal.aborted) problem.textContent = message(error);
     return;
   }
-  if (job.status === "succeeded") {
-    refreshQuality(id, signal);
-    showResults(results, experiment, signal);
-  }
-  else
+  if (job.status !== "succeeded")
     results.append(h("p", { class: "error" }, `The job failed: ${job.error ?? "see its stages"}`));
+  // the results are the newest succeeded run's, an older one's when the newest failed
+  const fresh = await getJson(`/experiments/${id}`, { signal }).catch(() => experiment);
+  refreshQuality(id, signal);
+  if (!fresh.results_job_id) return;
+  const shown = h("div", { id: "shown-run" });
+  results.append(shown);
+  const show = (run) => {
+    shown.replaceChildren();
+    showResults(shown, experiment, run, signal);
+    for (const row of runs.querySelectorAll("tr[data-job-id]"))
+      row.dataset.shown = String(row.dataset.jobId === run);
+  };
+  listRuns(runs, id, show, signal).then(() => show(fresh.results_job_id));
 }
+
+/** Delete the experiment, after the user confirms; then back to the list. */
+function deleteButton(experiment, problem) {
+  const button = h("button", { type: "button", id: "delete-experiment", class: "danger" }, "Delete");
+  button.addEventListener("click", async () => {
+    const name = experiment.label || experiment.experiment_id;
+    const sure = window.confirm(
+      `Delete the experiment “${name}” with all its runs and results? This cannot be undone.`,
+    );
+    if (!sure) return;
+    try {
+      await request(`/experiments/${experiment.experiment_id}`, { method: "DELETE" });
+      window.location.hash = "#/";
+    } catch (error) {
+      problem.textContent = message(error);
+    }
+  });
+  return h("p", {}, button);
+}
+
+/** Every run of the experiment, each with a button that shows its results. */
+async function listRuns(into, id, show, signal) {
+  let runs;
+  try {
+    runs = await getJson(`/experiments/${id}/runs`, { signal });
+  } catch (error) {
+    if (!signal.aborted) into.replaceChildren(h("p", { class: "error" }, message(error)));
+    return;
+  }
+  const row = (run) => {
+    const button = h("button", { type: "button" }, "Show");
+    button.disabled = run.status !== "succeeded" || run.kind !== "run";
+    button.addEventListener("click", () => show(run.job_id));
+    return h(
+      "tr",
+      { dataset: { jobId: run.job_id, current: String(run.current) } },
+      h("td", {}, h("code", {}, run.job_id.slice(0, 8))),
+      h("td", {}, run.kind + (run.imported ? " (imported track)" : "")),
+      h("td", {}, status(run.status)),
+      h("td", {}, run.quality ? qualityBadge(run.quality) : "–"),
+      h("td", {}, h("code", {}, JSON.stringify(run.params))),
+      h("td", {}, new Date(run.created_at).toLocaleString()),
+      h("td", {}, run.current ? "default " : "", button),
+    );
+  };
+  into.replaceChildren(
+    h("h2", {}, "Runs"),
+    h(
+      "p",
+      { class: "note" },
+      "The results below are of the highlighted run; the models and comparisons use the default.",
+    ),
+    h(
+      "table",
+      { id: "runs-table" },
+      h(
+        "thead",
+        {},
+        h(
+          "tr",
+          {},
+          ["Run", "Kind", "Status", "Quality", "Params", "Made", ""].map((t) => h("th", {}, t)),
+        ),
+      ),
+      h("tbody", {}, runs.map(row)),
+    ),
+  );
+}
+
+/** ``path`` of the results of ``run``. */
+const ofRun = (path, run) => `${path}${path.includes("?") ? "&" : "?"}run=${run}`;
 
 const message = (error) => (error instanceof ApiError ? error.detail : String(error));
 
@@ -174,7 +258,7 @@ function took(stage) {
   return `${num((Date.parse(stage.finished_at) - Date.parse(stage.started_at)) / 1000, 2)} s`;
 }
 
-function showResults(into, experiment, signal) {
+function showResults(into, experiment, run, signal) {
   const id = experiment.experiment_id;
   const viewer = h(
     "div",
@@ -184,6 +268,7 @@ function showResults(into, experiment, signal) {
   const figures = h("div", { class: "figures" });
   const fit = h("div", { id: "fit" });
   into.append(
+    h("p", { class: "note", id: "results-run" }, `Results of run ${run}.`),
     h("h2", {}, "3D view"),
     h(
       "p",
@@ -192,23 +277,27 @@ function showResults(into, experiment, signal) {
     ),
     viewer,
     h("h2", {}, "Downloads"),
-    downloads(experiment),
+    downloads(experiment, run),
     h("h2", {}, "Figures"),
     figures,
     h("h2", {}, "Fitted coefficients"),
     fit,
   );
-  loadViewer(viewer, id, signal);
+  loadViewer(viewer, id, run, signal);
   for (const [name, caption] of FIGURES)
-    figures.append(figure(`/experiments/${id}/figures/${name}.png`, name, caption, signal));
-  loadFit(fit, id, signal);
+    figures.append(
+      figure(ofRun(`/experiments/${id}/figures/${name}.png`, run), name, caption, signal),
+    );
+  loadFit(fit, id, run, signal);
 }
 
-async function loadViewer(into, id, signal) {
+async function loadViewer(into, id, run, signal) {
   try {
     const [glb, track] = await Promise.all([
-      request(`/experiments/${id}/meshes/animated.glb`, { signal }).then((r) => r.arrayBuffer()),
-      getJson(`/experiments/${id}/track`, { signal }),
+      request(ofRun(`/experiments/${id}/meshes/animated.glb`, run), { signal }).then((r) =>
+        r.arrayBuffer(),
+      ),
+      getJson(ofRun(`/experiments/${id}/track`, run), { signal }),
     ]);
     into.replaceChildren();
     await createViewer(into, glb, track.frames, signal);
@@ -222,12 +311,12 @@ async function loadViewer(into, id, signal) {
   }
 }
 
-function downloads(experiment) {
+function downloads(experiment, run) {
   const id = experiment.experiment_id;
   const items = [
-    ...MESHES.map((name) => [name, `/experiments/${id}/meshes/${name}`, name]),
-    ["record.mcap", `/experiments/${id}/record.mcap`, "record.mcap"],
-    ["track.csv", `/experiments/${id}/track?format=csv`, "track.csv"],
+    ...MESHES.map((name) => [name, ofRun(`/experiments/${id}/meshes/${name}`, run), name]),
+    ["record.mcap", ofRun(`/experiments/${id}/record.mcap`, run), "record.mcap"],
+    ["track.csv", ofRun(`/experiments/${id}/track?format=csv`, run), "track.csv"],
   ];
   return h(
     "ul",
@@ -281,10 +370,10 @@ export function figure(path, name, caption, signal) {
   return element;
 }
 
-async function loadFit(into, id, signal) {
+async function loadFit(into, id, run, signal) {
   let fit;
   try {
-    fit = await getJson(`/experiments/${id}/fit`, { signal });
+    fit = await getJson(ofRun(`/experiments/${id}/fit`, run), { signal });
   } catch (error) {
     if (!signal.aborted) into.replaceChildren(h("p", { class: "error" }, message(error)));
     return;
