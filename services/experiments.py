@@ -1061,8 +1061,8 @@ def comparisons(
     model, and the runs left out with their reasons."""
     chosen = comparison_selection(session, diameters, include_failed, voltages)
     key = (
-        tuple(sorted(diameters)),
-        tuple(sorted(voltages)),
+        tuple(diameters),
+        tuple(voltages),
         include_failed,
         tuple((r.job_id, r.fit_digest, r.reconstruction_digest) for r in chosen.runs),
         tuple(r["job_id"] for r in chosen.excluded),

@@ -256,8 +256,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
 
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
-        if job.lease_owner != ctx.worker_id:
-            raise LeaseLost("the job's lease was taken over")
+        if job is None or job.lease_owner != ctx.worker_id:  # taken over, or deleted with
+            raise LeaseLost("the job's lease was taken over")  # its experiment
         _record_results(session, job, digests)
         if force:
             job.reproduction = _reproduction(session, job)
