@@ -217,6 +217,7 @@ def test_lists_page_newest_first_with_a_link_to_the_next_page(server):
     assert all("fit" not in m and "coefficients_u" in m for m in models)
     full = server.client.get("/models", params={"outer_diameter_mm": 8.5, "detail": "full"})
     assert all(m["fit"]["degree"] == m["degree"] for m in full.json()["models"])
-    for path in ("/experiments", "/models?outer_diameter_mm=8.5"):
-        bad = server.client.get(path, params={"cursor": "not-a-cursor"})
-        assert bad.status_code == 422 and "cursor" in bad.json()["detail"]
+    for path, params in (("/experiments", {}), ("/models", {"outer_diameter_mm": 8.5})):
+        for cursor in ("not-a-cursor", "WyJ4Il0"):  # the second is base64 of ["x"]
+            bad = server.client.get(path, params={**params, "cursor": cursor})
+            assert bad.status_code == 422 and "cursor" in bad.json()["detail"], (path, cursor)
