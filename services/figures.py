@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import defaultdict
 from typing import Any
@@ -9,7 +10,15 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from pipeline import figures
-from services.experiments import Invalid, NotFound, _document, comparison_selection, result
+from services.experiments import (
+    Invalid,
+    NotFound,
+    _document,
+    comparison_selection,
+    comparisons,
+    result,
+    run_of,
+)
 from services.runner import RunnerContext
 
 #: runs the figure's footnote names one by one; the rest are counted
@@ -43,26 +52,29 @@ def experiment_figure(
     experiment_id: str,
     file_name: str,
     width: str = figures.DEFAULT_WIDTH,
+    run: str | None = None,
     ctx: RunnerContext | None = None,
-) -> bytes:
-    """A figure of the experiment's newest run (``trajectory.png`` …) at a column ``width``.
+) -> tuple[bytes, str]:
+    """A figure of the experiment's newest run, or of ``run`` (``trajectory.png`` …) at a
+    column ``width``, and the run's id.
 
     The default width is the export stage's deferred output, drawn on its first request and
     stored (``ctx``, ``services.runner.deferred_output``); another is drawn from the run's
     documents whenever asked (a second or two: a figure is not worth a cache of its own).
     """
+    job_id = run_of(session, experiment_id, run).id
     if width == figures.DEFAULT_WIDTH:
-        return result(session, experiment_id, file_name, ctx).data
+        return result(session, experiment_id, file_name, job_id, ctx).data, job_id
     name, fmt = file_name.rsplit(".", 1)
     documents = {
-        key: json.loads(result(session, experiment_id, f"{key}.json").data)
+        key: json.loads(result(session, experiment_id, f"{key}.json", job_id).data)
         for key in ("track", "fit", "reconstruction")
     }
     try:
         drawn = figures.experiment_figures(**documents, formats=(fmt,), width=width, names=(name,))
     except ValueError as e:
         raise Invalid(str(e)) from None
-    return drawn[file_name]
+    return drawn[file_name], job_id
 
 
 def comparison_figure_bytes(
@@ -71,11 +83,13 @@ def comparison_figure_bytes(
     fmt: str = "png",
     include_failed: bool = False,
     width: str = figures.DEFAULT_WIDTH,
+    voltages: list[float] | None = None,
 ) -> bytes:
     """The comparison figure of each diameter's runs, as ``GET /comparisons`` chooses them.
 
-    Every experiment counts once, with its newest run's parameter set; ``diameters`` empty
-    means every diameter there is. Runs whose track failed the quality gates are left out
+    Every experiment counts once, with its newest succeeded run's parameter set; ``diameters``
+    (and ``voltages``) empty means every one there is. The groups' intervals are those of
+    :func:`services.experiments.comparisons`. Runs whose track failed the quality gates are left out
     unless ``include_failed``, and named in a footnote. Each run is drawn from its fit and
     reconstruction documents: the fitted |Δp| over time and the final shape (its measured
     points are not drawn: a parameter set does not name its track).
@@ -90,20 +104,29 @@ def comparison_figure_bytes(
     """
     if fmt not in figures.FORMATS:
         raise Invalid(f"format must be one of {', '.join(figures.FORMATS)}, got {fmt!r}")
-    chosen = comparison_selection(session, diameters, include_failed)
+    chosen = comparison_selection(session, diameters, include_failed, voltages or ())
     by_diameter: dict[float, list[figures.ComparisonRun]] = defaultdict(list)
     for r in chosen.runs:
-        by_diameter[r.outer_diameter_mm].append(
-            figures.ComparisonRun.from_documents(
-                _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
-            )
+        run = figures.ComparisonRun.from_documents(
+            _document(session, r.fit_digest), _document(session, r.reconstruction_digest)
         )
+        # the experiment's voltage, as the groups of /comparisons have it
+        by_diameter[r.outer_diameter_mm].append(dataclasses.replace(run, voltage_v=r.voltage_v))
+    groups = {}
+    if chosen.runs:
+        answer = comparisons(session, diameters, include_failed, voltages or ())
+        for g in answer["comparisons"]:
+            final = g["final_displacement_mm"]
+            ci95 = None if final["ci95"] is None else tuple(final["ci95"])
+            groups[(g["outer_diameter_mm"], g["voltage_v"])] = figures.GroupInterval(
+                g["n"], final["mean"], ci95
+            )
     if not by_diameter and chosen.excluded:
         raise chosen.none_left()
     if not by_diameter:
         raise NotFound("no fitted runs to compare yet")
     footnote = excluded_footnote(chosen.excluded)
     try:
-        return figures.comparison_figure(by_diameter, fmt, footnote, width)
+        return figures.comparison_figure(by_diameter, fmt, footnote, width, groups)
     except ValueError as e:  # a width the route let through
         raise Invalid(str(e)) from None

@@ -27,7 +27,7 @@ from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type, params
 from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
-from services.stages import PIPELINE, STAGES, stage_params
+from services.stages import IMPORTED_TRACK, STAGES, pipeline_of, stage_params
 from services.version import commit
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
@@ -246,17 +246,21 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
         experiment = session.get(Experiment, job.experiment_id)
-        side = session.get(Upload, experiment.side_upload_id)
-        iso = session.get(Upload, experiment.iso_upload_id)
-        params = stage_params(experiment.stage_defaults, job.params)
+        pipeline = pipeline_of(experiment.track_digest is not None)
+        params = stage_params(experiment.stage_defaults, job.params, pipeline)
         force = job.kind == "reproduce"
-        digests = {"side.video": side.digest, "iso.video": iso.digest}
+        if experiment.track_digest is not None:  # a track the lab had: from the fit on
+            digests = {IMPORTED_TRACK: experiment.track_digest}
+        else:
+            side = session.get(Upload, experiment.side_upload_id)
+            iso = session.get(Upload, experiment.iso_upload_id)
+            digests = {"side.video": side.digest, "iso.video": iso.digest}
         done = {
             run.name: run
             for run in session.scalars(select(StageRun).where(StageRun.job_id == job_id))
         }
 
-    for position, stage in enumerate(PIPELINE):
+    for position, stage in enumerate(pipeline):
         if heartbeat.lost.is_set():
             raise LeaseLost("the job's lease was taken over")
         stage_params_ = params[stage.name]
@@ -273,8 +277,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
         _make_reference_outputs(ctx, job_id)
     with session_scope(ctx.sessions) as session:
         job = session.get(Job, job_id)
-        if job.lease_owner != ctx.worker_id:
-            raise LeaseLost("the job's lease was taken over")
+        if job is None or job.lease_owner != ctx.worker_id:  # taken over, or deleted with
+            raise LeaseLost("the job's lease was taken over")  # its experiment
         _record_results(session, job, digests)
         if force:
             job.reproduction = _reproduction(session, job)
@@ -383,7 +387,9 @@ def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
     with _MAKING[run_id % len(_MAKING)]:
         with session_scope(ctx.sessions) as session:
             run = session.get(StageRun, run_id)
-            stage = STAGES[run.name]
+            experiment = session.get(Experiment, session.get(Job, run.job_id).experiment_id)
+            # an imported track's export reads no videos: its stage is that pipeline's
+            stage = {s.name: s for s in pipeline_of(experiment.track_digest is not None)}[run.name]
             if name not in stage.deferred:
                 raise ValueError(f"stage {stage.name} defers no output {name}")
             if name in run.outputs:  # made while this request waited for the lock
@@ -415,7 +421,7 @@ def _made_by_another(session: Session, run: StageRun, name: str) -> str | None:
 
 
 def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> None:
-    """Index the job's fitted model and meshes, once however often they are made."""
+    """Index the run's fitted model and reconstruction (one row per run) and its meshes."""
     experiment = session.get(Experiment, job.experiment_id)
     dialect = session.get_bind().dialect.name
     insert = pg_insert if dialect == "postgresql" else sqlite_insert
@@ -426,24 +432,19 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
         reconstruction_digest=digests["reconstruction.json"],
         outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
         voltage_v=experiment.voltage_v,
-        degree=stage_params(experiment.stage_defaults, job.params)["fit"].degree,
+        degree=stage_params(
+            experiment.stage_defaults,
+            job.params,
+            pipeline_of(experiment.track_digest is not None),
+        )["fit"].degree,
         created_at=utcnow(),
     )
-    if job.kind == "run":
-        # a run that fits what an earlier one did makes the set its own and the newest: the
-        # experiment's newest run is what /models and /comparisons use, and its track's quality
-        # (other gates, same fit) is what admits the set to them
-        made = made.on_conflict_do_update(
-            index_elements=["experiment_id", "fit_digest"],
-            set_={
-                "job_id": job.id,
-                "reconstruction_digest": made.excluded.reconstruction_digest,
-                "created_at": made.excluded.created_at,
-            },
-        )
-    else:
-        made = made.on_conflict_do_nothing()
-    session.execute(made)
+    # one row per run, made once however often the job's last step is retried; a reproduce
+    # job only checks digests and enters no list
+    if job.kind != "run":
+        made = None
+    if made is not None:
+        session.execute(made.on_conflict_do_nothing(index_elements=["job_id"]))
     options_key = DEFAULT_OPTIONS_KEY
     for name in ("final.stl", "final.glb", "animated.glb", "rest.stl"):
         session.execute(
@@ -468,7 +469,7 @@ def _make_reference_outputs(ctx: RunnerContext, job_id: str) -> None:
             (run.id, name)
             for run in session.scalars(select(StageRun).where(StageRun.job_id == reference_id))
             if run.status == "succeeded"
-            for name in STAGES[run.name].deferred
+            for name in getattr(STAGES.get(run.name), "deferred", ())
             if name not in run.outputs
         ]
     for run_id, name in missing:
@@ -485,7 +486,8 @@ def _reproduction(session: Session, job: Job) -> dict[str, Any]:
         runs = session.scalars(select(StageRun).where(StageRun.job_id == reference.id))
         theirs = {r.name: r for r in runs}
     artifacts = []
-    for stage in PIPELINE:
+    experiment = session.get(Experiment, job.experiment_id)
+    for stage in pipeline_of(experiment.track_digest is not None):
         run = mine[stage.name]
         before = theirs.get(stage.name)
         for name in stage.outputs:

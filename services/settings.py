@@ -42,6 +42,10 @@ class Settings(BaseSettings):
         ``HELIXLAB_MAX_STAGE_S`` (3600): how long one stage of a job may run; past it the stage
         fails with that reason (checked whenever the stage reports progress: every frame
         while tracking).
+    blob_grace_s : float
+        ``HELIXLAB_BLOB_GRACE_S`` (3600): a stored blob no upload refers to (the videos of a
+        deleted experiment, or of a refused upload) is collected once it has not been written
+        for this long; a request that writes one is done with it well within that.
     rate_limit_per_s, rate_limit_burst : float, int
         ``HELIXLAB_RATE_LIMIT_PER_S`` (50) and ``HELIXLAB_RATE_LIMIT_BURST`` (500): each token's
         requests, as a token bucket of ``burst`` refilled at ``per_s``; past it, 429 with
@@ -74,6 +78,7 @@ class Settings(BaseSettings):
     max_stage_s: float = Field(default=3600.0, gt=0, allow_inf_nan=False)
     rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
     rate_limit_burst: int = Field(default=500, ge=1)
+    blob_grace_s: float = Field(default=3600.0, ge=0, allow_inf_nan=False)
 
     @field_validator("database_url", "redis_url", mode="before")
     @classmethod
