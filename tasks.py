@@ -1,7 +1,8 @@
 """The project's two commands, with nothing but Python 3.11+ needed to start them.
 
     python3 tasks.py run    set up, start the service (./data) and post the demo runs to it
-    python3 tasks.py test   set up with the test tools, then run the whole test suite
+    python3 tasks.py test   set up with the test tools, then run the whole test suite (on one
+                            pytest-xdist worker per core; pytest's own arguments may follow)
 
 Setting up makes a virtualenv in .venv and installs the project into it (again only when
 pyproject.toml changed); the tests also install the Khronos glTF validator with npm.
@@ -121,7 +122,19 @@ def test() -> int:
         sh("npm", "ci", "--prefix", "tools/gltf", "--no-audit", "--no-fund", "--loglevel=error")
     else:
         print("npm not found: the glTF validator tests will skip (and fail under CI)")
-    return subprocess.run([str(BIN / "python"), "-m", "pytest", *sys.argv[2:]], cwd=ROOT).returncode
+    return subprocess.run(
+        [str(BIN / "python"), "-m", "pytest", *_workers(sys.argv[2:]), *sys.argv[2:]], cwd=ROOT
+    ).returncode
+
+
+def _workers(args: list[str]) -> list[str]:
+    """pytest-xdist's options for one worker per core (at least two, at most four), unless the
+    caller chose them; tests/conftest.py says how the files are grouped over the workers."""
+    if any(a == "-n" or a.startswith(("-n", "--numprocesses", "--dist")) for a in args):
+        return []
+    if "-p" in args and "no:xdist" in args:
+        return []
+    return ["-n", str(max(2, min(4, os.cpu_count() or 2))), "--dist", "loadgroup"]
 
 
 if __name__ == "__main__":

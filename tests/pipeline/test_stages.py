@@ -4,8 +4,10 @@ A stage's cache key is its name, version, params and input digests — not its c
 change that alters what a stage writes for the same inputs, without bumping its version,
 would let the cache serve the old outputs beside the new ones as if they were the same.
 These tests run the whole job's stages, in order, on a short rendered run and compare every
-output's sha256 with ``golden_stages.json``. A difference under the recorded version fails;
-a bumped version asks for the table to be written again::
+output's sha256 with ``golden_stages.json``, which records each stage's cache key with them.
+Other bytes under the recorded cache key — the same version, params and inputs — are the
+fault the cache cannot see: bump the stage's version. A stage whose key changed (a bumped
+version, or other inputs from a stage before it) asks for the table to be written again::
 
     python -m tests.pipeline.test_stages --update
 
@@ -52,6 +54,7 @@ def stage_outputs(folder: Path, stages=None) -> dict[str, dict[str, str]]:
 
     ``stages`` replaces the job's stage list (a test hands in a changed stage).
     """
+    from pipeline.stages import VIDEO_INPUTS
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
     from services.stages import PIPELINE, stage_params
 
@@ -69,8 +72,15 @@ def stage_outputs(folder: Path, stages=None) -> dict[str, dict[str, str]]:
         if stage.deferred:  # made on first request, but the same bytes are owed
             outputs.update(stage.make(inputs, params[stage.name], stage.deferred))
         artifacts.update(outputs)
+        input_digests = {
+            name: hashlib.sha256(
+                Path(value).read_bytes() if name in VIDEO_INPUTS else value
+            ).hexdigest()
+            for name, value in inputs.items()
+        }
         digests[stage.name] = {
             "version": stage.version,
+            "cache_key": stage.cache_key(params[stage.name], input_digests),
             "outputs": {name: hashlib.sha256(data).hexdigest() for name, data in outputs.items()},
         }
     return digests
@@ -83,11 +93,13 @@ def differences(golden: Mapping, got: Mapping) -> list[str]:
         recorded = golden.get(name)
         if recorded is None:
             found.append(f"stage {name} is not in {GOLDEN.name}: write the table again")
-        elif recorded["version"] != stage["version"]:
-            found.append(
-                f"stage {name} is version {stage['version']}, the table has"
-                f" {recorded['version']}: write the table again"
+        elif recorded["cache_key"] != stage["cache_key"]:
+            why = (
+                f"is version {stage['version']}, the table has {recorded['version']}"
+                if recorded["version"] != stage["version"]
+                else "has other params or inputs than the table's"
             )
+            found.append(f"stage {name} {why}: write the table again")
         else:
             changed = sorted(
                 output
@@ -97,7 +109,7 @@ def differences(golden: Mapping, got: Mapping) -> list[str]:
             if changed:
                 found.append(
                     f"stage {name} version {stage['version']} now writes other bytes for"
-                    f" {', '.join(changed)}: bump its version"
+                    f" {', '.join(changed)} under the same cache key: bump its version"
                 )
     return found
 
@@ -146,7 +158,8 @@ def test_a_changed_output_without_a_version_bump_fails_and_a_bump_asks_for_the_t
     stages = (*before_fit, changed)
     found = differences(golden, stage_outputs(run, stages))
     assert found == [
-        f"stage fit version {FIT.version} now writes other bytes for fit.json: bump its version"
+        f"stage fit version {FIT.version} now writes other bytes for fit.json under the same"
+        " cache key: bump its version"
     ]
 
     bumped = dataclasses.replace(changed, version=FIT.version + 1)
@@ -155,6 +168,16 @@ def test_a_changed_output_without_a_version_bump_fails_and_a_bump_asks_for_the_t
     assert found == [
         f"stage fit is version {FIT.version + 1}, the table has {FIT.version}:"
         " write the table again"
+    ]
+
+
+def test_other_inputs_from_an_earlier_stage_ask_for_the_table_not_for_a_bump(golden):
+    from pipeline.stages import FIT
+
+    recorded = golden[FIT.name]
+    other = {**recorded, "cache_key": "0" * 64, "outputs": {"fit.json": "1" * 64}}
+    assert differences(golden, {FIT.name: other}) == [
+        "stage fit has other params or inputs than the table's: write the table again"
     ]
 
 
