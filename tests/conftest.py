@@ -16,6 +16,7 @@ import pytest
 SHARED_SERVICES = {"DATABASE_URL", "REDIS_URL", "postgres_database"}
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist's own, which reads the groups
 def pytest_collection_modifyitems(config, items):
     """One xdist group per test file, one for every file on the shared services."""
     for item in items:
