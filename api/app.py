@@ -428,7 +428,7 @@ def get_mesh(
     thickness_scale: Annotated[
         float | None,
         Query(
-            gt=0,
+            ge=0.01,
             le=100,
             allow_inf_nan=False,
             description="multiply the strip's thickness, for printing (default 1)",

@@ -55,7 +55,7 @@ class MeshOptions:
     links : int, optional
         Segments of the mesh; by default enough that the strip turns at most 2° per segment.
     thickness_scale : float
-        Factor on the strip's thickness (a 0.17 mm strip prints on few machines).
+        Factor on the strip's thickness (a 0.17 mm strip prints on few machines), 0.01 to 100.
     min_thickness_mm : float
         Floor on the scaled thickness.
     """
@@ -67,8 +67,10 @@ class MeshOptions:
     def __post_init__(self) -> None:
         if self.links is not None and (int(self.links) != self.links or self.links < 1):
             raise ValueError(f"links must be a positive whole number, got {self.links!r}")
-        if not (np.isfinite(self.thickness_scale) and self.thickness_scale > 0):
-            raise ValueError(f"thickness_scale must be positive, got {self.thickness_scale!r}")
+        # a strip thinned a hundredfold is already thinner than a printer's layer; below that
+        # the cross-section degenerates (5e-324 made a mesh of zero-area faces)
+        if not (np.isfinite(self.thickness_scale) and 0.01 <= self.thickness_scale <= 100):
+            raise ValueError(f"thickness_scale must be 0.01 to 100, got {self.thickness_scale!r}")
         if not (np.isfinite(self.min_thickness_mm) and self.min_thickness_mm >= 0):
             raise ValueError(f"min_thickness_mm must be >= 0, got {self.min_thickness_mm!r}")
 

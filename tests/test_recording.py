@@ -322,7 +322,8 @@ def test_videos_still_upload_and_a_recording_repost_is_idempotent(server, late_i
     assert server.wait(videos.json()["job_id"])["status"] == "succeeded"
 
     recording = ros2_recording(tmp_path / "run.mcap", messages(late_iso))
-    metadata = recording_metadata(late_iso)
+    # another run of what an earlier test posted: without replicate it would be its duplicate
+    metadata = json.dumps({**json.loads(recording_metadata(late_iso)), "replicate": True})
     headers = {"Idempotency-Key": "recording-1"}
     files = {"recording": ("run.mcap", recording.read_bytes()), "metadata": (None, metadata)}
     first = server.client.post("/experiments", files=files, headers=headers)

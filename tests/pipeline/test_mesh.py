@@ -94,7 +94,9 @@ def test_thickness_options_scale_the_volume():
     ("options", "message"),
     [
         ({"links": 0}, "links must be a positive whole number"),
-        ({"thickness_scale": 0.0}, "thickness_scale must be positive"),
+        ({"thickness_scale": 0.0}, "thickness_scale must be 0.01 to 100"),
+        # the fuzzer's 5e-324 made a mesh of zero-area faces, and a 500
+        ({"thickness_scale": 5e-324}, "thickness_scale must be 0.01 to 100"),
         ({"min_thickness_mm": -1.0}, "min_thickness_mm must be >= 0"),
     ],
 )
