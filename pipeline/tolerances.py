@@ -283,6 +283,12 @@ class Tolerances:
     # 1280×720); a shiny strip's highlight at the tip read as its colour covers 0.01–0.04,
     # or 0.61–0.76 where the highlight has the bench's colour
     silhouette_colour_sigma: float = 20.0
+    # the likeness is smoothed by a Gaussian of this σ, px at 640×480 (scaled with the frame:
+    # 3 px at 1280×720, 4.5 at 1920×1080), over H.264's chroma, sampled at half the
+    # resolution in blocks, that bleeds the bench's colour into the strip's outline: σ 1–2
+    # px at 1280×720 left the iso view 5–7 px RMS off, 3 gives 2.7–3.6 (the tip within
+    # 0.5–0.6 % of OD, from 6.6–10.9 % unsmoothed; 1920×1080: 1.0 % at 3 px, 0.47 at 4.5)
+    silhouette_blur_px: float = 2.0
     silhouette_min_share: float = 0.08
     silhouette_max_share: float = 0.6
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,

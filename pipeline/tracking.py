@@ -763,10 +763,17 @@ class MarkerlessTracker:
 
     def _levels(self, bgr: np.ndarray) -> np.ndarray:
         """What the surface is aligned on: the strip's likeness (:func:`_likeness`) once its
-        colour is known, else the levels (:func:`_levels`)."""
+        colour is known, smoothed by ``TOL.silhouette_blur_px`` (scaled with the frame), else
+        the levels (:func:`_levels`).
+
+        Unsmoothed, a likeness through H.264 (4:2:0: the colour at half the resolution, in
+        blocks) is ragged along the strip's outline where the colour of the bench beside it
+        bleeds in, and the alignment slid back along the strip (40–66 px RMS in the iso view
+        at 1280×720); smoothed over the chroma's blocks, 2.7–3.6 px."""
         if self._colour is None:
             return _levels(bgr)
-        return _likeness(bgr, self._colour)
+        sigma = self._scale * TOL.silhouette_blur_px
+        return cv2.GaussianBlur(_likeness(bgr, self._colour), (0, 0), sigma)
 
     def _first_surface(self, image: np.ndarray) -> _Surface:
         """The first frame's surface: the strip's silhouette where its colour, read at

@@ -5,7 +5,8 @@ tracker: ``helixlab synth --conditions …`` then ``helixlab track`` (the instal
 script), the triangulated tip against the renderer's truth. Targets: the 3D tip RMS within
 0.5 % of the outer diameter with a marker (a lead of the marker's colour in view too), 2 %
 markerless; at most 5 % of the frames lost. Short clips (2.5 s at 30 fps, 640×480, the 17 mm
-actuator at 1.5 V), each rendered once for the module; one 1280×720, 60 fps H.264 clip.
+actuator at 1.5 V), each rendered once for the module; one 1280×720, 60 fps H.264 clip for
+each method.
 """
 
 from __future__ import annotations
@@ -100,6 +101,15 @@ def test_marker_through_h264_at_720p60_with_everything_within_the_target(clips):
 def test_marker_through_h264_at_720p60_loses_at_most_5_percent(clips):
     folder, tracked = clips("marker", "all", *H264)
     _, lost = accuracy(folder, tracked)
+    assert lost <= MAX_LOST, f"{100 * lost:.1f} % of the frames lost"
+
+
+def test_markerless_through_h264_at_720p60_with_everything_within_the_target(clips):
+    # H.264's half-resolution chroma bleeds the bench's colour into the strip's silhouette:
+    # unsmoothed, its alignment slid back along the strip (6.6 % of OD)
+    folder, tracked = clips("markerless", "all", *H264)
+    rms, lost = accuracy(folder, tracked)
+    assert rms <= TARGET["markerless"], f"3D RMS {100 * rms:.2f} % of OD"
     assert lost <= MAX_LOST, f"{100 * lost:.1f} % of the frames lost"
 
 
