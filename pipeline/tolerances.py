@@ -287,7 +287,7 @@ class Tolerances:
     # 3 px at 1280×720, 4.5 at 1920×1080), over H.264's chroma, sampled at half the
     # resolution in blocks, that bleeds the bench's colour into the strip's outline: σ 1–2
     # px at 1280×720 left the iso view 5–7 px RMS off, 3 gives 2.7–3.6 (the tip within
-    # 0.5–0.6 % of OD, from 6.6–10.9 % unsmoothed; 1920×1080: 1.0 % at 3 px, 0.47 at 4.5)
+    # 0.5–0.6 % of OD, from 6.6–10.9 % unsmoothed; 1920×1080: 1.0 % unsmoothed, 0.47 at 4.5)
     silhouette_blur_px: float = 2.0
     silhouette_min_share: float = 0.08
     silhouette_max_share: float = 0.6
