@@ -284,11 +284,14 @@ class Tolerances:
     # or 0.61–0.76 where the highlight has the bench's colour
     silhouette_colour_sigma: float = 20.0
     # the likeness is smoothed by a Gaussian of this σ, px at 640×480 (scaled with the frame:
-    # 3 px at 1280×720, 4.5 at 1920×1080), over H.264's chroma, sampled at half the
-    # resolution in blocks, that bleeds the bench's colour into the strip's outline: σ 1–2
-    # px at 1280×720 left the iso view 5–7 px RMS off, 3 gives 2.7–3.6 (the tip within
-    # 0.5–0.6 % of OD, from 6.6–10.9 % unsmoothed; 1920×1080: 1.0 % unsmoothed, 0.47 at 4.5)
-    silhouette_blur_px: float = 2.0
+    # 2.25 px at 1280×720, 3.4 at 1920×1080), over H.264's chroma, sampled at half the
+    # resolution in blocks, that bleeds the bench's colour into the strip's outline. With
+    # all conditions through H.264 at 60 fps, the tip's 3D RMS, % of OD, unsmoothed / 1.5 /
+    # 2.0: 720p 17 mm seeds 0 and 1 6.6 / 0.59 / 0.53 and 10.9 / 0.81 / 0.61, 10.5 mm seed
+    # 2 3.6 / 1.04 / 1.26, 1080p 1.0 / 0.47 / 0.47; 640×480 (MPEG-4), each condition
+    # 0.27–0.45 unsmoothed, 0.39–0.50 at 1.5, 0.43–0.52 at 2.0: smoothing costs a little
+    # where nothing bleeds
+    silhouette_blur_px: float = 1.5
     silhouette_min_share: float = 0.08
     silhouette_max_share: float = 0.6
     # re-detection: template half-size, px, smallest normalised cross-correlation accepted,

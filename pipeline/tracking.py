@@ -769,7 +769,7 @@ class MarkerlessTracker:
         Unsmoothed, a likeness through H.264 (4:2:0: the colour at half the resolution, in
         blocks) is ragged along the strip's outline where the colour of the bench beside it
         bleeds in, and the alignment slid back along the strip (40–66 px RMS in the iso view
-        at 1280×720); smoothed over the chroma's blocks, 2.7–3.6 px."""
+        at 1280×720); smoothed over the chroma's blocks, 3–7 px."""
         if self._colour is None:
             return _levels(bgr)
         sigma = self._scale * TOL.silhouette_blur_px
