@@ -157,6 +157,23 @@ def synth(folder: Path, diameter: float, voltage: float = 1.5, *extra: str) -> P
     return folder
 
 
+@contextmanager
+def served_run(root: Path) -> Iterator[tuple[Server, Path, str, Path]]:
+    """A server with one finished 2 s run of the 17 mm actuator at 1.5 V in it:
+    (the server, the run's folder, its experiment id, ``root``)."""
+    run = synth(root / "run", 17.0, 1.5, "--duration-s", "2")
+    with serve(root / "data") as server:
+        posted = server.post_experiment(run)
+        assert posted.status_code == 202, posted.text
+        assert server.wait(posted.json()["job_id"])["status"] == "succeeded"
+        yield server, run, posted.json()["experiment_id"], root
+
+
+def metadata_of(run: Path) -> dict:
+    """A rendered run's metadata.json."""
+    return json.loads((run / "metadata.json").read_text())
+
+
 def truth(folder: Path) -> dict:
     return json.loads((folder / "truth.json").read_text())
 

@@ -23,22 +23,13 @@ import pytest
 
 from pipeline.calibration import cameras_from_metadata
 from tests.pipeline.test_calibration import anipose_toml
-from tests.service import API, helixlab, serve, synth
+from tests.service import API, helixlab, metadata_of, serve, served_run
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bounds")
-    run = synth(root / "run", 17.0, 1.5, "--duration-s", "2")
-    with serve(root / "data") as server:
-        posted = server.post_experiment(run)
-        assert posted.status_code == 202, posted.text
-        assert server.wait(posted.json()["job_id"])["status"] == "succeeded"
-        yield server, run, posted.json()["experiment_id"], root
-
-
-def metadata_of(run: Path) -> dict:
-    return json.loads((run / "metadata.json").read_text())
+    with served_run(tmp_path_factory.mktemp("bounds")) as served:
+        yield served
 
 
 def test_an_internal_error_leaves_the_keep_alive_connection_usable(service):

@@ -34,7 +34,7 @@ from services.blobs import BlobStore, InvalidDigest
 from services.metadata import parse_metadata
 from services.uploads import display_filename
 from tests.pipeline.test_calibration import anipose_toml
-from tests.service import API, serve, start_worker, synth
+from tests.service import API, metadata_of, serve, served_run, start_worker
 
 BOUNDARY = b"helixlab-hostile-boundary"
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,17 +56,8 @@ NUMBERS = ("NaN", "Infinity", "-Infinity", "1e999", "-1e999", "1" + "0" * 400)
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    root = tmp_path_factory.mktemp("hostile")
-    run = synth(root / "run", 17.0, 1.5, "--duration-s", "2")
-    with serve(root / "data") as server:
-        posted = server.post_experiment(run)
-        assert posted.status_code == 202, posted.text
-        assert server.wait(posted.json()["job_id"])["status"] == "succeeded"
-        yield server, run, posted.json()["experiment_id"], root
-
-
-def metadata_of(run: Path) -> dict:
-    return json.loads((run / "metadata.json").read_text())
+    with served_run(tmp_path_factory.mktemp("hostile")) as served:
+        yield served
 
 
 def multipart(parts: list[tuple[bytes, bytes]]) -> tuple[bytes, dict[str, str]]:
