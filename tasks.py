@@ -128,13 +128,13 @@ def test() -> int:
 
 
 def _workers(args: list[str]) -> list[str]:
-    """pytest-xdist's options for one worker per core (at least two, at most four), unless the
-    caller chose them; tests/conftest.py says how the files are grouped over the workers."""
+    """pytest-xdist's option for one worker per core (at least two, at most four), unless the
+    caller chose it; tests/conftest.py says how the files are handed to the workers."""
     if any(a == "-n" or a.startswith(("-n", "--numprocesses", "--dist")) for a in args):
         return []
     if "-p" in args and "no:xdist" in args:
         return []
-    return ["-n", str(max(2, min(4, os.cpu_count() or 2))), "--dist", "loadgroup"]
+    return ["-n", str(max(2, min(4, os.cpu_count() or 2)))]
 
 
 if __name__ == "__main__":

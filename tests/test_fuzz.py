@@ -98,10 +98,11 @@ def test_schemathesis_finds_no_5xx_and_no_undocumented_answer(service, tmp_path)
         "--max-examples",
         str(MAX_EXAMPLES),
         "--generation-deterministic",  # which keeps no example database either
+        # POST .../reproduce waits for its rerun by design, the figures and the record of both
+        # runs included (tens of seconds on a loaded machine); the checks are for a request
+        # that hangs, not for one that works
         "--request-timeout",
-        "30",
-        # POST .../reproduce waits for its rerun by design (seconds on a loaded machine); the
-        # check is for a request that hangs, not for one that works
+        "120",
         "--max-response-time",
         "120",
         "--workers",
