@@ -36,6 +36,13 @@ def delete_experiment(session: Session, experiment_id: str) -> list[str]:
     """
     experiment = get_experiment(session, experiment_id)
     jobs = select(Job.id).where(Job.experiment_id == experiment_id)
+    # first lock the rows that a worker's new stage, mesh or parameter set would refer to: a
+    # worker's insert under way is waited for (and then deleted below); a later one waits for
+    # this commit and then fails for want of its job (PostgreSQL; SQLite has one writer)
+    session.execute(
+        select(Experiment.id).where(Experiment.id == experiment_id).with_for_update()
+    )
+    session.execute(jobs.with_for_update())
     active = list(session.scalars(jobs.where(Job.status.in_(("queued", "running")))).all())
     if active:
         # the heartbeat of the worker that holds one finds its lease gone and stops the job
@@ -83,8 +90,11 @@ def _chunks(values: list[str], size: int = 500) -> Iterable[list[str]]:
 
 def collect_artifacts(session: Session) -> int:
     """Remove the artifacts no row refers to; how many."""
+    # the artifacts before the references: one a worker stores with its reference between
+    # the two reads is not yet listed, so it is not taken for unused
+    stored = list(session.scalars(select(Artifact.digest)))
     keep = _referenced_artifacts(session)
-    unused = [d for (d,) in session.execute(select(Artifact.digest)) if d not in keep]
+    unused = [d for d in stored if d not in keep]
     for chunk in _chunks(unused):
         session.execute(delete(Artifact).where(Artifact.digest.in_(chunk)))
     return len(unused)

@@ -239,6 +239,10 @@ def create_experiment(
         ):
             return (*_same_request(session, idempotency_key, request_digest), None)
         original = _duplicated(session, uploads, document)
+        if original is not None and idempotency_key is not None:
+            if original.idempotency_key == idempotency_key:
+                # the retry's twin committed between the check above and this one
+                return (*_same_request(session, idempotency_key, request_digest), None)
         if original is not None:
             first = session.scalar(
                 select(Job).where(Job.experiment_id == original.id).order_by(Job.created_at)

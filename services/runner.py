@@ -299,6 +299,9 @@ def _run_stage(
 ) -> dict[str, str]:
     inputs_used = {name: digests[name] for name in stage.inputs}
     with session_scope(ctx.sessions) as session:
+        owner = session.scalar(select(Job.lease_owner).where(Job.id == job_id))
+        if owner != ctx.worker_id:  # taken over, or cancelled or deleted with its experiment
+            raise LeaseLost("the job's lease was taken over")
         run = session.scalar(
             select(StageRun).where(StageRun.job_id == job_id, StageRun.name == stage.name)
         )
