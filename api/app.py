@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import re
 import time
-from typing import Annotated, Any
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
 import anyio
 from fastapi import APIRouter, Body, FastAPI, Header, Path, Query, Request
@@ -15,11 +15,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import Field
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
+from api.downloads import Download
 from api.errors import InternalErrors, shown_detail
 from api.foxglove import router as foxglove_router
 from api.limits import Limits
@@ -46,6 +48,7 @@ from api.schemas import (
     job_out,
 )
 from api.web import router as web_router
+from helixlab.names import run_prefix
 from pipeline.nesting import MAX_NESTING
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import deletion
@@ -62,6 +65,8 @@ V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: the width of the figures a run stores; another is drawn on request
+FIGURE_WIDTH = "double"
 FigureWidth = Annotated[
     str,
     Query(
@@ -95,6 +100,7 @@ Run = Annotated[
 ]
 #: the headers every result answer says its run and its bytes' digest in (docs/rest.md)
 RUN_HEADER, STAGE_HEADER, DIGEST_HEADER = "Helixlab-Run", "Helixlab-Stage", "Helixlab-Digest"
+Endpoint = TypeVar("Endpoint", bound=Callable[..., Any])
 
 
 Limit = Annotated[int, Query(ge=1, le=ex.MAX_PAGE, description="most items on a page")]
@@ -117,27 +123,57 @@ def _paged(request: Request, body: Any, next_cursor: str | None) -> JSONResponse
 
 
 def _made_by(found: ex.Result) -> dict[str, str]:
-    return {
-        RUN_HEADER: found.job_id,
-        STAGE_HEADER: found.stage,
-        DIGEST_HEADER: found.artifact.digest,
-    }
+    return {RUN_HEADER: found.job_id, STAGE_HEADER: found.stage, DIGEST_HEADER: found.digest}
 
 
-def _json(found: ex.Result) -> Response:
-    return Response(found.artifact.data, media_type="application/json", headers=_made_by(found))
-
-
-def _download(found: ex.Result, filename: str) -> Response:
-    """An artifact as a file to save (``filename`` is ours: a name or an id, never the user's)."""
-    return Response(
-        found.artifact.data,
-        media_type=found.artifact.media_type,
-        headers={"Content-Disposition": f'attachment; filename="{filename}"', **_made_by(found)},
+def _file(
+    session: Session,
+    experiment_id: str,
+    found: ex.Result,
+    name: str,
+    run: str | None,
+    *,
+    inline: bool = False,
+) -> Download:
+    """A result as a file named after its run, as ``helixlab get`` names it
+    (``17mm-1.5V-LABEL-final.stl``); an older run's (``?run=``) names that run too. Only a
+    URL that names its run answers the same bytes for ever: it alone is cached as immutable."""
+    experiment = ex.get_experiment(session, experiment_id)
+    prefix = run_prefix(
+        {
+            "experiment_id": experiment.id,
+            "label": experiment.label,
+            "voltage_v": experiment.voltage_v,
+            "outer_diameter_mm": experiment.metadata_doc["actuator"]["outer_diameter_mm"],
+        }
+    )
+    if run is not None:
+        prefix = f"{prefix}-run-{found.job_id[:8]}"
+    return Download(
+        found.path,
+        found.digest,
+        found.media_type,
+        f"{prefix}-{name}",
+        immutable=run is not None,
+        headers=_made_by(found),
+        inline=inline,
     )
 
 
 router = APIRouter(prefix=V1)
+
+
+def _file_route(path: str, **kwargs: Any) -> Callable[[Endpoint], Endpoint]:
+    """``router.get`` for a route that answers with a file, and the same endpoint for
+    ``HEAD`` (FastAPI routes only the methods it is given); the OpenAPI document lists GET,
+    which implies HEAD."""
+
+    def register(endpoint: Endpoint) -> Endpoint:
+        router.get(path, **kwargs)(endpoint)
+        router.add_api_route(path, endpoint, methods=["HEAD"], include_in_schema=False, **kwargs)
+        return endpoint
+
+    return register
 
 
 @router.get(
@@ -353,11 +389,13 @@ def delete_experiment(
         deletion.delete_experiment(session, experiment_id)
     with session_scope(services.sessions) as session:
         deletion.collect_artifacts(session)
+    # the artifacts' rows are gone for good before their blobs are
+    with session_scope(services.sessions) as session:
         deletion.collect_blobs(session, services.blobs, services.settings.blob_grace_s)
     return Response(status_code=204)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/track",
     tags=["results"],
     responses={200: {"model": TrackOut, "content": {"text/csv": {}}}, **READ_ONE},
@@ -372,11 +410,12 @@ def get_track(
     """The 3D tip track (docs/rest.md shape); ``?format=csv`` for the CSV of ``helixlab track``."""
     if format == "csv":
         found = ex.run_result(session, experiment_id, "track.csv", run)
-        return Response(found.artifact.data, media_type="text/csv", headers=_made_by(found))
-    return _json(ex.run_result(session, experiment_id, "track.json", run))
+        return _file(session, experiment_id, found, "track.csv", run)
+    found = ex.run_result(session, experiment_id, "track.json", run)
+    return _file(session, experiment_id, found, "track.json", run, inline=True)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/fit",
     tags=["results"],
     responses={200: {"model": FitOut}, **READ_ONE},
@@ -385,10 +424,11 @@ def get_fit(
     experiment_id: ExperimentId, session: SessionDep, _token: ReadToken, run: Run = None
 ) -> Response:
     """The quintic parameter set (docs/model.md)."""
-    return _json(ex.run_result(session, experiment_id, "fit.json", run))
+    found = ex.run_result(session, experiment_id, "fit.json", run)
+    return _file(session, experiment_id, found, "fit.json", run, inline=True)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/reconstruction",
     tags=["results"],
     responses={200: {"model": ReconstructionOut}, **READ_ONE},
@@ -397,10 +437,11 @@ def get_reconstruction(
     experiment_id: ExperimentId, session: SessionDep, _token: ReadToken, run: Run = None
 ) -> Response:
     """Per-frame helix parameters (docs/model.md)."""
-    return _json(ex.run_result(session, experiment_id, "reconstruction.json", run))
+    found = ex.run_result(session, experiment_id, "reconstruction.json", run)
+    return _file(session, experiment_id, found, "reconstruction.json", run, inline=True)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/meshes/{name}",
     tags=["results"],
     response_class=Response,
@@ -416,6 +457,7 @@ def get_mesh(
         ),
     ],
     session: SessionDep,
+    services: ServicesDep,
     _token: ReadToken,
     time_s: Annotated[
         float | None,
@@ -442,22 +484,17 @@ def get_mesh(
 ) -> Response:
     """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
     experiment = ex.get_experiment(session, experiment_id)
-    artifact = ex.mesh(
-        session,
-        experiment,
-        name,
-        {
-            "time_s": time_s,
-            "links": links,
-            "thickness_scale": thickness_scale,
-            "min_thickness_mm": min_thickness_mm,
-        },
-        run,
-    )
-    return _download(artifact, name)
+    options = {
+        "time_s": time_s,
+        "links": links,
+        "thickness_scale": thickness_scale,
+        "min_thickness_mm": min_thickness_mm,
+    }
+    found = ex.mesh(session, experiment, name, options, services.variants, run)
+    return _file(session, experiment_id, found, name, run)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/record.mcap",
     tags=["results"],
     response_class=Response,
@@ -471,11 +508,11 @@ def get_record(
     run: Run = None,
 ) -> Response:
     """The whole run as MCAP for Foxglove: images, tracks, 3D tip, fit, the helix as a scene."""
-    artifact = ex.run_result(session, experiment_id, RECORD_NAME, run, services.runner)
-    return _download(artifact, f"{experiment_id}.mcap")
+    found = ex.run_result(session, experiment_id, RECORD_NAME, run, services.runner)
+    return _file(session, experiment_id, found, RECORD_NAME, run)
 
 
-@router.get(
+@_file_route(
     "/experiments/{experiment_id}/figures/{name}",
     tags=["results"],
     response_class=Response,
@@ -490,17 +527,20 @@ def get_figure(
     session: SessionDep,
     services: ServicesDep,
     _token: ReadToken,
-    width: FigureWidth = "double",
+    width: FigureWidth = FIGURE_WIDTH,
     run: Run = None,
 ) -> Response:
     """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``, for a journal's
     single or double column."""
     if name not in FIGURE_FILES:
         raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
-    data, job_id = experiment_figure(session, experiment_id, name, width, run, services.runner)
-    digest = hashlib.sha256(data).hexdigest()
-    headers = {RUN_HEADER: job_id, STAGE_HEADER: "export", DIGEST_HEADER: digest}
-    return Response(data, media_type=media_type(name), headers=headers)
+    found = experiment_figure(
+        session, experiment_id, name, services.variants, width, run, services.runner
+    )
+    if width != FIGURE_WIDTH:
+        stem, fmt = name.rsplit(".", 1)
+        name = f"{stem}-{width}.{fmt}"
+    return _file(session, experiment_id, found, name, run, inline=True)
 
 
 @router.get(
@@ -738,7 +778,7 @@ def get_comparison_figure(
     outer_diameter_mm: Diameters = [],  # noqa: B006 (FastAPI's idiom)
     voltage_v: Voltages = [],  # noqa: B006
     include_failed: IncludeFailed = False,
-    width: FigureWidth = "double",
+    width: FigureWidth = FIGURE_WIDTH,
 ) -> Response:
     """The groups side by side: tip displacement against time (diameters by colour, voltages
     by line style), final displacement against voltage with 95 % intervals, the final shapes;

@@ -17,7 +17,7 @@ from services.settings import Settings
 def create_from_env() -> FastAPI:
     """Migrate, connect, and (``HELIXLAB_EMBEDDED_WORKER``) run a worker in this process."""
     settings = Settings()
-    migrate(settings.resolved_database_url)
+    migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     app = create_app(services)
     if settings.embedded_worker:

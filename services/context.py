@@ -15,6 +15,7 @@ from services.db import make_engine, session_factory
 from services.queue import Queue, make_huey
 from services.runner import RunnerContext
 from services.settings import Settings
+from services.variants import VariantCache
 
 
 @dataclass
@@ -25,13 +26,15 @@ class Services:
     blobs: BlobStore
     queue: Queue
     runner: RunnerContext
+    #: mesh variants and figures at another width, made on request (``services.variants``)
+    variants: VariantCache
 
 
 def build(settings: Settings) -> Services:
     """Connect to what the settings name (the schema must be migrated already)."""
     engine = make_engine(settings.resolved_database_url)
-    sessions = session_factory(engine)
     blobs = BlobStore(settings.resolved_blob_dir)
+    sessions = session_factory(engine, blobs)
     runner = RunnerContext(
         sessions=sessions,
         blobs=blobs,
@@ -42,4 +45,5 @@ def build(settings: Settings) -> Services:
         max_stage_s=settings.max_stage_s,
     )
     queue = Queue(make_huey(settings), runner)
-    return Services(settings, engine, sessions, blobs, queue, runner)
+    variants = VariantCache(blobs.root / "variants", settings.variant_cache_bytes)
+    return Services(settings, engine, sessions, blobs, queue, runner, variants)

@@ -9,6 +9,8 @@ from pathlib import Path
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.blobs import BlobStore
+
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 
 
@@ -36,8 +38,11 @@ def make_engine(url: str) -> Engine:
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
 
 
-def session_factory(engine: Engine) -> sessionmaker[Session]:
-    return sessionmaker(engine, expire_on_commit=False)
+def session_factory(engine: Engine, blobs: BlobStore | None = None) -> sessionmaker[Session]:
+    """Sessions on ``engine`` whose artifacts' bytes are in ``blobs`` (``services.artifacts``)."""
+    return sessionmaker(
+        engine, expire_on_commit=False, info={"blobs": blobs} if blobs is not None else None
+    )
 
 
 @contextmanager
@@ -55,17 +60,22 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
         session.close()
 
 
-def alembic_config(url: str):  # -> alembic.config.Config
+def alembic_config(url: str, blob_dir: Path | None = None):  # -> alembic.config.Config
+    """The migrations of the database at ``url``; those that move artifacts' bytes (0005)
+    use the blob store at ``blob_dir`` (unset: the environment's, ``services.settings``)."""
     from alembic.config import Config
 
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
     config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    if blob_dir is not None:
+        config.set_main_option("blob_dir", str(blob_dir).replace("%", "%%"))
     return config
 
 
-def migrate(url: str) -> None:
-    """Bring the database at ``url`` to the newest schema (alembic ``upgrade head``)."""
+def migrate(url: str, blob_dir: Path | None = None) -> None:
+    """Bring the database at ``url`` to the newest schema (alembic ``upgrade head``), with
+    its artifacts' blobs at ``blob_dir``."""
     from alembic import command
 
-    command.upgrade(alembic_config(url), "head")
+    command.upgrade(alembic_config(url, blob_dir), "head")

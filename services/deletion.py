@@ -3,9 +3,11 @@
 An experiment goes with its jobs, stage runs, parameter sets and meshes. Its outputs are
 content-addressed artifacts that other experiments' runs may share (a cache hit reuses them),
 and its videos are blobs another upload may share: both are removed only when no row refers
-to them. A blob no upload refers to — a deleted experiment's video, or one a refused upload
-left — is removed once it has not been written for a grace period, so that a request still
-between writing a blob and recording its upload keeps it.
+to them. An artifact's bytes are a blob too (``services.artifacts``). A blob no upload and no
+artifact refers to — a deleted experiment's video or result, one a refused upload left, one a
+crash left between writing an artifact's blob and committing its row — is removed once it
+has not been written for a grace period, so that a request or a job still between writing a
+blob and committing its row keeps it (writing a stored blob again starts its grace over).
 """
 
 from __future__ import annotations
@@ -101,9 +103,11 @@ def collect_artifacts(session: Session) -> int:
 
 
 def collect_blobs(session: Session, blobs: BlobStore, grace_s: float) -> int:
-    """Remove the stored blobs no upload refers to and nothing wrote for ``grace_s``; how
-    many."""
+    """Remove the stored blobs no upload or artifact refers to and nothing wrote for
+    ``grace_s``; how many. Call it after the removal of the rows has committed: a blob goes
+    only once no committed row can want it."""
     keep = set(session.scalars(select(Upload.digest)))
+    keep.update(session.scalars(select(Artifact.digest)))
     cutoff = time.time() - grace_s
     removed = 0
     for digest, written in blobs.stored():

@@ -11,6 +11,7 @@ from collections import Counter, OrderedDict, defaultdict
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -28,9 +29,11 @@ from pipeline.stages import (
     TRIANGULATE,
     ExportParams,
     StageFailed,
+    media_type,
     mesh_files,
     params_from_dict,
 )
+from services.artifacts import artifact_bytes, artifact_path, store_artifact
 from services.blobs import BlobStore
 from services.metadata import (
     ExperimentMetadata,
@@ -45,13 +48,12 @@ from services.models import (
     Calibration,
     Experiment,
     Job,
-    Mesh,
     ParameterSet,
     StageRun,
     Upload,
 )
 from services.recording import RecordingError, split_recording
-from services.runner import RunnerContext, deferred_output, store_artifact, utcnow
+from services.runner import RunnerContext, deferred_output, utcnow
 from services.stages import (
     IMPORT,
     IMPORTED_PIPELINE,
@@ -64,6 +66,7 @@ from services.stages import (
 )
 from services.tracks import TrackError, import_track
 from services.uploads import UploadedFile
+from services.variants import VariantCache
 from services.video import VideoError, check_start
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
@@ -509,11 +512,26 @@ def list_experiments(
 
 @dataclass(frozen=True)
 class Result:
-    """A stored output of one run: its bytes, the run (``job_id``) and the stage that made it."""
+    """A stored output of one run: its file, the sha256 and media type of its bytes, the run
+    (``job_id``) and the stage that made it."""
 
-    artifact: Artifact
+    path: Path
+    digest: str
+    media_type: str
     job_id: str
     stage: str
+
+    @classmethod
+    def of(cls, session: Session, digest: str, job_id: str, stage: str) -> Result:
+        """The artifact ``digest`` (its file in the blob store) as a result of ``job_id``."""
+        artifact = session.get(Artifact, digest)
+        if artifact is None:
+            raise RuntimeError(f"artifact {digest} of run {job_id} is missing")
+        return cls(artifact_path(session, digest), digest, artifact.media_type, job_id, stage)
+
+    def read(self) -> bytes:
+        """The bytes, read whole."""
+        return self.path.read_bytes()
 
 
 def run_of(session: Session, experiment_id: str, run: str | None = None) -> Job:
@@ -555,7 +573,7 @@ def run_result(
     job = run_of(session, experiment_id, run)
     for stage_run in stage_runs(session, job.id):
         if name in stage_run.outputs:
-            return Result(session.get(Artifact, stage_run.outputs[name]), job.id, stage_run.name)
+            return Result.of(session, stage_run.outputs[name], job.id, stage_run.name)
         stage = STAGES.get(stage_run.name)  # an imported track's import stage defers nothing
         if stage is not None and name in stage.deferred and stage_run.status == "succeeded":
             if ctx is None:
@@ -564,19 +582,8 @@ def run_result(
                 digest = deferred_output(ctx, stage_run.id, name)
             except StageFailed as e:  # the run's documents or videos cannot make it
                 raise Invalid(str(e)) from None
-            return Result(session.get(Artifact, digest), job.id, stage_run.name)
+            return Result.of(session, digest, job.id, stage_run.name)
     raise NotFound(f"experiment {experiment_id} has no {name}")
-
-
-def result(
-    session: Session,
-    experiment_id: str,
-    name: str,
-    run: str | None = None,
-    ctx: RunnerContext | None = None,
-) -> Artifact:
-    """The artifact ``name`` of the experiment's newest succeeded run (or of ``run``)."""
-    return run_result(session, experiment_id, name, run, ctx).artifact
 
 
 def mesh(
@@ -584,13 +591,15 @@ def mesh(
     experiment: Experiment,
     name: str,
     options: Mapping[str, Any],
+    variants: VariantCache,
     run: str | None = None,
 ) -> Result:
     """A mesh file of the run, for export options other than the run's if asked.
 
     The options not given are the run's own export params (a run at ``thickness_scale: 4``
-    stays that thick when only ``min_thickness_mm`` is asked for); the variant is cached by
-    every option it was made with.
+    stays that thick when only ``min_thickness_mm`` is asked for). A variant is a file of
+    ``variants``, by the digest of the reconstruction, the export stage's version and every
+    option it was made with: evicted, it is made again, the same bytes.
     """
     if name not in MESH_NAMES:
         raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
@@ -606,50 +615,34 @@ def mesh(
         params = params_from_dict(ExportParams, {**made_with, **given}, "query")
     except ValueError as e:
         raise Invalid(str(e)) from None
-    key = hashlib.sha256(
-        canonical_json(
-            {
-                "actuator": params.actuator,
-                "links": params.links,
-                "thickness_scale": params.thickness_scale,
-                "min_thickness_mm": params.min_thickness_mm,
-                "time_s": params.time_s,
-            }
-        )
-    ).hexdigest()
-    digest = reconstruction.artifact.digest
-    cached = session.scalar(
-        select(Mesh).where(
-            Mesh.experiment_id == experiment.id,
-            Mesh.reconstruction_digest == digest,
-            Mesh.name == name,
-            Mesh.options_key == key,
-        )
+    key = variant_key(
+        "meshes",
+        reconstruction=reconstruction.digest,
+        vertices=REQUEST_MESH_VERTICES,
+        actuator=params.actuator,
+        links=params.links,
+        thickness_scale=params.thickness_scale,
+        min_thickness_mm=params.min_thickness_mm,
+        time_s=params.time_s,
     )
-    if cached is not None:
-        return Result(
-            session.get(Artifact, cached.artifact_digest), reconstruction.job_id, "export"
-        )
-    try:
-        files = mesh_files(reconstruction.artifact.data, params, REQUEST_MESH_VERTICES)
-    except MeshBudgetError as e:
-        raise Invalid(f"query: {e}") from None
-    for file_name, data in files.items():
-        made = store_artifact(session, file_name, data)
-        session.execute(
-            _insert(session)(Mesh)
-            .values(
-                experiment_id=experiment.id,
-                reconstruction_digest=digest,
-                name=file_name,
-                options_key=key,
-                artifact_digest=made,
-            )
-            .on_conflict_do_nothing()
-        )
-    session.flush()
-    artifact = session.get(Artifact, hashlib.sha256(files[name]).hexdigest())
-    return Result(artifact, reconstruction.job_id, "export")
+
+    def make() -> dict[str, bytes]:
+        try:
+            return mesh_files(reconstruction.read(), params, REQUEST_MESH_VERTICES)
+        except MeshBudgetError as e:
+            raise Invalid(f"query: {e}") from None
+
+    made = variants.get_or_make(key, make)[name]
+    return Result(
+        variants.path(made), made.digest, media_type(name), reconstruction.job_id, "export"
+    )
+
+
+def variant_key(kind: str, **inputs: Any) -> str:
+    """The key in a ``VariantCache`` of a file of ``kind`` made from ``inputs`` (digests and
+    params) by the export stage's version of the code."""
+    made_by = {"kind": kind, "export_version": STAGES["export"].version, **inputs}
+    return hashlib.sha256(canonical_json(made_by)).hexdigest()
 
 
 def runs(session: Session, experiment_id: str) -> list[dict[str, Any]]:
@@ -748,7 +741,7 @@ def _latest_parameter_sets(
 
 
 def _document(session: Session, digest: str) -> dict[str, Any]:
-    return json.loads(session.get(Artifact, digest).data)
+    return json.loads(artifact_bytes(session, digest))
 
 
 Value = TypeVar("Value")

@@ -10,16 +10,20 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from pipeline import figures
+from pipeline.stages import media_type
 from services.experiments import (
     Invalid,
     NotFound,
+    Result,
     _document,
     comparison_selection,
     comparisons,
-    result,
     run_of,
+    run_result,
+    variant_key,
 )
 from services.runner import RunnerContext
+from services.variants import VariantCache
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2
@@ -51,30 +55,41 @@ def experiment_figure(
     session: Session,
     experiment_id: str,
     file_name: str,
+    variants: VariantCache,
     width: str = figures.DEFAULT_WIDTH,
     run: str | None = None,
     ctx: RunnerContext | None = None,
-) -> tuple[bytes, str]:
+) -> Result:
     """A figure of the experiment's newest run, or of ``run`` (``trajectory.png`` …) at a
-    column ``width``, and the run's id.
+    column ``width``.
 
     The default width is the export stage's deferred output, drawn on its first request and
     stored (``ctx``, ``services.runner.deferred_output``); another is drawn from the run's
-    documents whenever asked (a second or two: a figure is not worth a cache of its own).
+    documents and kept in ``variants`` by their digests and the width.
     """
     job_id = run_of(session, experiment_id, run).id
     if width == figures.DEFAULT_WIDTH:
-        return result(session, experiment_id, file_name, job_id, ctx).data, job_id
-    name, fmt = file_name.rsplit(".", 1)
+        return run_result(session, experiment_id, file_name, job_id, ctx)
     documents = {
-        key: json.loads(result(session, experiment_id, f"{key}.json", job_id).data)
+        key: run_result(session, experiment_id, f"{key}.json", job_id)
         for key in ("track", "fit", "reconstruction")
     }
-    try:
-        drawn = figures.experiment_figures(**documents, formats=(fmt,), width=width, names=(name,))
-    except ValueError as e:
-        raise Invalid(str(e)) from None
-    return drawn[file_name], job_id
+    key = variant_key(
+        "figure", name=file_name, width=width, **{k: d.digest for k, d in documents.items()}
+    )
+    name, fmt = file_name.rsplit(".", 1)
+
+    def draw() -> dict[str, bytes]:
+        drawn_from = {k: json.loads(d.read()) for k, d in documents.items()}
+        try:
+            return figures.experiment_figures(
+                **drawn_from, formats=(fmt,), width=width, names=(name,)
+            )
+        except ValueError as e:
+            raise Invalid(str(e)) from None
+
+    made = variants.get_or_make(key, draw)[file_name]
+    return Result(variants.path(made), made.digest, media_type(file_name), job_id, "export")
 
 
 def comparison_figure_bytes(

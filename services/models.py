@@ -13,7 +13,6 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Integer,
-    LargeBinary,
     MetaData,
     String,
     Text,
@@ -193,14 +192,14 @@ class StageRun(Base):
 
 
 class Artifact(Base):
-    """A stage output by content (sha256 of its bytes): parameter sets, tracks, meshes."""
+    """A stage output by content (sha256 of its bytes): parameter sets, tracks, meshes. The
+    bytes are the blob of that digest in the blob store (``services.artifacts``)."""
 
     __tablename__ = "artifacts"
 
     digest: Mapped[str] = mapped_column(DIGEST, primary_key=True)
     media_type: Mapped[str] = mapped_column(String(100))
     size: Mapped[int] = mapped_column(BigInteger)
-    data: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class ParameterSet(Base):

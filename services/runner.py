@@ -23,7 +23,8 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
-from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type, params_from_dict
+from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, params_from_dict
+from services.artifacts import artifact_bytes, store_artifact
 from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
@@ -79,18 +80,6 @@ class RunnerContext:
     #: how long one stage may run, s (HELIXLAB_MAX_STAGE_S): past it the stage fails, saying so,
     #: the next time it reports progress
     max_stage_s: float = 3600.0
-
-
-def store_artifact(session: Session, name: str, data: bytes) -> str:
-    """Insert the artifact unless its digest is there already; its digest."""
-    import hashlib
-
-    digest = hashlib.sha256(data).hexdigest()
-    values = {"digest": digest, "media_type": media_type(name), "size": len(data), "data": data}
-    dialect = session.get_bind().dialect.name
-    insert = pg_insert if dialect == "postgresql" else sqlite_insert
-    session.execute(insert(Artifact).values(**values).on_conflict_do_nothing())
-    return digest
 
 
 def claim(ctx: RunnerContext, job_id: str) -> bool:
@@ -194,10 +183,9 @@ def _inputs(
         if name in VIDEO_INPUTS:
             values[name] = blobs.path(digests[name])
         else:
-            artifact = session.get(Artifact, digests[name])
-            if artifact is None:
+            if session.get(Artifact, digests[name]) is None:
                 raise RuntimeError(f"artifact {name} ({digests[name]}) is missing")
-            values[name] = artifact.data
+            values[name] = artifact_bytes(session, digests[name])
     return values
 
 

@@ -30,7 +30,7 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 def run_migrate(args: argparse.Namespace) -> None:
     settings = _settings(args)
-    migrate(settings.resolved_database_url)
+    migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     print("database schema is up to date")
 
 
@@ -38,7 +38,7 @@ def run_token(args: argparse.Namespace) -> None:
     from services.context import build
 
     settings = _settings(args)
-    migrate(settings.resolved_database_url)
+    migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     with session_scope(services.sessions) as session:
         secret = create_token(session, args.scope, args.name or "")
@@ -51,7 +51,7 @@ def run_serve(args: argparse.Namespace) -> None:
     from services.context import build
 
     settings = _settings(args)
-    migrate(settings.resolved_database_url)
+    migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     with session_scope(services.sessions) as session:
         first = not has_tokens(session)
@@ -79,7 +79,7 @@ def run_worker(args: argparse.Namespace) -> None:
     from services.queue import Worker
 
     settings = _settings(args)
-    migrate(settings.resolved_database_url)
+    migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     print(f"helixlab worker {services.runner.worker_id} taking jobs", flush=True)
     Worker(

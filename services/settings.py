@@ -46,6 +46,11 @@ class Settings(BaseSettings):
         ``HELIXLAB_BLOB_GRACE_S`` (3600): a stored blob no upload refers to (the videos of a
         deleted experiment, or of a refused upload) is collected once it has not been written
         for this long; a request that writes one is done with it well within that.
+    variant_cache_bytes : int
+        ``HELIXLAB_VARIANT_CACHE_BYTES`` (256 MiB): the files made on request from a run's
+        results — meshes for other export options, figures at another width — kept under
+        ``blob_dir/variants`` by the digests they were made from; past it the least recently
+        used are dropped (and made again, the same bytes, when asked for).
     rate_limit_per_s, rate_limit_burst : float, int
         ``HELIXLAB_RATE_LIMIT_PER_S`` (50) and ``HELIXLAB_RATE_LIMIT_BURST`` (500): each token's
         requests, as a token bucket of ``burst`` refilled at ``per_s``; past it, 429 with
@@ -79,6 +84,7 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
     rate_limit_burst: int = Field(default=500, ge=1)
     blob_grace_s: float = Field(default=3600.0, ge=0, allow_inf_nan=False)
+    variant_cache_bytes: int = Field(default=256 * 1024**2, ge=0)
 
     @field_validator("database_url", "redis_url", mode="before")
     @classmethod

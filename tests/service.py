@@ -158,11 +158,12 @@ def synth(folder: Path, diameter: float, voltage: float = 1.5, *extra: str) -> P
 
 
 @contextmanager
-def served_run(root: Path) -> Iterator[tuple[Server, Path, str, Path]]:
-    """A server with one finished 2 s run of the 17 mm actuator at 1.5 V in it:
-    (the server, the run's folder, its experiment id, ``root``)."""
+def served_run(root: Path, **settings: str) -> Iterator[tuple[Server, Path, str, Path]]:
+    """A server (with ``settings``, environment variables) with one finished 2 s run of the
+    17 mm actuator at 1.5 V in it: (the server, the run's folder, its experiment id,
+    ``root``)."""
     run = synth(root / "run", 17.0, 1.5, "--duration-s", "2")
-    with serve(root / "data") as server:
+    with serve(root / "data", **settings) as server:
         posted = server.post_experiment(run)
         assert posted.status_code == 202, posted.text
         assert server.wait(posted.json()["job_id"])["status"] == "succeeded"

@@ -4,6 +4,7 @@ its naming convention gives."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterator
@@ -17,6 +18,8 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import CheckConstraint, Connection, ForeignKeyConstraint, UniqueConstraint, inspect
 from sqlalchemy import text as sql
 
+from pipeline.stages import media_type
+from services.blobs import BlobStore
 from services.db import alembic_config, make_engine, migrate
 from services.models import Base
 from tests.service import postgres_database
@@ -245,7 +248,8 @@ def test_0004_gives_every_succeeded_run_its_parameter_set_and_downgrades(fresh_u
         before = schema(connection)
         _rows_before_0004(connection)
         connection.commit()
-    migrate(fresh_url)
+    # not head: 0005 moves artifacts' bytes to the blob store, and these are not sha256
+    command.upgrade(config, "0004")
     with connected(fresh_url) as connection:
         rows = connection.execute(
             sql("SELECT job_id, fit_digest, degree FROM parameter_sets ORDER BY job_id")
@@ -266,3 +270,77 @@ def test_0004_gives_every_succeeded_run_its_parameter_set_and_downgrades(fresh_u
         experiments = connection.execute(sql("SELECT id FROM experiments")).scalars().all()
         kept = connection.execute(sql("SELECT job_id FROM parameter_sets")).scalars().all()
     assert experiments == ["e"] and kept == ["j2"]
+
+
+#: artifacts as 0004 held them: bytes in the row (an empty one and a binary one among them)
+ARTIFACT_BYTES = {
+    "fit.json": b'{"degree": 5}',
+    "final.stl": bytes(range(256)) * 40,
+    "empty.csv": b"",
+}
+
+
+def _artifacts_before_0005(connection: Connection) -> dict[str, bytes]:
+    """Insert ``ARTIFACT_BYTES`` as artifact rows; their digests and bytes."""
+    stored = {}
+    for name, data in ARTIFACT_BYTES.items():
+        digest = hashlib.sha256(data).hexdigest()
+        connection.execute(
+            sql(
+                "INSERT INTO artifacts (digest, media_type, size, data) "
+                "VALUES (:digest, :media_type, :size, :data)"
+            ),
+            {"digest": digest, "media_type": media_type(name), "size": len(data), "data": data},
+        )
+        stored[digest] = data
+    return stored
+
+
+def test_0005_moves_artifacts_into_the_blob_store_and_downgrades(fresh_url: str, tmp_path) -> None:
+    from alembic import command
+
+    store = BlobStore(tmp_path / "blobs")
+    config = alembic_config(fresh_url, store.root)
+    command.upgrade(config, "0004")
+    with connected(fresh_url) as connection:
+        before = schema(connection)
+        stored = _artifacts_before_0005(connection)
+        connection.commit()
+    migrate(fresh_url, store.root)
+    with connected(fresh_url) as connection:
+        columns = {c["name"] for c in inspect(connection).get_columns("artifacts")}
+        rows = connection.execute(sql("SELECT digest, size FROM artifacts")).all()
+        assert differences(connection) == []
+    assert columns == {"digest", "media_type", "size"}
+    assert {d: s for d, s in rows} == {d: len(b) for d, b in stored.items()}
+    for digest, data in stored.items():
+        assert store.path(digest).read_bytes() == data
+
+    command.downgrade(config, "0004")
+    with connected(fresh_url) as connection:
+        assert schema(connection) == before
+        back = connection.execute(sql("SELECT digest, data FROM artifacts")).all()
+    assert {d: bytes(b) for d, b in back} == stored
+
+
+def test_0005_refuses_a_row_whose_bytes_are_not_its_digest(fresh_url: str, tmp_path) -> None:
+    from alembic import command
+
+    config = alembic_config(fresh_url, tmp_path / "blobs")
+    command.upgrade(config, "0004")
+    wrong = "0" * 64
+    with connected(fresh_url) as connection:
+        connection.execute(
+            sql(
+                "INSERT INTO artifacts (digest, media_type, size, data) "
+                "VALUES (:digest, 'application/json', 2, :data)"
+            ),
+            {"digest": wrong, "data": b"{}"},
+        )
+        connection.commit()
+    with pytest.raises(RuntimeError, match=f"artifact {wrong}: its bytes do not hash"):
+        command.upgrade(config, "0005")
+    with connected(fresh_url) as connection:
+        # the migration's transaction rolled back: the bytes are still in the row
+        assert MigrationContext.configure(connection).get_current_heads() == ("0004",)
+        assert bytes(connection.execute(sql("SELECT data FROM artifacts")).scalar_one()) == b"{}"

@@ -1,0 +1,69 @@
+"""Artifacts' bytes: files in the blob store, named by their sha256; a row holds only the
+digest, the size and the media type.
+
+A session finds the store in its ``info`` (``services.db.session_factory`` puts it there), so
+that whatever reads a row can read its bytes without being handed the store through every
+call in between. The blob is written before its row is inserted: a committed row always has
+its file, and a crash between the two leaves a blob no row refers to, which
+``services.deletion.collect_blobs`` removes after its grace period.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from pipeline.stages import media_type
+from services.blobs import BlobStore
+from services.models import Artifact
+
+#: the key of a session's ``info`` that holds its blob store
+BLOBS = "blobs"
+
+
+def blob_store(session: Session) -> BlobStore:
+    """The blob store the session's artifacts live in.
+
+    Raises
+    ------
+    RuntimeError
+        When the session was made by a factory that names no store.
+    """
+    blobs = session.info.get(BLOBS)
+    if blobs is None:
+        raise RuntimeError(
+            "the session names no blob store: make it with session_factory(…, blobs)"
+        )
+    return blobs
+
+
+def store_artifact(session: Session, name: str, data: bytes) -> str:
+    """Store ``data`` as the artifact ``name`` (its media type follows the name) unless its
+    digest is stored already; its digest. The file is durable before the row is inserted."""
+    info = blob_store(session).put_bytes(data)
+    values = {"digest": info.digest, "media_type": media_type(name), "size": info.size}
+    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+    session.execute(insert(Artifact).values(**values).on_conflict_do_nothing())
+    return info.digest
+
+
+def artifact_path(session: Session, digest: str) -> Path:
+    """The file of the artifact ``digest``.
+
+    Raises
+    ------
+    RuntimeError
+        When the row's file is missing: the store lost it (a committed row always had one).
+    """
+    path = blob_store(session).path(digest)
+    if not path.is_file():
+        raise RuntimeError(f"artifact {digest} has no file in the blob store")
+    return path
+
+
+def artifact_bytes(session: Session, digest: str) -> bytes:
+    """The bytes of the artifact ``digest``, read whole (documents and the stages' inputs)."""
+    return artifact_path(session, digest).read_bytes()
