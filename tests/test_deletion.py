@@ -47,9 +47,12 @@ BACKENDS = [
 ]
 
 
-def blob(store: Path, data: bytes) -> Path:
-    digest = hashlib.sha256(data).hexdigest()
+def stored(store: Path, digest: str) -> Path:
     return store / "sha256" / digest[:2] / digest[2:]
+
+
+def blob(store: Path, data: bytes) -> Path:
+    return stored(store, hashlib.sha256(data).hexdigest())
 
 
 def relabelled(folder: Path, label: str) -> str:
@@ -115,8 +118,16 @@ def test_delete_removes_an_experiment_everywhere_and_collects_what_only_it_used(
             response = server.client.get(f"/experiments/{b['experiment_id']}/{path}")
             assert response.status_code == 200, path
 
+        # its results are blobs too (the record and figures made by the GETs above among them)
+        runs = server.client.get(f"/experiments/{b['experiment_id']}/runs").json()
+        results = {d for run in runs for d in run["outputs"].values()}
+        assert len(results) > 10
+        assert all(stored(store, d).is_file() for d in results)
+
         assert server.client.delete(f"/experiments/{b['experiment_id']}").status_code == 204
         assert not any(blob(store, v).exists() for v in videos)
+        # collected with their rows (no grace here), not left behind for ever
+        assert not any(stored(store, d).exists() for d in results)
         assert server.client.get("/experiments").json() == []
         assert server.client.get("/comparisons").json()["comparisons"] == []
         assert server.client.get("/comparisons/figure.png").status_code == 404
