@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import re
 import time
@@ -156,6 +157,23 @@ def _file(
         f"{prefix}-{name}",
         immutable=run is not None,
         headers=_made_by(found),
+        inline=inline,
+    )
+
+
+def _drawn(services: Services, data: bytes, filename: str, *, inline: bool = False) -> Download:
+    """Bytes drawn for this request from many runs (a comparison) as a download like the
+    others: kept in the variant cache by their own digest, revalidated (the next run changes
+    them)."""
+    key = ex.variant_key("drawn", digest=hashlib.sha256(data).hexdigest())
+    made = services.variants.get_or_make(key, lambda: {filename: data})[filename]
+    return Download(
+        services.variants.path(made),
+        made.digest,
+        media_type(filename),
+        filename,
+        immutable=False,
+        headers={DIGEST_HEADER: made.digest},
         inline=inline,
     )
 
@@ -737,7 +755,7 @@ Diameters = Annotated[list[Finite], Query(description="repeat for each diameter,
 Voltages = Annotated[list[Finite], Query(description="repeat for each voltage, V; absent: all")]
 
 
-@router.get(
+@_file_route(
     "/comparisons",
     tags=["models"],
     responses={
@@ -747,6 +765,7 @@ Voltages = Annotated[list[Finite], Query(description="repeat for each voltage, V
 )
 def get_comparisons(
     session: SessionDep,
+    services: ServicesDep,
     _token: ReadToken,
     outer_diameter_mm: Diameters = [],  # noqa: B006 (FastAPI's idiom)
     voltage_v: Voltages = [],  # noqa: B006
@@ -761,11 +780,11 @@ def get_comparisons(
     if format == "csv":
         out = io.StringIO()
         csv.writer(out).writerows(ex.comparison_csv_rows(found))
-        return Response(out.getvalue(), media_type="text/csv")
+        return _drawn(services, out.getvalue().encode(), "comparisons.csv")
     return JSONResponse(found)
 
 
-@router.get(
+@_file_route(
     "/comparisons/figure.{fmt}",
     tags=["models"],
     response_class=Response,
@@ -773,6 +792,7 @@ def get_comparisons(
 )
 def get_comparison_figure(
     session: SessionDep,
+    services: ServicesDep,
     _token: ReadToken,
     fmt: Annotated[str, Path(pattern="^(png|svg)$", description="png or svg")],
     outer_diameter_mm: Diameters = [],  # noqa: B006 (FastAPI's idiom)
@@ -786,7 +806,7 @@ def get_comparison_figure(
     data = comparison_figure_bytes(
         session, outer_diameter_mm, fmt, include_failed, width, voltage_v
     )
-    return Response(data, media_type=media_type(f"figure.{fmt}"))
+    return _drawn(services, data, f"comparisons-{width}.{fmt}", inline=True)
 
 
 _PATH_PARAMETER = re.compile(r"\\\{[^/]+?\\\}")  # a {name} of a path template, re.escape'd

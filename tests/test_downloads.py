@@ -122,6 +122,29 @@ def test_a_url_naming_its_run_is_immutable_and_names_the_run(service):
         assert latest.headers["etag"] == got.headers["etag"]
 
 
+@pytest.mark.parametrize(
+    "route, name",
+    [
+        ("comparisons?format=csv", 'attachment; filename="comparisons.csv"'),
+        ("comparisons/figure.svg", 'inline; filename="comparisons-double.svg"'),
+    ],
+)
+def test_comparisons_download_like_a_runs_files(service, route, name):
+    server, _, _, _ = service
+    got = server.client.get(f"/{route}")
+    assert got.status_code == 200, got.text
+    digest = hashlib.sha256(got.content).hexdigest()
+    assert got.headers["etag"] == f'"{digest}"' and got.headers["helixlab-digest"] == digest
+    assert got.headers["content-disposition"] == name
+    # drawn from the runs there are now: the next run changes it
+    assert got.headers["cache-control"] == "private, no-cache"
+    assert server.client.head(f"/{route}").headers["etag"] == got.headers["etag"]
+    cached = server.client.get(f"/{route}", headers={"If-None-Match": got.headers["etag"]})
+    assert cached.status_code == 304
+    part = server.client.get(f"/{route}", headers={"Range": "bytes=1-4"})
+    assert part.status_code == 206 and part.content == got.content[1:5]
+
+
 def _cached_bytes(root: Path) -> int:
     files = (root / "data" / "blobs" / "variants" / "sha256").rglob("*")
     return sum(f.stat().st_size for f in files if f.is_file())
