@@ -122,9 +122,26 @@ def test() -> int:
         sh("npm", "ci", "--prefix", "tools/gltf", "--no-audit", "--no-fund", "--loglevel=error")
     else:
         print("npm not found: the glTF validator tests will skip (and fail under CI)")
-    return subprocess.run(
-        [str(BIN / "python"), "-m", "pytest", *_workers(sys.argv[2:]), *sys.argv[2:]], cwd=ROOT
-    ).returncode
+    args = sys.argv[2:]
+    if any(not a.startswith("-") and (ROOT / a.split("::")[0]).exists() for a in args):
+        return _pytest(*_workers(args), *args)  # the tests the caller named, as they are
+    # the fault tests restart the shared PostgreSQL and Redis, so they run alone, after the
+    # rest has run on the workers
+    first = _pytest(*_workers(args), f"--ignore={FAULT_TESTS}", *args)
+    then = _pytest("-p", "no:xdist", FAULT_TESTS, *args)
+    selected = "-k" in args or "-m" in args  # a selection may leave one part without tests
+    codes = [c for c in (first, then) if not (selected and c == NO_TESTS)] or [NO_TESTS]
+    return next((c for c in codes if c != 0), 0)
+
+
+#: the tests that stop and start the shared services (tests/test_faults.py says why)
+FAULT_TESTS = "tests/test_faults.py"
+#: pytest's exit status when it collected no tests
+NO_TESTS = 5
+
+
+def _pytest(*args: str) -> int:
+    return subprocess.run([str(BIN / "python"), "-m", "pytest", *args], cwd=ROOT).returncode
 
 
 def _workers(args: list[str]) -> list[str]:

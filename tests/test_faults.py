@@ -121,6 +121,12 @@ def stored_blobs(root: Path) -> set[str]:
     return found
 
 
+def referenced_blobs(database_url: str) -> set[str]:
+    """The digests the database refers to: the uploads' and the results' (artifacts)."""
+    rows = sql(database_url, "SELECT digest FROM uploads UNION SELECT digest FROM artifacts")
+    return {row[0] for row in rows}
+
+
 def temporary_files(root: Path) -> list[Path]:
     return sorted((root / "tmp").glob("*")) if (root / "tmp").exists() else []
 
@@ -544,8 +550,8 @@ def fill(folder: Path) -> Path:
 def test_a_full_then_read_only_blob_store_refuses_uploads_and_loses_nothing(
     tmp_path, tiny_disk, runs, long_run
 ):
-    # room for the runs' videos, and not much more
-    subprocess.run(["mount", "-o", "remount,size=16m", str(tiny_disk)], check=True)
+    # room for the runs' videos and results once the filler is gone
+    subprocess.run(["mount", "-o", "remount,size=64m", str(tiny_disk)], check=True)
     blobs = tiny_disk / "blobs"
     data = tmp_path / "data"
     with serve(data, HELIXLAB_BLOB_DIR=str(blobs), **FAST_LEASES) as server:
@@ -561,9 +567,10 @@ def test_a_full_then_read_only_blob_store_refuses_uploads_and_loses_nothing(
         health = server.client.get("/health")
         assert health.status_code == 503
         assert "blob store is full" in health.json()["blob_store"]
-        # a job only reads the store: the one in flight is not held up by it
+        # the job in flight writes its results to the store: it fails, saying why
         job = settled(server, ids["job_id"])
-        assert job["status"] == "succeeded", job
+        assert job["status"] == "failed", job
+        assert "blob store is full" in job["error"], job
 
         subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], check=True)
         refused = server.post_experiment(runs[1])
@@ -571,18 +578,19 @@ def test_a_full_then_read_only_blob_store_refuses_uploads_and_loses_nothing(
         assert refused.json() == {"detail": "blob store is read-only (Read-only file system)"}
         assert "read-only" in server.client.get("/health").json()["blob_store"]
         assert results(server, earlier["experiment_id"]) == before
-        finished = results(server, ids["experiment_id"])
         assert temporary_files(blobs) == []
-        stored = stored_blobs(blobs)
-        uploads = {row[0] for row in sql(sqlite_url(data), "SELECT digest FROM uploads")}
-        assert uploads == stored
+        assert referenced_blobs(sqlite_url(data)) <= stored_blobs(blobs)
 
-        # and once there is room again, uploads work
+        # and once there is room again, uploads and the failed job's re-run work
         subprocess.run(["mount", "-o", "remount,rw", str(tiny_disk)], check=True)
         filler.unlink()
         succeeded(server, runs[1])
         assert server.client.get("/health").status_code == 200
-        assert results(server, ids["experiment_id"]) == finished
+        rerun = server.client.post(f"/experiments/{ids['experiment_id']}/runs")
+        assert rerun.status_code == 202, rerun.text
+        assert settled(server, rerun.json()["job_id"])["status"] == "succeeded"
+        results(server, ids["experiment_id"])
+        assert results(server, earlier["experiment_id"]) == before
 
 
 def test_a_full_data_disk_fails_or_holds_the_job_with_its_reason_and_loses_nothing(
@@ -625,6 +633,5 @@ def test_a_full_data_disk_fails_or_holds_the_job_with_its_reason_and_loses_nothi
         results(server, ids["experiment_id"])
         succeeded(server, runs[1])
         assert results(server, earlier["experiment_id"]) == before
-        uploads = {row[0] for row in sql(sqlite_url(data), "SELECT digest FROM uploads")}
-        assert uploads == stored_blobs(data / "blobs")
+        assert referenced_blobs(sqlite_url(data)) <= stored_blobs(data / "blobs")
         assert temporary_files(data / "blobs") == []

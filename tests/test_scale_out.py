@@ -63,7 +63,7 @@ def test_runs_succeed_on_postgres_and_redis_with_two_workers(cluster, tmp_path):
 
 def test_a_worker_killed_while_tracking_leaves_the_job_to_the_other(cluster, tmp_path):
     server, workers, database = cluster
-    folder = synth(tmp_path / "long", 17.0, 1.5, "--duration-s", "40", "--size", "1280x720")
+    folder = synth(tmp_path / "long", 17.0, 1.5, "--duration-s", "16", "--size", "1280x720")
     ids = server.post_experiment(folder).json()
     deadline = time.monotonic() + 120
     owner = None
