@@ -7,7 +7,7 @@ import hashlib
 import io
 import re
 import time
-from typing import Annotated, Any
+from typing import Annotated
 
 import anyio
 from fastapi import APIRouter, Body, FastAPI, Header, Path, Query, Request
@@ -43,7 +43,9 @@ from api.schemas import (
     TrackOut,
     errors,
     experiment_out,
+    experiments_json,
     job_out,
+    json_bytes,
 )
 from api.web import router as web_router
 from pipeline.nesting import MAX_NESTING
@@ -107,13 +109,13 @@ Cursor = Annotated[
 ]
 
 
-def _paged(request: Request, body: Any, next_cursor: str | None) -> JSONResponse:
-    """``body`` with the next page's URL in a ``Link: <…>; rel="next"`` header."""
+def _paged(request: Request, body: bytes, next_cursor: str | None) -> Response:
+    """``body`` (JSON) with the next page's URL in a ``Link: <…>; rel="next"`` header."""
     headers = {}
     if next_cursor is not None:
         url = request.url.include_query_params(cursor=next_cursor)
         headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
-    return JSONResponse(body, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 def _made_by(found: ex.Result) -> dict[str, str]:
@@ -314,13 +316,11 @@ def get_experiments(
     label: Annotated[str | None, Query(max_length=500, description="only this label")] = None,
     limit: Limit = 100,
     cursor: Cursor = None,
-) -> JSONResponse:
+) -> Response:
     """Experiments, newest first, filtered by diameter, voltage or label; a page at a time
     (the next page's URL in the ``Link`` header)."""
     page = ex.list_experiments(session, outer_diameter_mm, voltage_v, label, limit, cursor)
-    qualities = ex.experiment_qualities(session, [e.id for e in page.items])
-    body = [experiment_out(session, e, qualities[e.id]) for e in page.items]
-    return _paged(request, body, page.next_cursor)
+    return _paged(request, experiments_json(session, page.items), page.next_cursor)
 
 
 @router.get(
@@ -331,9 +331,7 @@ def get_experiments(
 )
 def get_experiment(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
-    experiment = ex.get_experiment(session, experiment_id)
-    quality = ex.experiment_qualities(session, [experiment.id])[experiment.id]
-    return experiment_out(session, experiment, quality)
+    return experiment_out(session, ex.get_experiment(session, experiment_id))
 
 
 @router.delete(
@@ -652,13 +650,18 @@ def get_models(
     ] = "compact",
     limit: Limit = 100,
     cursor: Cursor = None,
-) -> JSONResponse:
+) -> Response:
     """Fitted parameter sets of a diameter, one per experiment (its newest succeeded run's),
     by voltage and paged; without ``outer_diameter_mm``, the diameters."""
-    body, following = ex.models(
-        session, outer_diameter_mm, voltage_v, include_failed, detail, limit, cursor
-    )
-    return _paged(request, body, following)
+
+    def make() -> tuple[bytes, str | None]:
+        body, following = ex.models(
+            session, outer_diameter_mm, voltage_v, include_failed, detail, limit, cursor
+        )
+        return json_bytes(body), following
+
+    asked = ("models", outer_diameter_mm, voltage_v, include_failed, detail, limit, cursor)
+    return _paged(request, *ex.per_version(session, asked, make))
 
 
 @router.get(
@@ -717,12 +720,18 @@ def get_comparisons(
     displacement, height, rotation, t90 and fit RMSE, those normalised by the diameter, mean
     coefficients over runs of one degree; per diameter its voltage response; the runs left
     out with their reasons."""
-    found = ex.comparisons(session, outer_diameter_mm, include_failed, voltage_v)
-    if format == "csv":
-        out = io.StringIO()
-        csv.writer(out).writerows(ex.comparison_csv_rows(found))
-        return Response(out.getvalue(), media_type="text/csv")
-    return JSONResponse(found)
+
+    def make() -> bytes:
+        found = ex.comparisons(session, outer_diameter_mm, include_failed, voltage_v)
+        if format == "csv":
+            out = io.StringIO()
+            csv.writer(out).writerows(ex.comparison_csv_rows(found))
+            return out.getvalue().encode("utf-8")
+        return json_bytes(found)
+
+    asked = ("comparisons", tuple(outer_diameter_mm), tuple(voltage_v), include_failed, format)
+    body = ex.per_version(session, asked, make)
+    return Response(body, media_type="text/csv" if format == "csv" else "application/json")
 
 
 @router.get(

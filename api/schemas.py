@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import math
+import re
+import secrets
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 from pydantic_core import PydanticCustomError
 from sqlalchemy.orm import Session
 
@@ -202,13 +205,19 @@ def job_out(session: Session, job: Job) -> dict[str, Any]:
     ).model_dump(mode="json")
 
 
-def experiment_out(
-    session: Session, experiment: Experiment, quality: dict[str, Any] | None
-) -> dict[str, Any]:
-    """The experiment as ``GET /experiments`` shows it, with its newest succeeded run's
-    ``quality`` (:func:`services.experiments.experiment_qualities`)."""
-    latest = ex.latest_job(session, experiment.id)
-    current = ex.latest_job(session, experiment.id, succeeded=True)
+def json_bytes(body: Any) -> bytes:
+    """``body`` as the API's JSON answers write it (Starlette's ``JSONResponse``)."""
+    return json.dumps(
+        body, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")
+    ).encode("utf-8")
+
+
+_TIME = TypeAdapter(datetime)
+
+
+def _experiment_body(experiment: Experiment, state: ex.ExperimentState) -> dict[str, Any]:
+    """:class:`ExperimentOut`'s fields in its order, as ``model_dump(mode="json")`` gives
+    them, made without validating the metadata document again."""
     base = f"{V1}/experiments/{experiment.id}"
     links = {
         "self": base,
@@ -221,23 +230,100 @@ def experiment_out(
         "record": f"{base}/record.mcap",
         **{f"figure {name}": f"{base}/figures/{name}" for name in FIGURE_FILES},
     }
-    if latest is not None:
-        links["job"] = f"{V1}/jobs/{latest.id}"
-    return ExperimentOut(
-        experiment_id=experiment.id,
-        label=experiment.label,
-        status=latest.status if latest else "none",
-        outer_diameter_mm=experiment.metadata_doc["actuator"]["outer_diameter_mm"],
-        voltage_v=experiment.voltage_v,
-        metadata=experiment.metadata_doc,
-        base_frame=experiment.base_frame,
-        created_at=experiment.created_at,
-        latest_job_id=latest.id if latest else None,
-        results_job_id=current.id if current else None,
-        imported=experiment.track_digest is not None,
-        quality=quality,
-        links=links,
-    ).model_dump(mode="json")
+    if state.latest_job_id is not None:
+        links["job"] = f"{V1}/jobs/{state.latest_job_id}"
+    return {
+        "experiment_id": experiment.id,
+        "label": experiment.label,
+        "status": state.status,
+        "outer_diameter_mm": float(experiment.metadata_doc["actuator"]["outer_diameter_mm"]),
+        "voltage_v": float(experiment.voltage_v),
+        "metadata": experiment.metadata_doc,
+        "base_frame": experiment.base_frame,
+        "created_at": _TIME.dump_python(_as_utc(experiment.created_at), mode="json"),
+        "latest_job_id": state.latest_job_id,
+        "results_job_id": state.results_job_id,
+        "imported": experiment.track_digest is not None,
+        # run_qualities' {"passed", "reasons"}: RunQuality's fields, in its order
+        "quality": state.quality,
+        "links": links,
+    }
+
+
+def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
+    """The experiment as ``GET /experiments/{id}`` shows it."""
+    state = ex.experiment_states(session, [experiment.id])[experiment.id]
+    return _experiment_body(experiment, state)
+
+
+class _Template:
+    """An experiment's JSON with a hole for each part :class:`ExperimentState` holds: the
+    rest never changes, so it is encoded once and kept (a page of 100 is joined, not
+    encoded, on each listing)."""
+
+    #: what no document can hold: a marker string made in this process
+    _MARK = f"\x00{secrets.token_hex(8)}"
+    _HOLES = ("status", "latest_job_id", "results_job_id", "quality")
+    _SPLIT = re.compile(
+        rb',"'
+        + re.escape(json_bytes(_MARK)[1:-1])
+        + rb'job":null|"'
+        + re.escape(json_bytes(_MARK)[1:-1])
+        + rb'(\w+)"'
+    )
+
+    def __init__(self, experiment: Experiment) -> None:
+        holes = ex.ExperimentState(**{name: self._MARK + name for name in self._HOLES})
+        body = _experiment_body(experiment, holes)
+        links = body["links"]
+        del links["job"]
+        links[self._MARK + "job"] = None
+        parts = self._SPLIT.split(json_bytes(body))
+        # text, hole, text, hole, …: a hole is its name, or None for the link to the job
+        self.texts = parts[::2]
+        self.holes = [(h or b"job").decode() for h in parts[1::2]]
+        # the last one rendered: most listings find an experiment as the one before did
+        self._last: tuple[tuple[str | None, str, str | None], bytes] | None = None
+
+    def render(self, state: ex.ExperimentState) -> bytes:
+        # the verdict is the results run's, which never changes: these three say it all
+        key = (state.latest_job_id, state.status, state.results_job_id)
+        last = self._last
+        if last is not None and last[0] == key:
+            return last[1]
+        rendered = self._fill(state)
+        self._last = (key, rendered)
+        return rendered
+
+    def _fill(self, state: ex.ExperimentState) -> bytes:
+        values = {
+            "status": json_bytes(state.status),
+            "latest_job_id": json_bytes(state.latest_job_id),
+            "results_job_id": json_bytes(state.results_job_id),
+            "quality": json_bytes(state.quality),
+            "job": b""
+            if state.latest_job_id is None
+            else b',"job":' + json_bytes(f"{V1}/jobs/{state.latest_job_id}"),
+        }
+        out = [self.texts[0]]
+        for hole, text in zip(self.holes, self.texts[1:], strict=True):
+            out += (values[hole], text)
+        return b"".join(out)
+
+
+#: each listed experiment's template, by id: an experiment's row never changes
+_TEMPLATES: ex.LruCache[_Template] = ex.LruCache(10_000)
+
+
+def experiments_json(session: Session, experiment_ids: list[str]) -> bytes:
+    """The JSON array of these experiments as ``GET /experiments`` lists them: two queries
+    (their jobs, their verdicts not known yet) and one more for the rows not seen before."""
+    states = ex.experiment_states(session, experiment_ids)
+    templates = {i: t for i in experiment_ids if (t := _TEMPLATES.lookup(i)) is not None}
+    unseen = [i for i in experiment_ids if i not in templates]
+    for i, experiment in ex.experiments_by_id(session, unseen).items():
+        templates[i] = _TEMPLATES.store(i, _Template(experiment))
+    return b"[" + b",".join(templates[i].render(states[i]) for i in experiment_ids) + b"]"
 
 
 # -- documents the results routes return as stored (canonical bytes, documented here) --------

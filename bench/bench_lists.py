@@ -1,39 +1,41 @@
 """The lists and the science at 1,000 experiments, under 32 concurrent clients (issue 11).
 
-    .venv/bin/python bench/bench_lists.py [--experiments 1000]
+    .venv/bin/python bench/bench_lists.py [--experiments 1000] [--postgres]
 
 One ``helixlab serve`` (API and its embedded worker, SQLite, SQLite queue) on a free loopback
-port with a temporary data folder, as the end-to-end tests start it. The database is filled
-with imported tip tracks (``POST /experiments`` with ``track``): six synthetic tracks, one per
-paper diameter (8.5, 10.5, 17 mm) and voltage (1.0, 1.5 V), each run once for real and then
-posted again with other labels until the database holds ``--experiments`` experiments (every
-stage of those is a cache hit, so the jobs are quick). Then 32 threads, each with its own
-httpx client, make 20 requests each of ``GET /models?outer_diameter_mm=17`` (compact, the
-first page of 100), ``GET /comparisons`` and ``GET /experiments`` (the first page of 100),
-against ``GET /health`` under the same load in the same run: requests/s, p50/p99 latency and
-the ratio of throughputs. Target (issue 11): each ≥ 0.5 × /health's rate. Two rounds; the
-better one of each route is printed.
+port with a temporary data folder, as the end-to-end tests start it; with ``--postgres``, on a
+database of its own made on ``DATABASE_URL``'s server (dropped at the end) instead of SQLite.
+The database is filled with imported tip tracks (``POST /experiments`` with ``track``): six
+synthetic tracks, one per paper diameter (8.5, 10.5, 17 mm) and voltage (1.0, 1.5 V), each run
+once for real and then posted again with other labels until the database holds
+``--experiments`` experiments (every stage of those is a cache hit, so the jobs are quick).
+Then 32 threads, each with its own httpx client, make 20 requests each of ``GET
+/models?outer_diameter_mm=17`` (compact, the first page of 100), ``GET /comparisons`` and ``GET
+/experiments`` (the first page of 100), against ``GET /health`` under the same load in the same
+run: requests/s, p50/p99 latency and the ratio of throughputs (``bench/load.py``). Target
+(issue 11): each ≥ 0.5 × /health's rate. Two rounds; the better one of each route is printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 # tests/ is not an installed package: the servers are started as the end-to-end tests do
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_service import hammer, percentile
+from load import under_load
 
 from services.files import format_tip_csv
-from tests.service import Server, serve
+from tests.service import Server, postgres_database, serve
 from tests.test_imported_tracks import metadata, track_of
 
-ROUNDS = 2
 ROUTES = (
     ("GET /health", "/health", {}),
     ("GET /models?outer_diameter_mm=17", "/models", {"outer_diameter_mm": 17}),
@@ -75,48 +77,47 @@ def fill(server: Server, count: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--experiments", type=int, default=1000, help="experiments to hold")
-    count = parser.parse_args().experiments
-    with tempfile.TemporaryDirectory(prefix="helixlab-bench-") as scratch:
+    parser.add_argument(
+        "--postgres",
+        action="store_true",
+        help="on a database of its own on DATABASE_URL's PostgreSQL server instead of SQLite",
+    )
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="helixlab-bench-") as scratch, ExitStack() as stack:
         data = Path(scratch) / "data"
         data.mkdir()
+        settings = {}
+        if args.postgres:
+            if not os.environ.get("DATABASE_URL"):
+                sys.exit("bench_lists: --postgres needs DATABASE_URL (postgresql+psycopg://...)")
+            settings["DATABASE_URL"] = stack.enter_context(
+                postgres_database(os.environ["DATABASE_URL"])
+            )
         # one token posts and reads it all: past the default per-token limits, which are not
         # what this measures
-        with serve(
-            data,
-            HELIXLAB_RATE_LIMIT_PER_S="100000",
-            HELIXLAB_RATE_LIMIT_BURST="100000",
-            HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN="100000",
-        ) as server:
-            print(f"helixlab serve on {server.url}, data folder {data} (SQLite, SQLite queue)")
-            fill(server, count)
-            models = server.client.get("/models", params={"outer_diameter_mm": 17})
-            comparisons = server.client.get("/comparisons").json()["comparisons"]
-            listed = server.client.get("/experiments")
-            print(
-                f"  {count} experiments: /comparisons has {len(comparisons)} groups of n = "
-                f"{sorted({c['n'] for c in comparisons})}; /models?outer_diameter_mm=17 is "
-                f"{len(models.content) / 1e3:.0f} kB for {len(models.json()['models'])} "
-                f"models (next page: {'link' in models.headers}); /experiments' first page "
-                f"{len(listed.content) / 1e3:.0f} kB"
+        server = stack.enter_context(
+            serve(
+                data,
+                HELIXLAB_RATE_LIMIT_PER_S="100000",
+                HELIXLAB_RATE_LIMIT_BURST="100000",
+                HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN="100000",
+                **settings,
             )
-            best: dict[str, tuple[float, list[float], int]] = {}
-            for _ in range(ROUNDS):
-                for name, path, params in ROUTES:
-                    seconds, latencies, errors = hammer(server.url, server.token, path, params)
-                    rate = len(latencies) / seconds
-                    if name not in best or rate > best[name][0]:
-                        best[name] = (rate, latencies, errors)
-            baseline = best[ROUTES[0][0]][0]
-            for name, _, _ in ROUTES:
-                rate, latencies, errors = best[name]
-                ratio = rate / baseline
-                verdict = "baseline, same run" if name == ROUTES[0][0] else f"ratio {ratio:.2f}"
-                print(
-                    f"  {name:34s} {rate:7.1f} requests/s, p50 "
-                    f"{percentile(latencies, 50) * 1e3:7.1f} ms, p99 "
-                    f"{percentile(latencies, 99) * 1e3:7.1f} ms, {errors} not 200  ({verdict})"
-                )
-            print(json.dumps({n: round(best[n][0] / baseline, 3) for n, _, _ in ROUTES}))
+        )
+        database = "PostgreSQL" if args.postgres else "SQLite"
+        print(f"helixlab serve on {server.url}, data folder {data} ({database}, SQLite queue)")
+        fill(server, args.experiments)
+        models = server.client.get("/models", params={"outer_diameter_mm": 17})
+        comparisons = server.client.get("/comparisons").json()["comparisons"]
+        listed = server.client.get("/experiments")
+        print(
+            f"  {args.experiments} experiments: /comparisons has {len(comparisons)} groups of "
+            f"n = {sorted({c['n'] for c in comparisons})}; /models?outer_diameter_mm=17 is "
+            f"{len(models.content) / 1e3:.0f} kB for {len(models.json()['models'])} "
+            f"models (next page: {'link' in models.headers}); /experiments' first page "
+            f"{len(listed.content) / 1e3:.0f} kB"
+        )
+        print(json.dumps(under_load(server.url, server.token, ROUTES)))
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,8 @@ import httpx
 # tests/ is not an installed package: the servers are started as the end-to-end tests do
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import load
+
 from services.video import read_frames
 from tests.service import API, Server, serve, synth
 
@@ -54,7 +55,6 @@ POLL_S = 0.05
 JOB_SEEDS = (0, 1, 2)
 EXPERIMENTS = 100
 POSTING_BUDGET_S = 300.0
-CLIENTS, REQUESTS_EACH, ROUNDS = 32, 20, 2
 ROUTES = (
     ("GET /health", "/health", {}),
     ("GET /models?outer_diameter_mm=17", "/models", {"outer_diameter_mm": 17}),
@@ -231,46 +231,11 @@ def fill(server: Server, run: Path, have: int) -> int:
     return have + len(jobs)
 
 
-def hammer(url: str, token: str, path: str, params: dict) -> tuple[float, list[float], int]:
-    """``CLIENTS`` threads, ``REQUESTS_EACH`` requests each: wall time, latencies, non-200s."""
-    barrier = threading.Barrier(CLIENTS + 1)
-    latencies: list[float] = []
-    errors = [0]
-    lock = threading.Lock()
-    headers = {"Authorization": f"Bearer {token}"}
-
-    def client() -> None:
-        mine, bad = [], 0
-        with httpx.Client(base_url=url + API, headers=headers, timeout=120) as c:
-            c.get("/health")  # connected before the clock starts
-            barrier.wait()
-            for _ in range(REQUESTS_EACH):
-                start = time.perf_counter()
-                response = c.get(path, params=params)
-                mine.append(time.perf_counter() - start)
-                bad += response.status_code != 200
-        with lock:
-            latencies.extend(mine)
-            errors[0] += bad
-
-    threads = [threading.Thread(target=client) for _ in range(CLIENTS)]
-    for t in threads:
-        t.start()
-    barrier.wait()
-    start = time.perf_counter()
-    for t in threads:
-        t.join()
-    return time.perf_counter() - start, latencies, errors[0]
-
-
-def percentile(values: list[float], q: float) -> float:
-    return statistics.quantiles(values, n=100, method="inclusive")[q - 1]
-
-
 def under_load(server: Server, run: Path, have: int) -> None:
     print(
-        f"3. reads under load with {EXPERIMENTS} experiments in the database: {CLIENTS} "
-        f"concurrent clients (threads, one httpx client each), {REQUESTS_EACH} requests each"
+        f"3. reads under load with {EXPERIMENTS} experiments in the database: {load.CLIENTS} "
+        f"concurrent clients (threads, one httpx client each), {load.REQUESTS_EACH} requests "
+        "each"
     )
     fill(server, run, have)
     listed = len(server.client.get("/experiments", params={"limit": 500}).json())
@@ -283,22 +248,7 @@ def under_load(server: Server, run: Path, have: int) -> None:
         f"  the database holds {listed} experiments; /comparisons reports {runs}; "
         f"/models?outer_diameter_mm=17 is {body / 1e3:.0f} kB"
     )
-    best: dict[str, tuple[float, list[float], int]] = {}
-    for _ in range(ROUNDS):
-        for name, path, params in ROUTES:
-            seconds, latencies, errors = hammer(server.url, server.token, path, params)
-            rate = len(latencies) / seconds
-            if name not in best or rate > best[name][0]:
-                best[name] = (rate, latencies, errors)
-    baseline = best[ROUTES[0][0]][0]
-    for name, _, _ in ROUTES:
-        rate, latencies, errors = best[name]
-        first = name == ROUTES[0][0]
-        figure = "baseline, same run" if first else f"ratio to health {rate / baseline:.2f}"
-        print(
-            f"  {name:34s} {rate:7.1f} requests/s, p50 {percentile(latencies, 50) * 1e3:7.1f} ms, "
-            f"p99 {percentile(latencies, 99) * 1e3:7.1f} ms, {errors} not 200  ({figure})"
-        )
+    load.under_load(server.url, server.token, ROUTES)
 
 
 def main() -> None:

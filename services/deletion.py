@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
+from services import lists
 from services.blobs import BlobStore
 from services.experiments import get_experiment
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
@@ -35,6 +36,7 @@ def delete_experiment(session: Session, experiment_id: str) -> list[str]:
         No such experiment.
     """
     experiment = get_experiment(session, experiment_id)
+    lists.changed(session)  # its parameter sets leave the lists; first, before any lock
     jobs = select(Job.id).where(Job.experiment_id == experiment_id)
     # first lock the rows that a worker's new stage, mesh or parameter set would refer to: a
     # worker's insert under way is waited for (and then deleted below); a later one waits for

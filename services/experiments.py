@@ -31,6 +31,7 @@ from pipeline.stages import (
     mesh_files,
     params_from_dict,
 )
+from services import lists
 from services.blobs import BlobStore
 from services.metadata import (
     ExperimentMetadata,
@@ -471,8 +472,11 @@ def list_experiments(
     limit: int | None = None,
     cursor: str | None = None,
 ) -> Page:
-    """Experiments, newest first, a page of at most ``limit`` from ``cursor`` on."""
-    query = select(Experiment).join(Actuator, Experiment.actuator_id == Actuator.id)
+    """The ids of experiments, newest first, a page of at most ``limit`` from ``cursor`` on
+    (the rows themselves: :func:`experiments_by_id`)."""
+    query = select(Experiment.id, Experiment.created_at).join(
+        Actuator, Experiment.actuator_id == Actuator.id
+    )
     if outer_diameter_mm is not None:
         query = query.where(Actuator.outer_diameter_mm == outer_diameter_mm)
     if voltage_v is not None:
@@ -492,16 +496,25 @@ def list_experiments(
         )
     query = query.order_by(Experiment.created_at.desc(), Experiment.id.desc())
     if limit is None:
-        return Page(list(session.scalars(query)), None)
-    found = list(session.scalars(query.limit(limit + 1)))
-    page = found[:limit]
+        return Page([row.id for row in session.execute(query)], None)
+    found = session.execute(query.limit(limit + 1)).all()
+    page = [row.id for row in found[:limit]]
     if len(found) <= limit:
         return Page(page, None)
-    last_row = page[-1]
+    last_row = found[limit - 1]
     created_at = last_row.created_at
     if created_at.tzinfo is None:  # SQLite hands back naive datetimes for what was UTC
         created_at = created_at.replace(tzinfo=UTC)
     return Page(page, encode_cursor((created_at.isoformat(), last_row.id)))
+
+
+def experiments_by_id(session: Session, experiment_ids: list[str]) -> dict[str, Experiment]:
+    """The experiments of these ids (one query per :data:`IN_CHUNK` of them)."""
+    found: dict[str, Experiment] = {}
+    for chunk in _chunks(experiment_ids):
+        rows = session.scalars(select(Experiment).where(Experiment.id.in_(chunk)))
+        found.update((e.id, e) for e in rows)
+    return found
 
 
 # -- results --------------------------------------------------------------------------------
@@ -761,7 +774,7 @@ def _chunks(ids: list[str]) -> list[list[str]]:
     return [ids[i : i + IN_CHUNK] for i in range(0, len(ids), IN_CHUNK)]
 
 
-class _Cache(Generic[Value]):
+class LruCache(Generic[Value]):
     """Values that never go stale, by key: the cache only bounds its size (least recently
     used out)."""
 
@@ -790,13 +803,28 @@ class _Cache(Generic[Value]):
         return found if found is not None else self.store(key, make())
 
 
+#: answers made of the parameter sets, by the version of their rows and what was asked
+_BY_VERSION: LruCache[Any] = LruCache(500)
+
+
+def per_version(session: Session, key: Hashable, make: Callable[[], Value]) -> Value:
+    """``make()``, kept by ``key`` and the version of the parameter sets' rows
+    (:mod:`services.lists`): made again only once a run's results are recorded or an
+    experiment is deleted. ``make`` must read nothing else that changes (the runs' documents,
+    verdicts and labels never do)."""
+    version = lists.version(session)  # before the rows: what is made is at least as new
+    if version is None:
+        return make()
+    return _BY_VERSION.get((version, key), make)
+
+
 #: run summaries by (fit digest, reconstruction digest): the documents are content-addressed,
 #: so a summary never goes stale; reading and parsing them was most of ``/comparisons``' time
-_SUMMARIES: _Cache[compare.RunSummary] = _Cache(10_000)
+_SUMMARIES: LruCache[compare.RunSummary] = LruCache(10_000)
 
 #: each run's track verdict, (passed, reasons), by job id: a run's stage outputs never change
 #: once made, and reading its track (every frame) for the verdict alone is the slow part
-_VERDICTS: _Cache[tuple[bool, tuple[str, ...]]] = _Cache(10_000)
+_VERDICTS: LruCache[tuple[bool, tuple[str, ...]]] = LruCache(10_000)
 
 
 def _run_summary(session: Session, row: ParameterSet) -> compare.RunSummary:
@@ -835,22 +863,48 @@ def run_qualities(session: Session, job_ids: list[str]) -> dict[str, dict[str, A
     }
 
 
+@dataclass(frozen=True)
+class ExperimentState:
+    """What changes of an experiment as its jobs run: its newest job (id and status), the run
+    its results come from (:func:`latest_job` with ``succeeded``) and that run's verdict."""
+
+    latest_job_id: str | None
+    status: str
+    results_job_id: str | None
+    quality: dict[str, Any] | None
+
+
+def experiment_states(session: Session, experiment_ids: list[str]) -> dict[str, ExperimentState]:
+    """Each experiment's :class:`ExperimentState`: one query for the jobs of all of them (and
+    one for the verdicts not known yet), whatever their number."""
+    latest: dict[str, tuple[str, str]] = {}
+    current: dict[str, str] = {}
+    for chunk in _chunks(experiment_ids):
+        jobs = session.execute(
+            select(Job.experiment_id, Job.id, Job.status, Job.kind)
+            .where(Job.experiment_id.in_(chunk))
+            # as latest_job orders them, the newest last
+            .order_by(Job.created_at, Job.id)
+        )
+        for experiment_id, job_id, status, kind in jobs:
+            latest[experiment_id] = (job_id, status)
+            if status == "succeeded" and kind == "run":
+                current[experiment_id] = job_id
+    verdicts = run_qualities(session, list(current.values()))
+    states = {}
+    for e in experiment_ids:
+        job_id, status = latest.get(e, (None, "none"))
+        results = current.get(e)
+        states[e] = ExperimentState(job_id, status, results, verdicts.get(results))
+    return states
+
+
 def experiment_qualities(
     session: Session, experiment_ids: list[str]
 ) -> dict[str, dict[str, Any] | None]:
     """Each experiment's newest succeeded run's verdict (see :func:`run_qualities`), None
-    before a run succeeded; one query for the runs, whatever the number of experiments."""
-    newest: dict[str, str] = {}
-    for chunk in _chunks(experiment_ids):
-        jobs = session.execute(
-            select(Job.experiment_id, Job.id)
-            .where(Job.experiment_id.in_(chunk), Job.status == "succeeded", Job.kind == "run")
-            # as latest_job orders them, the newest last
-            .order_by(Job.created_at, Job.id)
-        )
-        newest.update(jobs.all())
-    verdicts = run_qualities(session, list(newest.values()))
-    return {e: verdicts.get(newest[e]) if e in newest else None for e in experiment_ids}
+    before a run succeeded."""
+    return {e: s.quality for e, s in experiment_states(session, experiment_ids).items()}
 
 
 @dataclass(frozen=True)
@@ -1044,7 +1098,7 @@ def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry
 
 
 #: each fit document's (degree, anchored), by fit digest: documents never change
-_FIT_KINDS: _Cache[tuple[int, bool]] = _Cache(10_000)
+_FIT_KINDS: LruCache[tuple[int, bool]] = LruCache(10_000)
 
 
 def _fit_kind(session: Session, row: ParameterSet) -> tuple[int, bool]:
@@ -1133,7 +1187,7 @@ def comparison_selection(
 #: whole /comparisons answers by what they summarise: the runs' ids and digests, the runs
 #: left out and the filters; the documents behind a digest never change, so neither does
 #: the answer
-_COMPARISONS: _Cache[dict[str, Any]] = _Cache(200)
+_COMPARISONS: LruCache[dict[str, Any]] = LruCache(200)
 
 
 def _run_ref(row: ParameterSet, facts: Mapping[str, tuple[str, bool]]) -> dict[str, Any]:

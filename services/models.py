@@ -237,3 +237,14 @@ class Mesh(Base):
     name: Mapped[str] = mapped_column(String(50))
     options_key: Mapped[str] = mapped_column(DIGEST)
     artifact_digest: Mapped[str] = mapped_column(ForeignKey("artifacts.digest"))
+
+
+class ListVersion(Base):
+    """How often a list's rows have changed: ``/models`` and ``/comparisons`` keep their
+    answers by the version of ``parameter_sets`` (services.lists), so one read of this row
+    tells whether a kept answer is still the one the rows give."""
+
+    __tablename__ = "list_versions"
+
+    name: Mapped[str] = mapped_column(String(50), primary_key=True)
+    version: Mapped[int] = mapped_column(BigInteger)

@@ -24,6 +24,7 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
 from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, media_type, params_from_dict
+from services import lists
 from services.blobs import BlobStore
 from services.db import session_scope
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
@@ -279,6 +280,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
         job = session.get(Job, job_id)
         if job is None or job.lease_owner != ctx.worker_id:  # taken over, or deleted with
             raise LeaseLost("the job's lease was taken over")  # its experiment
+        if job.kind == "run":  # its parameter set enters the lists
+            lists.changed(session)
         _record_results(session, job, digests)
         if force:
             job.reproduction = _reproduction(session, job)
