@@ -1101,6 +1101,18 @@ def _actuator_of(session: Session, rows: list[ParameterSet]) -> ActuatorGeometry
 _FIT_KINDS: LruCache[tuple[int, bool]] = LruCache(10_000)
 
 
+#: fits read back from their documents, by fit digest: a voltage model is made of every run
+#: of a diameter, and reading a thousand documents again after each new run was most of the
+#: time of ``/comparisons``
+_FITS: LruCache[Any] = LruCache(5_000)
+
+
+def _fit(session: Session, digest: str) -> Any:
+    """The fit of a fit document (:func:`pipeline.compare.fit_from_document`), shared: the
+    voltage model only reads it."""
+    return _FITS.get(digest, lambda: compare.fit_from_document(_document(session, digest)))
+
+
 def _fit_kind(session: Session, row: ParameterSet) -> tuple[int, bool]:
     def read() -> tuple[int, bool]:
         doc = _document(session, row.fit_digest)
@@ -1253,7 +1265,7 @@ def _comparisons(
         rows = [r for r in chosen.runs if r.outer_diameter_mm == d]
         kept, other_fits, _ = one_kind_of_fit(session, rows, chosen.facts)
         try:
-            fits = [compare.fit_from_document(_document(session, r.fit_digest)) for r in kept]
+            fits = [_fit(session, r.fit_digest) for r in kept]
             model = fit_voltage_model(fits, [r.voltage_v for r in kept]).to_dict()
         except ValueError as e:  # documents the model cannot be made of: said, not a 500
             model = {"error": str(e)}

@@ -266,3 +266,25 @@ def test_0004_gives_every_succeeded_run_its_parameter_set_and_downgrades(fresh_u
         experiments = connection.execute(sql("SELECT id FROM experiments")).scalars().all()
         kept = connection.execute(sql("SELECT job_id FROM parameter_sets")).scalars().all()
     assert experiments == ["e"] and kept == ["j2"]
+
+
+def test_0006_starts_the_version_of_the_parameter_sets_and_raises_it(fresh_url: str) -> None:
+    from alembic import command
+
+    from services import lists
+    from services.db import session_factory
+
+    migrate(fresh_url)
+    engine = make_engine(fresh_url)
+    try:
+        with session_factory(engine)() as session:
+            assert lists.version(session) == 0
+            lists.changed(session)
+            lists.changed(session)
+            session.commit()
+            assert lists.version(session) == 2
+    finally:
+        engine.dispose()
+    command.downgrade(alembic_config(fresh_url), "0004")
+    with connected(fresh_url) as connection:
+        assert "list_versions" not in inspect(connection).get_table_names()

@@ -699,3 +699,54 @@ def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
         assert page.locator("#comparisons tbody tr[data-diameter]").inner_text().split()[2] == "1"
         context.close()
     assert problems == []
+
+
+def test_the_page_lists_every_page_of_experiments(tmp_path, browser):
+    """Past the API's page of 100, the list follows each answer's Link to the next page: a lab
+    with more runs than one page sees them all, newest first, as the API lists them."""
+    required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
+    from services.files import format_tip_csv
+    from tests.test_imported_tracks import metadata, track_of
+
+    track = format_tip_csv(*track_of(17.0, 1.5))
+    with serve(tmp_path / "data") as server:
+        jobs = []
+        for k in range(103):
+            posted = server.client.post(
+                "/experiments",
+                files={
+                    "track": ("track.csv", track, "text/csv"),
+                    "metadata": (None, metadata(17.0, 1.5, f"run {k}")),
+                },
+            )
+            assert posted.status_code == 202, posted.text
+            jobs.append(posted.json()["job_id"])
+        for job in jobs:
+            assert server.wait(job, poll_s=0.05)["status"] == "succeeded"
+        first = server.client.get("/experiments")
+        assert len(first.json()) == 100 and 'rel="next"' in first.headers["link"]
+        listed = [e["experiment_id"] for e in first.json()]
+        listed += [
+            e["experiment_id"]
+            for e in server.client.get(first.headers["link"].split(">")[0][1 + len(API) :]).json()
+        ]
+        assert len(listed) == 103
+
+        context = browser.new_context(viewport={"width": 1280, "height": 900})
+        page = context.new_page()
+        page.set_default_timeout(30_000)
+        problems = []
+        page.on("pageerror", lambda e: problems.append(str(e)))
+        page.goto(server.url + "/")
+        page.fill("#token-form input[name=token]", server.token)
+        page.click("#token-form button[type=submit]")
+        rows = page.locator("#experiments tbody tr[data-experiment-id]")
+        page.wait_for_function(
+            "n => document.querySelectorAll('#experiments tbody tr[data-experiment-id]')"
+            ".length === n",
+            arg=len(listed),
+        )
+        shown = rows.evaluate_all("rows => rows.map(r => r.dataset.experimentId)")
+        assert shown == listed
+        context.close()
+    assert problems == []

@@ -54,6 +54,30 @@ export async function request(path, { method = "GET", body, headers = {}, signal
 
 export const getJson = async (path, options) => (await request(path, options)).json();
 
+/** The path (below API) of the next page a `Link` header names (`<…>; rel="next"`), or null. */
+export function nextPage(link) {
+  const found = link && /<([^>]+)>\s*;\s*rel="next"/.exec(link);
+  if (!found) return null;
+  const url = new URL(found[1], location.href);
+  return url.pathname.startsWith(API) ? url.pathname.slice(API.length) + url.search : null;
+}
+
+/**
+ * Every page of the list at `path`, following each answer's `Link` to the next: `onPage`
+ * gets each page's items as it arrives; the whole list is returned.
+ */
+export async function getAllPages(path, { signal, onPage } = {}) {
+  const all = [];
+  for (let next = path; next; ) {
+    const response = await request(next, { signal });
+    const items = await response.json();
+    all.push(...items);
+    onPage?.(items);
+    next = nextPage(response.headers.get("Link"));
+  }
+  return all;
+}
+
 /** An object URL of the body at `path` (revoke it when done). */
 export async function objectUrl(path, options) {
   return URL.createObjectURL(await (await request(path, options)).blob());

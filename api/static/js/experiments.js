@@ -1,6 +1,6 @@
 // #/ : the experiments, with a live progress bar per unfinished job, and the upload form.
 
-import { ApiError, finished, getJson, jobProgress, request } from "./api.js";
+import { ApiError, finished, getAllPages, getJson, jobProgress, request } from "./api.js";
 import { h, InputError, num, qualityBadge, sleep, status } from "./dom.js";
 import { rigPoints } from "./rigpoints.js";
 
@@ -45,12 +45,23 @@ async function poll(body, problem, poller, signal) {
   for (;;) {
     let active = false;
     try {
-      const experiments = await getJson("/experiments", { signal });
-      for (const experiment of experiments) {
-        if (!rows.has(experiment.experiment_id)) {
-          const row = makeRow(experiment);
-          rows.set(experiment.experiment_id, row);
-          body.prepend(row.tr); // newest first; the API lists oldest first
+      // every page (the API lists 100 at a time, newest first), each shown as it arrives
+      const experiments = await getAllPages("/experiments", {
+        signal,
+        onPage: (page) => {
+          for (const experiment of page) {
+            if (!rows.has(experiment.experiment_id)) {
+              rows.set(experiment.experiment_id, makeRow(experiment));
+            }
+            body.append(rows.get(experiment.experiment_id).tr); // in the API's order
+          }
+        },
+      });
+      const listed = new Set(experiments.map((experiment) => experiment.experiment_id));
+      for (const [id, row] of rows) {
+        if (!listed.has(id)) {
+          row.tr.remove(); // deleted meanwhile
+          rows.delete(id);
         }
       }
       await Promise.all(
