@@ -474,11 +474,11 @@ def list_experiments(
 ) -> Page:
     """The ids of experiments, newest first, a page of at most ``limit`` from ``cursor`` on
     (the rows themselves: :func:`experiments_by_id`)."""
-    query = select(Experiment.id, Experiment.created_at).join(
-        Actuator, Experiment.actuator_id == Actuator.id
-    )
-    if outer_diameter_mm is not None:
-        query = query.where(Actuator.outer_diameter_mm == outer_diameter_mm)
+    query = select(Experiment.id, Experiment.created_at)
+    if outer_diameter_mm is not None:  # every experiment has its actuator: only to filter
+        query = query.join(Actuator, Experiment.actuator_id == Actuator.id).where(
+            Actuator.outer_diameter_mm == outer_diameter_mm
+        )
     if voltage_v is not None:
         query = query.where(Experiment.voltage_v == voltage_v)
     if label is not None:
