@@ -398,13 +398,16 @@ def rig_truth(metadata: dict) -> dict[str, dict[str, np.ndarray]]:
     }
 
 
-def signed_in(browser, server, scale: float):
-    """A page at ``/`` past the token form, at device pixel ratio ``scale``."""
+def signed_in(browser, server, scale: float = 1, problems: list[str] | None = None):
+    """A page at ``/`` past the token form, at device pixel ratio ``scale``; the page's
+    errors from the start go into ``problems`` if given."""
     context = browser.new_context(
         viewport={"width": 1280, "height": 900}, device_scale_factor=scale
     )
     page = context.new_page()
     page.set_default_timeout(30_000)
+    if problems is not None:
+        page.on("pageerror", lambda e: problems.append(str(e)))
     page.goto(server.url + "/")
     page.fill("#token-form input[name=token]", server.token)
     page.click("#token-form button[type=submit]")
@@ -657,14 +660,8 @@ def test_the_page_shows_each_experiments_quality(tmp_path, run, browser):
         ]["reasons"]
         assert reasons and reasons[0].startswith("reprojection RMS")
 
-        context = browser.new_context(viewport={"width": 1280, "height": 900})
-        page = context.new_page()
-        page.set_default_timeout(30_000)
-        problems = []
-        page.on("pageerror", lambda e: problems.append(str(e)))
-        page.goto(server.url + "/")
-        page.fill("#token-form input[name=token]", server.token)
-        page.click("#token-form button[type=submit]")
+        problems: list[str] = []
+        context, page = signed_in(browser, server, problems=problems)
 
         rows = {
             name: page.locator(f"#experiments tr[data-experiment-id='{created['experiment_id']}']")
@@ -732,14 +729,8 @@ def test_the_page_lists_every_page_of_experiments(tmp_path, browser):
         ]
         assert len(listed) == 103
 
-        context = browser.new_context(viewport={"width": 1280, "height": 900})
-        page = context.new_page()
-        page.set_default_timeout(30_000)
-        problems = []
-        page.on("pageerror", lambda e: problems.append(str(e)))
-        page.goto(server.url + "/")
-        page.fill("#token-form input[name=token]", server.token)
-        page.click("#token-form button[type=submit]")
+        problems: list[str] = []
+        context, page = signed_in(browser, server, problems=problems)
         rows = page.locator("#experiments tbody tr[data-experiment-id]")
         page.wait_for_function(
             "n => document.querySelectorAll('#experiments tbody tr[data-experiment-id]')"
