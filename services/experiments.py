@@ -899,14 +899,6 @@ def experiment_states(session: Session, experiment_ids: list[str]) -> dict[str, 
     return states
 
 
-def experiment_qualities(
-    session: Session, experiment_ids: list[str]
-) -> dict[str, dict[str, Any] | None]:
-    """Each experiment's newest succeeded run's verdict (see :func:`run_qualities`), None
-    before a run succeeded."""
-    return {e: s.quality for e, s in experiment_states(session, experiment_ids).items()}
-
-
 @dataclass(frozen=True)
 class Selection:
     """The runs that enter ``/models``, ``/comparisons`` and their figure, and those that do
