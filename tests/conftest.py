@@ -10,7 +10,6 @@ cost.)
 """
 
 import subprocess
-from pathlib import Path
 
 import pytest
 

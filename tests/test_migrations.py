@@ -344,3 +344,27 @@ def test_0005_refuses_a_row_whose_bytes_are_not_its_digest(fresh_url: str, tmp_p
         # the migration's transaction rolled back: the bytes are still in the row
         assert MigrationContext.configure(connection).get_current_heads() == ("0004",)
         assert bytes(connection.execute(sql("SELECT data FROM artifacts")).scalar_one()) == b"{}"
+
+
+def test_0006_starts_the_version_of_the_parameter_sets_and_raises_it(
+    fresh_url: str, tmp_path
+) -> None:
+    from alembic import command
+
+    from services import lists
+    from services.db import session_factory
+
+    migrate(fresh_url, tmp_path / "blobs")
+    engine = make_engine(fresh_url)
+    try:
+        with session_factory(engine)() as session:
+            assert lists.version(session) == 0
+            lists.changed(session)
+            lists.changed(session)
+            session.commit()
+            assert lists.version(session) == 2
+    finally:
+        engine.dispose()
+    command.downgrade(alembic_config(fresh_url, tmp_path / "blobs"), "0005")
+    with connected(fresh_url) as connection:
+        assert "list_versions" not in inspect(connection).get_table_names()
