@@ -13,8 +13,7 @@ from api.limits import JobSlot, Limits
 from services.context import Services
 from services.db import session_scope
 from services.experiments import ServiceError
-from services.models import Token
-from services.tokens import find_token
+from services.tokens import Bearer
 
 bearer = HTTPBearer(auto_error=False, description="a token made by `helixlab token create`")
 
@@ -44,13 +43,13 @@ LimitsDep = Annotated[Limits, Depends(get_limits)]
 
 def _token(
     services: Services, credentials: HTTPAuthorizationCredentials | None, limits: Limits
-) -> Token:
+) -> Bearer:
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise ServiceError("missing bearer token (Authorization: Bearer <token>)", 401)
-    # a session of its own, closed at once: the request's would hold a pooled connection for
-    # as long as the request runs (an upload streaming for minutes, a reproduction waiting)
-    with session_scope(services.sessions) as session:
-        token = find_token(session, credentials.credentials)
+    # a session of its own, closed at once, if any: the request's would hold a pooled
+    # connection for as long as the request runs (an upload streaming for minutes, a
+    # reproduction waiting)
+    token = services.tokens.find(lambda: session_scope(services.sessions), credentials.credentials)
     if token is None:
         raise ServiceError("unknown token", 401)
     limits.check_rate(token.id)
@@ -61,7 +60,7 @@ def read_token(
     services: ServicesDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
     limits: LimitsDep,
-) -> Token:
+) -> Bearer:
     return _token(services, credentials, limits)
 
 
@@ -69,15 +68,15 @@ def write_token(
     services: ServicesDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
     limits: LimitsDep,
-) -> Token:
+) -> Bearer:
     token = _token(services, credentials, limits)
     if token.scope != "write":
         raise ServiceError("this token may only read; writing needs a write token", 403)
     return token
 
 
-ReadToken = Annotated[Token, Depends(read_token)]
-WriteToken = Annotated[Token, Depends(write_token)]
+ReadToken = Annotated[Bearer, Depends(read_token)]
+WriteToken = Annotated[Bearer, Depends(write_token)]
 
 
 def job_slot(limits: LimitsDep, token: WriteToken) -> Iterator[JobSlot]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import socket
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -15,6 +15,7 @@ from services.db import make_engine, session_factory
 from services.queue import Queue, make_huey
 from services.runner import RunnerContext
 from services.settings import Settings
+from services.tokens import KnownTokens
 from services.variants import VariantCache
 
 
@@ -28,6 +29,8 @@ class Services:
     runner: RunnerContext
     #: mesh variants and figures at another width, made on request (``services.variants``)
     variants: VariantCache
+    #: the tokens found lately, so that a request need not look its token up again
+    tokens: KnownTokens = field(default_factory=KnownTokens)
 
 
 def build(settings: Settings) -> Services:

@@ -5,6 +5,11 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -40,6 +45,53 @@ def find_token(session: Session, secret: str) -> Token | None:
     if token is None or not hmac.compare_digest(token.secret_hash, digest):
         return None
     return token
+
+
+@dataclass(frozen=True)
+class Bearer:
+    """What a request's token lets it do: the token's id (its rate and job limits) and
+    scope."""
+
+    id: int
+    scope: str
+
+
+class KnownTokens:
+    """The tokens this process has found, by the hash of their secret, for ``ttl_s``.
+
+    A token's row is never changed once made (there is no command to change one), so what was
+    found stays true; the time to live only bounds how long a row removed by hand in the
+    database is still honoured. Unknown secrets are never kept: a token made a moment ago by
+    ``helixlab token create`` in another process is found at once.
+    """
+
+    def __init__(self, ttl_s: float = 60.0, max_entries: int = 10_000) -> None:
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries
+        self._found: dict[str, tuple[Bearer, float]] = {}
+        self._lock = threading.Lock()
+
+    def find(
+        self, session_for: Callable[[], AbstractContextManager[Session]], secret: str
+    ) -> Bearer | None:
+        """The :class:`Bearer` of ``secret``, or None; a database session (from
+        ``session_for()``) is opened only when this process has not found it lately."""
+        digest = _hash(secret)
+        now = time.monotonic()
+        with self._lock:
+            known = self._found.get(digest)
+        if known is not None and known[1] > now:
+            return known[0]
+        with session_for() as session:
+            token = find_token(session, secret)
+            if token is None:
+                return None
+            bearer = Bearer(token.id, token.scope)
+        with self._lock:
+            if len(self._found) >= self.max_entries:
+                self._found.clear()  # more live tokens than this is not a lab's use
+            self._found[digest] = (bearer, now + self.ttl_s)
+        return bearer
 
 
 def has_tokens(session: Session) -> bool:
