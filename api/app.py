@@ -54,7 +54,7 @@ from api.web import router as web_router
 from helixlab.names import run_prefix
 from pipeline.nesting import MAX_NESTING
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
-from services import deletion
+from services import deletion, lists
 from services import experiments as ex
 from services.blobs import BlobStoreError
 from services.context import Services
@@ -373,8 +373,14 @@ def get_experiments(
 ) -> Response:
     """Experiments, newest first, filtered by diameter, voltage or label; a page at a time
     (the next page's URL in the ``Link`` header)."""
-    page = ex.list_experiments(session, outer_diameter_mm, voltage_v, label, limit, cursor)
-    return _paged(request, experiments_json(session, page.items), page.next_cursor)
+
+    def make() -> tuple[bytes, str | None]:
+        page = ex.list_experiments(session, outer_diameter_mm, voltage_v, label, limit, cursor)
+        return experiments_json(session, page.items), page.next_cursor
+
+    asked = ("experiments", outer_diameter_mm, voltage_v, label, limit, cursor)
+    body, next_cursor = ex.per_version(session, asked, make, lists.EXPERIMENTS)
+    return _paged(request, body, next_cursor)
 
 
 @router.get(

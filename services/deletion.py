@@ -38,7 +38,8 @@ def delete_experiment(session: Session, experiment_id: str) -> list[str]:
         No such experiment.
     """
     experiment = get_experiment(session, experiment_id)
-    lists.changed(session)  # its parameter sets leave the lists; first, before any lock
+    # it leaves every list; first, before any lock (services.lists)
+    lists.changed(session, lists.PARAMETER_SETS, lists.EXPERIMENTS)
     jobs = select(Job.id).where(Job.experiment_id == experiment_id)
     # first lock the rows that a worker's new stage, mesh or parameter set would refer to: a
     # worker's insert under way is waited for (and then deleted below); a later one waits for

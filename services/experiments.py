@@ -407,6 +407,7 @@ def new_job(
         stage_params(experiment.stage_defaults, params, pipeline_of_experiment(experiment))
     except ValueError as e:
         raise Invalid(str(e)) from None
+    lists.changed(session, lists.EXPERIMENTS)
     job = Job(
         id=str(uuid.uuid4()),
         experiment_id=experiment.id,
@@ -796,19 +797,26 @@ class LruCache(Generic[Value]):
         return found if found is not None else self.store(key, make())
 
 
-#: answers made of the parameter sets, by the version of their rows and what was asked
-_BY_VERSION: LruCache[Any] = LruCache(500)
+#: answers made of a list's rows, by the version of its rows and what was asked; fewer of
+#: /experiments, whose pages are the largest (250 kB of 100 experiments)
+_BY_VERSION: dict[str, LruCache[Any]] = {
+    lists.PARAMETER_SETS: LruCache(500),
+    lists.EXPERIMENTS: LruCache(32),
+}
 
 
-def per_version(session: Session, key: Hashable, make: Callable[[], Value]) -> Value:
-    """``make()``, kept by ``key`` and the version of the parameter sets' rows
-    (:mod:`services.lists`): made again only once a run's results are recorded or an
-    experiment is deleted. ``make`` must read nothing else that changes (the runs' documents,
+def per_version(
+    session: Session, key: Hashable, make: Callable[[], Value], name: str = lists.PARAMETER_SETS
+) -> Value:
+    """``make()``, kept by ``key`` and the version of the list ``name``'s rows
+    (:mod:`services.lists`): for the parameter sets, made again only once a run's results are
+    recorded or an experiment is deleted; for the experiments, once a job is made or its
+    status changes. ``make`` must read nothing else that changes (the runs' documents,
     verdicts and labels never do)."""
-    version = lists.version(session)  # before the rows: what is made is at least as new
+    version = lists.version(session, name)  # before the rows: what is made is at least as new
     if version is None:
         return make()
-    return _BY_VERSION.get((version, key), make)
+    return _BY_VERSION[name].get((version, key), make)
 
 
 #: run summaries by (fit digest, reconstruction digest): the documents are content-addressed,

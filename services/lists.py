@@ -15,6 +15,8 @@ from sqlalchemy.orm import Session
 from services.models import ListVersion
 
 PARAMETER_SETS = "parameter_sets"
+#: ``/experiments``: made of the experiments' rows and their jobs' statuses
+EXPERIMENTS = "experiments"
 
 
 def version(session: Session, name: str = PARAMETER_SETS) -> int | None:
@@ -26,13 +28,16 @@ def version(session: Session, name: str = PARAMETER_SETS) -> int | None:
     return session.scalar(select(ListVersion.version).where(ListVersion.name == name))
 
 
-def changed(session: Session, name: str = PARAMETER_SETS) -> None:
-    """Raise the list's version, in the transaction that writes its rows.
+def changed(session: Session, *names: str) -> None:
+    """Raise the versions of the lists ``names``, in the transaction that writes their rows.
 
-    Call it before the transaction locks any other row: on PostgreSQL the version's row is
-    then the first lock of every writer of the list, so two of them wait for each other
-    instead of deadlocking (a deletion cancelling the job whose results are being recorded).
+    Call it once, before the transaction locks any other row: on PostgreSQL the versions'
+    rows are then the first locks of every writer of the lists, so two of them wait for each
+    other instead of deadlocking (a deletion cancelling the job whose results are being
+    recorded).
     """
     session.execute(
-        update(ListVersion).where(ListVersion.name == name).values(version=ListVersion.version + 1)
+        update(ListVersion)
+        .where(ListVersion.name.in_(names))
+        .values(version=ListVersion.version + 1)
     )

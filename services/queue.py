@@ -18,6 +18,7 @@ from datetime import timedelta
 from huey import Huey, RedisHuey, SqliteHuey
 from sqlalchemy import select, update
 
+from services import lists
 from services.db import session_scope
 from services.models import Job
 from services.runner import RunnerContext, execute, utcnow
@@ -83,6 +84,8 @@ def requeue_stale(context: RunnerContext, queue: Queue, requeue_s: float) -> int
         lapsed = session.scalars(
             select(Job).where(Job.status == "running", Job.lease_expires_at < now)
         ).all()
+        if any(job.attempts >= context.max_attempts for job in lapsed):
+            lists.changed(session, lists.EXPERIMENTS)  # before the jobs' rows: services.lists
         for job in lapsed:
             if job.attempts >= context.max_attempts:
                 job.status, job.finished_at = "failed", now

@@ -87,6 +87,7 @@ def claim(ctx: RunnerContext, job_id: str) -> bool:
     """Take the job's lease if it is free; False when another worker has it or it is done."""
     now = utcnow()
     with session_scope(ctx.sessions) as session:
+        lists.changed(session, lists.EXPERIMENTS)  # first: see services.lists
         result = session.execute(
             update(Job)
             .where(
@@ -209,6 +210,7 @@ def execute(ctx: RunnerContext, job_id: str) -> None:
 
 def _finish(ctx: RunnerContext, job_id: str, status: str, error: str | None) -> None:
     with session_scope(ctx.sessions) as session:
+        lists.changed(session, lists.EXPERIMENTS)
         session.execute(
             update(Job)
             .where(Job.id == job_id, Job.lease_owner == ctx.worker_id)
@@ -221,6 +223,7 @@ def _retry_or_fail(ctx: RunnerContext, job_id: str, reason: str) -> None:
         job = session.get(Job, job_id)
         if job is None or job.lease_owner != ctx.worker_id:
             return
+        lists.changed(session, lists.EXPERIMENTS)
         if job.attempts >= ctx.max_attempts:
             job.status, job.finished_at = "failed", utcnow()
             job.error = f"failed after {job.attempts} attempts: {reason}"
@@ -268,8 +271,9 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: _Heartbeat) -> None:
         job = session.get(Job, job_id)
         if job is None or job.lease_owner != ctx.worker_id:  # taken over, or deleted with
             raise LeaseLost("the job's lease was taken over")  # its experiment
-        if job.kind == "run":  # its parameter set enters the lists
-            lists.changed(session)
+        # a run's parameter set enters the lists; every job's status is in /experiments
+        run = (lists.PARAMETER_SETS,) if job.kind == "run" else ()
+        lists.changed(session, *run, lists.EXPERIMENTS)
         _record_results(session, job, digests)
         if force:
             job.reproduction = _reproduction(session, job)

@@ -221,3 +221,37 @@ def test_lists_page_newest_first_with_a_link_to_the_next_page(server):
         for cursor in ("not-a-cursor", "WyJ4Il0"):  # the second is base64 of ["x"]
             bad = server.client.get(path, params={**params, "cursor": cursor})
             assert bad.status_code == 422 and "cursor" in bad.json()["detail"], (path, cursor)
+
+
+def test_the_list_of_experiments_follows_every_job_as_it_runs(server):
+    # /experiments is kept by the version of its rows: each state a job passes through must
+    # reach it, whichever process wrote it (the worker here), as /experiments/{id} shows it
+    def listed(experiment_id: str) -> dict:
+        page = server.client.get("/experiments", params={"limit": 500}).json()
+        return next(e for e in page if e["experiment_id"] == experiment_id)
+
+    def agree(experiment_id: str) -> dict:
+        one = server.client.get(f"/experiments/{experiment_id}").json()
+        entry = listed(experiment_id)
+        fields = ("status", "latest_job_id", "results_job_id", "quality")
+        assert {f: entry[f] for f in fields} == {f: one[f] for f in fields}
+        return entry
+
+    t, tip = track_of(10.5, 1.0, seed=21)
+    created = post_track(server, format_tip_csv(t, tip), metadata(10.5, 1.0, "followed")).json()
+    experiment = created["experiment_id"]
+    order = ["queued", "running", "succeeded"]
+    status = listed(experiment)["status"]
+    while status != "succeeded":
+        # the list, read first, is never behind what the experiment says a moment later
+        after = server.client.get(f"/experiments/{experiment}").json()["status"]
+        assert order.index(status) <= order.index(after), (status, after)
+        status = listed(experiment)["status"]
+    assert agree(experiment)["results_job_id"] == created["job_id"]
+    rerun = server.client.post(f"/experiments/{experiment}/runs", json={"params": {}}).json()
+    assert listed(experiment)["latest_job_id"] == rerun["job_id"]  # at once
+    assert server.wait(rerun["job_id"])["status"] == "succeeded"
+    assert agree(experiment)["results_job_id"] == rerun["job_id"]
+    assert server.client.delete(f"/experiments/{experiment}").status_code == 204
+    page = server.client.get("/experiments", params={"limit": 500}).json()
+    assert experiment not in [e["experiment_id"] for e in page]

@@ -346,9 +346,7 @@ def test_0005_refuses_a_row_whose_bytes_are_not_its_digest(fresh_url: str, tmp_p
         assert bytes(connection.execute(sql("SELECT data FROM artifacts")).scalar_one()) == b"{}"
 
 
-def test_0006_starts_the_version_of_the_parameter_sets_and_raises_it(
-    fresh_url: str, tmp_path
-) -> None:
+def test_0006_starts_the_versions_of_the_lists_and_raises_them(fresh_url: str, tmp_path) -> None:
     from alembic import command
 
     from services import lists
@@ -358,11 +356,13 @@ def test_0006_starts_the_version_of_the_parameter_sets_and_raises_it(
     engine = make_engine(fresh_url)
     try:
         with session_factory(engine)() as session:
-            assert lists.version(session) == 0
-            lists.changed(session)
-            lists.changed(session)
+            assert lists.version(session, lists.PARAMETER_SETS) == 0
+            assert lists.version(session, lists.EXPERIMENTS) == 0
+            lists.changed(session, lists.PARAMETER_SETS, lists.EXPERIMENTS)
+            lists.changed(session, lists.EXPERIMENTS)
             session.commit()
-            assert lists.version(session) == 2
+            assert lists.version(session, lists.PARAMETER_SETS) == 1
+            assert lists.version(session, lists.EXPERIMENTS) == 2
     finally:
         engine.dispose()
     command.downgrade(alembic_config(fresh_url, tmp_path / "blobs"), "0005")

@@ -1,7 +1,8 @@
-"""list_versions: the version of the rows /models and /comparisons are made of (issue 11)
+"""list_versions: the version of the rows /models, /comparisons and /experiments are made of
 
 One row per list, its version raised in every transaction that writes the list's rows (for
-``parameter_sets``: a run's results recorded, an experiment deleted), so that a process can
+``parameter_sets``: a run's results recorded, an experiment deleted; for ``experiments``: a
+job made, its status changed, an experiment deleted), so that a process can
 keep an answer by that version and know with one read of the row whether it still holds.
 
 Revision ID: 0006
@@ -25,7 +26,9 @@ def upgrade() -> None:
         sa.Column("version", sa.BigInteger(), nullable=False),
         sa.PrimaryKeyConstraint("name", name=op.f("pk_list_versions")),
     )
-    op.bulk_insert(table, [{"name": "parameter_sets", "version": 0}])
+    op.bulk_insert(
+        table, [{"name": "parameter_sets", "version": 0}, {"name": "experiments", "version": 0}]
+    )
 
 
 def downgrade() -> None:
