@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import logging
 import re
 import time
 from typing import Annotated, Any
@@ -51,6 +52,7 @@ from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import deletion
 from services import experiments as ex
 from services.blobs import BlobStoreError
+from services.cancel import Cancelled, CancelToken, run_while_wanted
 from services.context import Services
 from services.db import session_scope
 from services.figures import comparison_figure_bytes, experiment_figure
@@ -95,6 +97,9 @@ Run = Annotated[
 ]
 #: the headers every result answer says its run and its bytes' digest in (docs/rest.md)
 RUN_HEADER, STAGE_HEADER, DIGEST_HEADER = "Helixlab-Run", "Helixlab-Stage", "Helixlab-Digest"
+#: the status of an answer to a client that has gone (nginx's "client closed request")
+CLIENT_GONE = 499
+log = logging.getLogger("helixlab.api")
 
 
 Limit = Annotated[int, Query(ge=1, le=ex.MAX_PAGE, description="most items on a page")]
@@ -406,7 +411,8 @@ def get_reconstruction(
     response_class=Response,
     responses={200: {"content": {"model/stl": {}, "model/gltf-binary": {}}}, **READ_ONE},
 )
-def get_mesh(
+async def get_mesh(
+    request: Request,
     experiment_id: ExperimentId,
     name: Annotated[
         str,
@@ -441,19 +447,19 @@ def get_mesh(
     run: Run = None,
 ) -> Response:
     """``final.stl``, ``final.glb``, ``animated.glb`` or ``rest.stl``, with export options."""
-    experiment = ex.get_experiment(session, experiment_id)
-    artifact = ex.mesh(
-        session,
-        experiment,
-        name,
-        {
-            "time_s": time_s,
-            "links": links,
-            "thickness_scale": thickness_scale,
-            "min_thickness_mm": min_thickness_mm,
-        },
-        run,
-    )
+    options = {
+        "time_s": time_s,
+        "links": links,
+        "thickness_scale": thickness_scale,
+        "min_thickness_mm": min_thickness_mm,
+    }
+
+    def build(token: CancelToken) -> ex.Result:
+        experiment = ex.get_experiment(session, experiment_id)
+        return ex.mesh(session, experiment, name, options, run, token.checkpoint)
+
+    # a variant takes seconds to build: it stops when the client goes
+    artifact = await run_while_wanted(build, request.is_disconnected)
     return _download(artifact, name)
 
 
@@ -831,6 +837,12 @@ def create_app(services: Services) -> FastAPI:
         return JSONResponse(
             {"detail": shown_detail(error.detail)}, status_code=error.status_code, headers=headers
         )
+
+    @app.exception_handler(Cancelled)
+    def _cancelled(request: Request, error: Cancelled) -> Response:
+        # nobody reads this answer; the log says the work stopped, and where
+        log.warning("%s %s %s", request.method, request.url.path, error)
+        return Response(status_code=CLIENT_GONE)
 
     @app.exception_handler(OperationalError)
     def _database_away(_request: Request, error: OperationalError) -> JSONResponse:

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import json
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,6 +60,11 @@ __all__ = ["STL_HEADER", "AnimationReport", "animated_glb_bytes", "glb_bytes", "
 STL_HEADER = b"helixlab binary STL, mm".ljust(80, b" ")
 
 _STL_FACET = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
+
+
+def never_stopped() -> None:
+    """The ``checkpoint`` of work that nobody stops: it raises nothing."""
+
 
 # glTF enumerations (glTF 2.0 §5)
 _FLOAT = 5126
@@ -194,6 +199,7 @@ def animated_glb_bytes(
     rest_time_s: float | None = None,
     max_error_mm: float = TOL.keyframe_max_error_mm,
     name: str = "helixlab actuator",
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> tuple[bytes, AnimationReport]:
     """Animated .glb of a mesh moving from its rest shape through a sequence of frames.
 
@@ -220,6 +226,9 @@ def animated_glb_bytes(
         Largest vertex error the basis may leave.
     name : str
         Name of the node, the mesh and (with " motion") the animation.
+    checkpoint : callable, optional
+        Called between blocks of frames while the basis is sought (most of the work); what it
+        raises stops the work (a request whose client has gone).
 
     Returns
     -------
@@ -265,7 +274,7 @@ def animated_glb_bytes(
     if not (np.isfinite(max_error_mm) and max_error_mm >= 0):
         raise ValueError(f"max_error_mm must be finite and >= 0, got {max_error_mm}")
 
-    basis, weights, max_error = _shape_basis(frames - rest, max_error_mm)
+    basis, weights, max_error = _shape_basis(frames - rest, max_error_mm, checkpoint)
     basis, weights = _signed_targets(basis, weights)
 
     gltf = _Gltf()
@@ -304,13 +313,15 @@ def animated_glb_bytes(
 
 
 def _shape_basis(
-    displacements: np.ndarray, max_error_mm: float
+    displacements: np.ndarray, max_error_mm: float, checkpoint: Callable[[], None] = never_stopped
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """The fewest principal directions that express every frame within ``max_error_mm``.
 
     Parameters
     ----------
     displacements : (K, V, 3) float, mm
+    checkpoint : callable
+        Called before each block of frames is measured (``animated_glb_bytes``).
 
     Returns
     -------
@@ -332,9 +343,12 @@ def _shape_basis(
     full = min(flat.shape)
     rank = 8
     while True:
+        checkpoint()
         directions = _principal_directions(flat, min(rank + 8, full))
         coordinates = flat @ directions.T
-        if len(directions) == full or _within(flat, coordinates, directions, max_error_mm):
+        if len(directions) == full or _within(
+            flat, coordinates, directions, max_error_mm, checkpoint
+        ):
             break
         rank *= 2
     # the fewest leading directions within the bound, by bisection on the count (each count
@@ -342,7 +356,7 @@ def _shape_basis(
     good, bad = len(directions), 0
     while good - bad > 1:
         middle = (good + bad) // 2
-        if _within(flat, coordinates[:, :middle], directions[:middle], max_error_mm):
+        if _within(flat, coordinates[:, :middle], directions[:middle], max_error_mm, checkpoint):
             good = middle
         else:
             bad = middle
@@ -354,7 +368,7 @@ def _shape_basis(
     return (
         (directions * amplitude[:, None]).reshape(count, *shape),
         coordinates / amplitude,
-        _basis_error(flat, coordinates, directions),
+        _basis_error(flat, coordinates, directions, checkpoint),
     )
 
 
@@ -404,29 +418,41 @@ _ERROR_BLOCK_FRAMES = 16
 
 
 def _vertex_errors(
-    flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray
+    flat: np.ndarray,
+    coordinates: np.ndarray,
+    directions: np.ndarray,
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> Iterator[float]:
     """Per block of frames, the largest squared vertex distance between the rows of ``flat``
-    and ``coordinates @ directions``."""
+    and ``coordinates @ directions``; ``checkpoint()`` before each block."""
     for start in range(0, len(flat), _ERROR_BLOCK_FRAMES):
+        checkpoint()
         block = slice(start, start + _ERROR_BLOCK_FRAMES)
         residual = flat[block] - coordinates[block] @ directions
         residual *= residual
         yield float(residual.reshape(len(residual), -1, 3).sum(axis=-1).max())
 
 
-def _basis_error(flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray) -> float:
+def _basis_error(
+    flat: np.ndarray,
+    coordinates: np.ndarray,
+    directions: np.ndarray,
+    checkpoint: Callable[[], None] = never_stopped,
+) -> float:
     """Largest vertex distance between the rows of ``flat`` and ``coordinates @ directions``."""
-    return float(np.sqrt(max(_vertex_errors(flat, coordinates, directions))))
+    return float(np.sqrt(max(_vertex_errors(flat, coordinates, directions, checkpoint))))
 
 
 def _within(
-    flat: np.ndarray, coordinates: np.ndarray, directions: np.ndarray, max_error_mm: float
+    flat: np.ndarray,
+    coordinates: np.ndarray,
+    directions: np.ndarray,
+    max_error_mm: float,
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> bool:
     """Whether ``_basis_error`` is at most ``max_error_mm``, stopping at the first block past it."""
-    return all(
-        np.sqrt(error) <= max_error_mm for error in _vertex_errors(flat, coordinates, directions)
-    )
+    errors = _vertex_errors(flat, coordinates, directions, checkpoint)
+    return all(np.sqrt(error) <= max_error_mm for error in errors)
 
 
 def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:

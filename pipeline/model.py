@@ -6,7 +6,7 @@ each function takes arrays and returns values or bytes; callers do the file I/O.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +26,9 @@ from pipeline.mesh import (
 )
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+#: frames of the animation built between two calls of export_meshes' ``checkpoint``: a
+#: fraction of a second of work at the largest mesh a request may build
+FRAMES_PER_CHECKPOINT = 16
 
 
 def rest_helix(actuator: Actuator) -> Helix:
@@ -128,12 +131,17 @@ def export_meshes(
     *,
     time_s: float | None = None,
     max_vertices: int = MAX_MESH_VERTICES,
+    checkpoint: Callable[[], None] = meshio.never_stopped,
 ) -> MeshExport:
     """``final.stl``, ``final.glb``, ``animated.glb`` and ``rest.stl`` of a reconstructed run.
 
     ``final`` is the shape at ``time_s`` (the nearest frame; by default the last). The
     animation starts from the rest shape — at t = 0 when the first frame comes later — and
     passes through every reconstructed frame at its experiment time.
+
+    ``checkpoint`` is called between blocks of frames (:data:`FRAMES_PER_CHECKPOINT`) of the
+    animation, which is most of the work; what it raises stops the export (a request whose
+    client has gone).
 
     Raises
     ------
@@ -160,13 +168,19 @@ def export_meshes(
     )
     rest_vertices, rest_faces = strip_mesh(rest, width, actuator.thickness_mm, options)
 
-    frames_vertices = strip_vertices(reconstruction.helix, s, width, thickness)
+    blocks = []
+    for start in range(0, reconstruction.helix.frames, FRAMES_PER_CHECKPOINT):
+        checkpoint()
+        frames = reconstruction.helix[start : start + FRAMES_PER_CHECKPOINT]
+        blocks.append(strip_vertices(frames, s, width, thickness))
+    frames_vertices = np.concatenate(blocks)
     animated, report = meshio.animated_glb_bytes(
         strip_vertices(rest, s, width, thickness)[0],
         strip_faces(len(s)),
         frames_vertices,
         t_s,
         rest_time_s=0.0 if t_s[0] > 0 else None,
+        checkpoint=checkpoint,
     )
     files = {
         "final.stl": meshio.stl_bytes(final_vertices, final_faces),

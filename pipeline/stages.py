@@ -27,6 +27,7 @@ from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
 from pipeline.kinematics import MODELS
 from pipeline.mesh import MAX_MESH_VERTICES, MeshOptions
+from pipeline.meshio import never_stopped
 from pipeline.model import (
     MESH_NAMES,
     export_meshes,
@@ -513,14 +514,24 @@ class ExportParams:
 
 
 def mesh_files(
-    reconstruction_json: bytes, params: ExportParams, max_vertices: int = MAX_MESH_VERTICES
+    reconstruction_json: bytes,
+    params: ExportParams,
+    max_vertices: int = MAX_MESH_VERTICES,
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> dict[str, bytes]:
     """The four meshes (``MESH_NAMES``) of a reconstruction.json, with ``params``' options,
-    of at most ``max_vertices`` vertices together (``pipeline.mesh.MeshBudgetError``)."""
+    of at most ``max_vertices`` vertices together (``pipeline.mesh.MeshBudgetError``);
+    ``checkpoint`` as :func:`pipeline.model.export_meshes` calls it."""
     actuator = Actuator.from_dict(params.actuator)
     rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
     export = export_meshes(
-        rec, t_s, actuator, params.mesh_options(), time_s=params.time_s, max_vertices=max_vertices
+        rec,
+        t_s,
+        actuator,
+        params.mesh_options(),
+        time_s=params.time_s,
+        max_vertices=max_vertices,
+        checkpoint=checkpoint,
     )
     return dict(export.files)
 

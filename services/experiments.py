@@ -23,6 +23,7 @@ from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.fit import fit_voltage_model
 from pipeline.mesh import MeshBudgetError
+from pipeline.meshio import never_stopped
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
     TRIANGULATE,
@@ -581,12 +582,15 @@ def mesh(
     name: str,
     options: Mapping[str, Any],
     run: str | None = None,
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> Result:
     """A mesh file of the run, for export options other than the run's if asked.
 
     The options not given are the run's own export params (a run at ``thickness_scale: 4``
     stays that thick when only ``min_thickness_mm`` is asked for); the variant is cached by
-    every option it was made with.
+    every option it was made with. ``checkpoint`` is called while a variant is built
+    (``pipeline.model.export_meshes``); what it raises (``services.cancel.Cancelled``) stops
+    the build, and nothing is stored.
     """
     if name not in MESH_NAMES:
         raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
@@ -627,7 +631,7 @@ def mesh(
             session.get(Artifact, cached.artifact_digest), reconstruction.job_id, "export"
         )
     try:
-        files = mesh_files(reconstruction.artifact.data, params, REQUEST_MESH_VERTICES)
+        files = mesh_files(reconstruction.artifact.data, params, REQUEST_MESH_VERTICES, checkpoint)
     except MeshBudgetError as e:
         raise Invalid(f"query: {e}") from None
     for file_name, data in files.items():

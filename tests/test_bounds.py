@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import http.client
 import json
+import socket
 import sqlite3
+import time
 from pathlib import Path
 
 import numpy as np
@@ -258,6 +260,34 @@ def test_a_mesh_request_past_its_vertex_budget_is_422_before_any_work(service):
     assert detail.startswith("query: the meshes would have ") and "fewer links" in detail
     assert "2000000" in detail
     assert server.client.get(f"{base}/final.stl", params={"links": 200}).status_code == 200
+
+
+def test_a_mesh_request_whose_client_has_gone_stops_building_and_stores_nothing(service):
+    from services.experiments import REQUEST_MESH_VERTICES
+
+    server, _, experiment_id, root = service
+    frames = len(server.client.get(f"/experiments/{experiment_id}/reconstruction").json()["frames"])
+    # the most stations the request budget allows: seconds of work in the API's process
+    links = REQUEST_MESH_VERTICES // (4 * (frames + 3)) - 1
+    path = f"{API}/experiments/{experiment_id}/meshes/animated.glb?links={links}"
+    host, port = server.url.removeprefix("http://").split(":")
+    log = root / f"serve-{port}.log"
+    database = root / "data" / "helixlab.db"
+    with sqlite3.connect(database) as connection:
+        (meshes,) = connection.execute("SELECT count(*) FROM meshes").fetchone()
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {server.token}\r\n\r\n"
+    with socket.create_connection((host, int(port))) as client:
+        client.sendall(request.encode())
+        # most often the build is under way by then, else it stops before it starts: either
+        # way it says so in the server's log (the pipeline's tests stop it block by block)
+        time.sleep(1)
+    deadline = time.monotonic() + 120
+    while f"GET {path.split('?')[0]} stopped after" not in log.read_text():
+        assert time.monotonic() < deadline, log.read_text()[-2000:]
+        time.sleep(0.2)
+    with sqlite3.connect(database) as connection:
+        assert connection.execute("SELECT count(*) FROM meshes").fetchone() == (meshes,)
+    assert server.client.get(f"/experiments/{experiment_id}/meshes/final.stl").status_code == 200
 
 
 def test_an_export_past_the_jobs_vertex_budget_fails_before_building(tmp_path):

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from pipeline.actuator import Actuator
 from pipeline.kinematics import Helix, arc_length, tangents
 from pipeline.mesh import MeshOptions, mesh_stations, strip_mesh
-from pipeline.model import export_meshes, reconstruct
+from pipeline.model import FRAMES_PER_CHECKPOINT, export_meshes, reconstruct
 from pipeline.synthetic import PAPER_ACTUATORS, tip_track
 from pipeline.tolerances import TOL
 from tests.gltf_validator import errors, require_validator, validate_glb
@@ -152,6 +152,35 @@ def test_exports_are_byte_identical_for_identical_input(run):
     actuator, t_s, rec, export = run
     again = export_meshes(rec, t_s, actuator)
     assert again.files == export.files
+
+
+class Stop(Exception):
+    pass
+
+
+def stop_after(n: int):
+    """A checkpoint that passes ``n`` times, then raises :class:`Stop`."""
+    passed = []
+
+    def checkpoint() -> None:
+        if len(passed) == n:
+            raise Stop
+        passed.append(None)
+
+    checkpoint.passed = passed
+    return checkpoint
+
+
+def test_a_checkpoint_that_raises_stops_the_export_between_blocks_of_frames(run):
+    actuator, t_s, rec, export = run
+    counting = stop_after(10**9)
+    assert export_meshes(rec, t_s, actuator, checkpoint=counting).files == export.files
+    # the frames' vertices a block at a time, then the animation's basis, block by block
+    calls = len(counting.passed)
+    assert calls > len(t_s) / FRAMES_PER_CHECKPOINT + 1
+    for n in (0, 3, calls - 1):
+        with pytest.raises(Stop):
+            export_meshes(rec, t_s, actuator, checkpoint=stop_after(n))
 
 
 def test_final_shape_follows_time_s(run):
