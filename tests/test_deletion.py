@@ -24,15 +24,16 @@ NO_GRACE = {"HELIXLAB_BLOB_GRACE_S": "0"}
 
 
 @contextmanager
-def backend(name: str, folder: Path) -> Iterator[tuple[Server, Path]]:
-    """A server on ``name``'s database and queue, and its blob store's directory."""
+def backend(name: str, folder: Path, **settings: str) -> Iterator[tuple[Server, Path]]:
+    """A server on ``name``'s database and queue (with ``settings`` besides), and its blob
+    store's directory."""
     if name == "sqlite":
-        with serve(folder / "data", **NO_GRACE) as server:
+        with serve(folder / "data", **NO_GRACE, **settings) as server:
             yield server, folder / "data" / "blobs"
         return
     from tests.test_soak import cluster
 
-    with cluster(folder, workers=1, **NO_GRACE) as (server, _, _):
+    with cluster(folder, workers=1, **NO_GRACE, **settings) as (server, _, _):
         yield server, folder / "shared-blobs"
 
 

@@ -8,7 +8,8 @@ Imported tracks keep most runs to a second; one rendered video, posted once per 
 is re-run (its triangulate gates too) and posted again as a replicate (cache hits). On SQLite
 and, when ``DATABASE_URL`` and ``REDIS_URL`` are set, on PostgreSQL + Redis with a separate
 worker. Under CI the examples are derandomized, so a failure comes back the same and its
-steps are printed; elsewhere ``HELIXLAB_STATEFUL_EXAMPLES`` runs more of them.
+steps are printed; elsewhere ``HELIXLAB_STATEFUL_EXAMPLES`` and ``HELIXLAB_STATEFUL_STEPS`` run
+more and longer ones.
 """
 
 from __future__ import annotations
@@ -420,7 +421,10 @@ class Lab(RuleBasedStateMachine):
 
 #: examples x steps: about a minute a backend on 2 cores (the README's test command)
 EXAMPLES = int(os.environ.get("HELIXLAB_STATEFUL_EXAMPLES", "4"))
-STEPS = 10
+STEPS = int(os.environ.get("HELIXLAB_STATEFUL_STEPS", "10"))
+#: the checks after every step read every experiment several times: longer runs than CI's
+#: pass the token's default rate limit (tests/test_limits.py tests it)
+UNLIMITED = {"HELIXLAB_RATE_LIMIT_PER_S": "100000", "HELIXLAB_RATE_LIMIT_BURST": "1000000"}
 
 
 @pytest.fixture(scope="module")
@@ -444,7 +448,7 @@ def watch_errors(server: Server) -> None:
 
 @pytest.mark.parametrize("name", BACKENDS)
 def test_a_labs_sequences_keep_every_answer_in_agreement(name, rendered, tmp_path):
-    with backend(name, tmp_path) as (server, _):
+    with backend(name, tmp_path, **UNLIMITED) as (server, _):
         watch_errors(server)
         posted = server.post_experiment(rendered)
         assert posted.status_code == 202, posted.text
