@@ -24,6 +24,7 @@ from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.fit import fit_voltage_model
 from pipeline.mesh import MeshBudgetError
+from pipeline.meshio import never_stopped
 from pipeline.serialize import canonical_json
 from pipeline.stages import (
     TRIANGULATE,
@@ -607,13 +608,16 @@ def mesh(
     options: Mapping[str, Any],
     variants: VariantCache,
     run: str | None = None,
+    checkpoint: Callable[[], None] = never_stopped,
 ) -> Result:
     """A mesh file of the run, for export options other than the run's if asked.
 
     The options not given are the run's own export params (a run at ``thickness_scale: 4``
     stays that thick when only ``min_thickness_mm`` is asked for). A variant is a file of
     ``variants``, by the digest of the reconstruction, the export stage's version and every
-    option it was made with: evicted, it is made again, the same bytes.
+    option it was made with: evicted, it is made again, the same bytes. ``checkpoint`` is
+    called while a variant is built (``pipeline.model.export_meshes``); what it raises
+    (``services.cancel.Cancelled``) stops the build, and nothing is kept.
     """
     if name not in MESH_NAMES:
         raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
@@ -642,7 +646,7 @@ def mesh(
 
     def make() -> dict[str, bytes]:
         try:
-            return mesh_files(reconstruction.read(), params, REQUEST_MESH_VERTICES)
+            return mesh_files(reconstruction.read(), params, REQUEST_MESH_VERTICES, checkpoint)
         except MeshBudgetError as e:
             raise Invalid(f"query: {e}") from None
 
