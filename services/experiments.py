@@ -633,6 +633,10 @@ def mesh(
         params = params_from_dict(ExportParams, {**made_with, **given}, "query")
     except ValueError as e:
         raise Invalid(str(e)) from None
+    if params == params_from_dict(ExportParams, made_with, "export"):
+        # options that change nothing (?min_thickness_mm=0): the run's own meshes, which its
+        # export made within the job's vertex budget, not a copy held to a request's
+        return run_result(session, experiment.id, name, reconstruction.job_id)
     key = variant_key(
         "meshes",
         reconstruction=reconstruction.digest,

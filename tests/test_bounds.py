@@ -278,9 +278,10 @@ def test_a_mesh_request_whose_client_has_gone_stops_building_and_stores_nothing(
     request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {server.token}\r\n\r\n"
     with socket.create_connection((host, int(port))) as client:
         client.sendall(request.encode())
-        # most often the build is under way by then, else it stops before it starts: either
-        # way it says so in the server's log (the pipeline's tests stop it block by block)
-        time.sleep(1)
+        # gone at once: the build (about a second here) is under way or about to start when
+        # the server notices (within 0.1 s), and stops at its next checkpoint, saying so in
+        # the server's log (the pipeline's tests stop it block by block)
+        time.sleep(0.05)
     deadline = time.monotonic() + 120
     while f"GET {path.split('?')[0]} stopped after" not in log.read_text():
         assert time.monotonic() < deadline, log.read_text()[-2000:]

@@ -151,3 +151,19 @@ def test_mesh_options_start_from_the_runs_export_params(service):
     assert trimesh.load(io.BytesIO(older.content), file_type="stl").volume == pytest.approx(
         thin, rel=1e-6
     )
+
+
+def test_a_no_op_mesh_option_serves_the_runs_own_mesh_past_the_request_budget(service):
+    server, _, posted = service
+    experiment = posted["experiment_id"]
+    # stations fine enough that the meshes pass a request's vertex budget, not a job's
+    job = rerun(server, experiment, {"export": {"links": 9000}})
+    assert job["status"] == "succeeded", job
+    url = f"/experiments/{experiment}/meshes/rest.stl"
+    served = server.client.get(url)
+    assert served.status_code == 200 and served.headers["Helixlab-Run"] == job["job_id"]
+    noop = server.client.get(url, params={"min_thickness_mm": 0})
+    assert noop.status_code == 200, noop.text
+    assert noop.content == served.content
+    refused = server.client.get(url, params={"min_thickness_mm": 0.5})
+    assert refused.status_code == 422 and "vertices" in refused.json()["detail"]
