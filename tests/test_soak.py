@@ -234,8 +234,10 @@ def test_a_soak_of_concurrent_experiments_runs_each_job_once(tmp_path, capsys):
         assert set(artifacts) == referenced
         uploads = sql(database, "SELECT digest FROM uploads")
         assert len(uploads) == 2 * SOAK_COUNT == len(set(uploads))
+        # one file each of the uploads and the results, and nothing else
         blobs = tmp_path / "shared-blobs"
-        assert len([p for p in (blobs / "sha256").rglob("*") if p.is_file()]) == 2 * SOAK_COUNT
+        stored = {p.parent.name + p.name for p in (blobs / "sha256").glob("*/*") if p.is_file()}
+        assert stored == {d for (d,) in uploads} | set(artifacts)
         assert list((blobs / "tmp").iterdir()) == []
 
         # the workers, not the API, ran the jobs, and with a few jobs each both took some
