@@ -11,11 +11,12 @@ import json
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -168,6 +169,30 @@ def served_run(root: Path, **settings: str) -> Iterator[tuple[Server, Path, str,
         assert posted.status_code == 202, posted.text
         assert server.wait(posted.json()["job_id"])["status"] == "succeeded"
         yield server, run, posted.json()["experiment_id"], root
+
+
+@contextmanager
+def broken_metadata(root: Path, experiment_id: str) -> Iterator[Callable[[], None]]:
+    """The experiment of a :func:`served_run` (under ``root``) with metadata no request could
+    have made, an empty document, so that reading it is an internal error; put back on leaving,
+    or before by calling what this yields."""
+    database = root / "data" / "helixlab.db"
+    with sqlite3.connect(database) as connection:
+        (original,) = connection.execute(
+            "SELECT metadata FROM experiments WHERE id = ?", (experiment_id,)
+        ).fetchone()
+        connection.execute("UPDATE experiments SET metadata = '{}' WHERE id = ?", (experiment_id,))
+
+    def restore() -> None:
+        with sqlite3.connect(database) as connection:
+            connection.execute(
+                "UPDATE experiments SET metadata = ? WHERE id = ?", (original, experiment_id)
+            )
+
+    try:
+        yield restore
+    finally:
+        restore()
 
 
 def metadata_of(run: Path) -> dict:

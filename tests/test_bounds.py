@@ -13,6 +13,7 @@ characters.
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import socket
@@ -25,7 +26,7 @@ import pytest
 
 from pipeline.calibration import cameras_from_metadata
 from tests.pipeline.test_calibration import anipose_toml
-from tests.service import API, helixlab, metadata_of, serve, served_run
+from tests.service import API, broken_metadata, helixlab, metadata_of, serve, served_run
 
 
 @pytest.fixture(scope="module")
@@ -36,27 +37,17 @@ def service(tmp_path_factory):
 
 def test_an_internal_error_leaves_the_keep_alive_connection_usable(service):
     server, _, experiment_id, root = service
-    database = root / "data" / "helixlab.db"
-    with sqlite3.connect(database) as connection:
-        (original,) = connection.execute(
-            "SELECT metadata FROM experiments WHERE id = ?", (experiment_id,)
-        ).fetchone()
-        # a row no request could have made: its metadata without an actuator
-        connection.execute("UPDATE experiments SET metadata = '{}' WHERE id = ?", (experiment_id,))
     host, port = server.url.removeprefix("http://").split(":")
     client = http.client.HTTPConnection(host, int(port), timeout=60)
     auth = {"Authorization": f"Bearer {server.token}"}
-    try:
+    with broken_metadata(root, experiment_id) as restore, contextlib.closing(client):
         client.request("GET", f"{API}/experiments/{experiment_id}", headers=auth)
         failed = client.getresponse()
         assert failed.status == 500
         assert json.loads(failed.read()) == {"detail": "internal error"}
         assert (failed.getheader("connection") or "").lower() != "close"
         sock = client.sock
-        with sqlite3.connect(database) as connection:
-            connection.execute(
-                "UPDATE experiments SET metadata = ? WHERE id = ?", (original, experiment_id)
-            )
+        restore()
         # a request that would be lost with the connection: a write
         client.request(
             "POST",
@@ -68,16 +59,21 @@ def test_an_internal_error_leaves_the_keep_alive_connection_usable(service):
         assert queued.status == 202, queued.read()
         job = json.loads(queued.read())["job_id"]
         assert client.sock is sock  # the same connection, not a new one
-    finally:
-        client.close()
-        with sqlite3.connect(database) as connection:
-            connection.execute(
-                "UPDATE experiments SET metadata = ? WHERE id = ?", (original, experiment_id)
-            )
     assert server.wait(job)["status"] == "succeeded"
 
 
 # -- parsed documents -----------------------------------------------------------------------
+
+
+def _post_boards(server, images_zip: bytes):
+    """``POST /calibrations`` of a 9×6 board of 10 mm squares in these images."""
+    return server.client.post(
+        "/calibrations",
+        files={
+            "board": (None, json.dumps({"inner_corners": [9, 6], "square_mm": 10})),
+            "images": ("boards.zip", images_zip, "application/zip"),
+        },
+    )
 
 
 def _rig_toml(run: Path, **replace: str) -> str:
@@ -347,13 +343,7 @@ def test_calibration_images_are_counted_from_their_headers_before_decoding(servi
             archive.writestr(f"side/{i}.png", huge)
             archive.writestr(f"iso/{i}.png", huge)
     assert len(out.getvalue()) < 2_000_000
-    response = server.client.post(
-        "/calibrations",
-        files={
-            "board": (None, json.dumps({"inner_corners": [9, 6], "square_mm": 10})),
-            "images": ("boards.zip", out.getvalue(), "application/zip"),
-        },
-    )
+    response = _post_boards(server, out.getvalue())
     assert response.status_code == 422, response.text
     assert response.json()["detail"] == (
         "images: member 'side/0.png' is 10000×10000 px, more than the 16777216 pixels an image "
@@ -427,13 +417,7 @@ def test_control_characters_and_bidi_overrides_are_escaped_in_details(service):
         for camera in ("side", "iso"):
             for i in range(3):
                 archive.writestr(f"{camera}/{i}\u202egnp.\x01x.png", blank)
-    response = server.client.post(
-        "/calibrations",
-        files={
-            "board": (None, json.dumps({"inner_corners": [9, 6], "square_mm": 10})),
-            "images": ("boards.zip", out.getvalue(), "application/zip"),
-        },
-    )
+    response = _post_boards(server, out.getvalue())
     assert response.status_code == 422, response.text
     detail = response.json()["detail"]
     assert _printable(detail) and "\\u202e" in detail, detail

@@ -34,7 +34,7 @@ from services.blobs import BlobStore, InvalidDigest
 from services.metadata import parse_metadata
 from services.uploads import display_filename
 from tests.pipeline.test_calibration import anipose_toml
-from tests.service import API, metadata_of, serve, served_run, start_worker
+from tests.service import API, broken_metadata, metadata_of, serve, served_run, start_worker
 
 BOUNDARY = b"helixlab-hostile-boundary"
 ROOT = Path(__file__).resolve().parents[1]
@@ -445,27 +445,17 @@ def test_cors_is_off(service):
 
 def test_an_internal_error_says_internal_error_and_nothing_more(service):
     server, _, experiment_id, root = service
-    database = root / "data" / "helixlab.db"
-    with sqlite3.connect(database) as connection:
-        (original,) = connection.execute(
-            "SELECT metadata FROM experiments WHERE id = ?", (experiment_id,)
-        ).fetchone()
-        # a row no request could have made: its metadata without an actuator
-        connection.execute("UPDATE experiments SET metadata = '{}' WHERE id = ?", (experiment_id,))
-    try:
-        with httpx.Client(base_url=server.url + API, timeout=60) as client:
-            response = client.get(
-                f"/experiments/{experiment_id}",
-                headers={"Authorization": f"Bearer {server.token}"},
-            )
-        assert response.status_code == 500
-        assert response.json() == {"detail": "internal error"}
-        assert b"Traceback" not in response.content and b".py" not in response.content
-    finally:
-        with sqlite3.connect(database) as connection:
-            connection.execute(
-                "UPDATE experiments SET metadata = ? WHERE id = ?", (original, experiment_id)
-            )
+    with (
+        broken_metadata(root, experiment_id),
+        httpx.Client(base_url=server.url + API, timeout=60) as client,
+    ):
+        response = client.get(
+            f"/experiments/{experiment_id}",
+            headers={"Authorization": f"Bearer {server.token}"},
+        )
+    assert response.status_code == 500
+    assert response.json() == {"detail": "internal error"}
+    assert b"Traceback" not in response.content and b".py" not in response.content
     log = next(root.glob("serve-*.log"))
     deadline = time.monotonic() + 10  # uvicorn logs it after the answer has gone
     while "KeyError" not in log.read_text() and time.monotonic() < deadline:
