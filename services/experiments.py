@@ -954,13 +954,20 @@ def experiment_facts(session: Session, experiment_ids: list[str]) -> dict[str, t
     return facts
 
 
-def _excluded(row: ParameterSet, facts: Mapping[str, tuple[str, bool]], reasons: list[str]):
+def _run_identity(row: ParameterSet, facts: Mapping[str, tuple[str, bool]]) -> dict[str, Any]:
+    """Which run a row is: its experiment and job, the experiment's label, whether imported."""
     label, imported = facts[row.experiment_id]
     return {
         "experiment_id": row.experiment_id,
         "job_id": row.job_id,
         "label": label,
         "imported": imported,
+    }
+
+
+def _excluded(row: ParameterSet, facts: Mapping[str, tuple[str, bool]], reasons: list[str]):
+    return {
+        **_run_identity(row, facts),
         "outer_diameter_mm": row.outer_diameter_mm,
         "voltage_v": row.voltage_v,
         "reasons": reasons,
@@ -1204,12 +1211,8 @@ _COMPARISONS: LruCache[dict[str, Any]] = LruCache(200)
 
 
 def _run_ref(row: ParameterSet, facts: Mapping[str, tuple[str, bool]]) -> dict[str, Any]:
-    label, imported = facts[row.experiment_id]
     return {
-        "experiment_id": row.experiment_id,
-        "job_id": row.job_id,
-        "label": label,
-        "imported": imported,
+        **_run_identity(row, facts),
         "degree": row.degree,
         "fit_digest": row.fit_digest,
         "reconstruction_digest": row.reconstruction_digest,
