@@ -497,6 +497,12 @@ def refine_cameras(
     else:
         applied = True
         reason = f"it takes the reprojection RMS from {before:.3g} to {after:.3g} px"
+        if clamp is None:
+            # measured: 0.24-0.97 % of the diameter left without the clamp, 0.08-0.36 % with it
+            reason += (
+                "; without the clamp clicked in both views (base_points_px), the rig's height "
+                "and its turn about the rest tip stay as the given cameras have them"
+            )
     return Refinement(
         applied=applied,
         reason=reason,

@@ -360,10 +360,11 @@ def run_triangulate(
     return {"track.json": canonical_json(document), "track.csv": track_csv(document)}
 
 
-# 2: the calibration refinement, and gates per method and scaled to the image
+# 2: the calibration refinement, and gates per method and scaled to the image; 3: an applied
+# refinement without the clamp clicked says what it left to the given cameras
 TRIANGULATE = Stage(
     "triangulate",
-    2,
+    3,
     TriangulateParams,
     ("side_track.json", "iso_track.json"),
     ("track.json", "track.csv"),

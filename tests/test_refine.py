@@ -148,6 +148,7 @@ def test_a_slightly_wrong_calibration_is_refined_to_half_a_percent(run, seed):
     assert refinement.rms_after_px == pytest.approx(after.reprojection_rms_px)
     assert after.reprojection_rms_px < 0.3 < before.reprojection_rms_px
     assert run.error_percent(after.tip_mm) <= 0.5
+    assert "clamp" not in refinement.reason
     for view in ("side", "iso"):
         change = refinement.changes[view]
         assert 0 < change.rotation_deg < 1.0 and np.linalg.norm(change.translation_mm) < 1.0
@@ -168,6 +169,8 @@ def test_without_clicks_the_rest_tip_alone_still_takes_off_most_of_the_error(run
     assert refinement.applied, refinement.reason
     assert after.reprojection_rms_px < 0.3
     assert run.error_percent(after.tip_mm) <= min(1.0, 0.7 * run.error_percent(before.tip_mm))
+    # the report says what is left to the given cameras, and what would fix it
+    assert "without the clamp clicked in both views (base_points_px)" in refinement.reason
 
 
 def test_a_right_calibration_is_left_exactly_as_it_is(run):
