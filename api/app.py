@@ -521,7 +521,14 @@ async def get_mesh(
     def build(token: CancelToken) -> Download:
         experiment = ex.get_experiment(session, experiment_id)
         found = ex.mesh(
-            session, experiment, name, options, services.variants, run, token.checkpoint
+            session,
+            experiment,
+            name,
+            options,
+            services.variants,
+            run,
+            token.checkpoint,
+            services.runner,
         )
         return _file(session, experiment_id, found, name, run)
 

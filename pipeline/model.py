@@ -6,7 +6,7 @@ each function takes arrays and returns values or bytes; callers do the file I/O.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,7 +111,8 @@ class MeshExport:
 
     files: dict[str, bytes]
     frame_index: int
-    animation: meshio.AnimationReport
+    #: what building ``animated.glb`` measured; None when it was not asked for
+    animation: meshio.AnimationReport | None
 
 
 def frame_at(t_s: np.ndarray, time_s: float | None) -> int:
@@ -132,8 +133,10 @@ def export_meshes(
     time_s: float | None = None,
     max_vertices: int = MAX_MESH_VERTICES,
     checkpoint: Callable[[], None] = meshio.never_stopped,
+    names: Iterable[str] = MESH_NAMES,
 ) -> MeshExport:
-    """``final.stl``, ``final.glb``, ``animated.glb`` and ``rest.stl`` of a reconstructed run.
+    """``final.stl``, ``final.glb``, ``animated.glb`` and ``rest.stl`` of a reconstructed run
+    (those of them in ``names``).
 
     ``final`` is the shape at ``time_s`` (the nearest frame; by default the last). The
     animation starts from the rest shape — at t = 0 when the first frame comes later — and
@@ -143,12 +146,20 @@ def export_meshes(
     animation, which is most of the work; what it raises stops the export (a request whose
     client has gone).
 
+    Each file is made alone, so a file's bytes do not depend on which others are asked for;
+    the vertex budget is always that of all four, so a run whose meshes fit is one whose
+    every mesh can be made later.
+
     Raises
     ------
     pipeline.mesh.MeshBudgetError
         When the meshes would have more than ``max_vertices`` vertices (by default
         ``pipeline.mesh.MAX_MESH_VERTICES``, a job's budget).
     """
+    names = tuple(names)
+    unknown = sorted(set(names) - set(MESH_NAMES))
+    if unknown:
+        raise ValueError(f"no mesh {', '.join(unknown)}; there are {', '.join(MESH_NAMES)}")
     t_s = np.asarray(t_s, dtype=np.float64)
     if len(t_s) != reconstruction.helix.frames:
         frames = reconstruction.helix.frames
@@ -162,12 +173,39 @@ def export_meshes(
     s = max(mesh_stations(reconstruction.helix, options), mesh_stations(rest, options), key=len)
     check_vertex_budget(len(s), len(t_s) + 3, max_vertices)
 
+    files = {}
     # strip_mesh applies the options' thickness itself
-    final_vertices, final_faces = strip_mesh(
-        reconstruction.helix[index], width, actuator.thickness_mm, options
+    if {"final.stl", "final.glb"} & set(names):
+        final_vertices, final_faces = strip_mesh(
+            reconstruction.helix[index], width, actuator.thickness_mm, options
+        )
+        if "final.stl" in names:
+            files["final.stl"] = meshio.stl_bytes(final_vertices, final_faces)
+        if "final.glb" in names:
+            files["final.glb"] = meshio.glb_bytes(final_vertices, final_faces)
+    report = None
+    if "animated.glb" in names:
+        files["animated.glb"], report = _animation(
+            reconstruction, t_s, rest, s, width, thickness, checkpoint
+        )
+    if "rest.stl" in names:
+        rest_vertices, rest_faces = strip_mesh(rest, width, actuator.thickness_mm, options)
+        files["rest.stl"] = meshio.stl_bytes(rest_vertices, rest_faces)
+    return MeshExport(
+        files={name: files[name] for name in names}, frame_index=index, animation=report
     )
-    rest_vertices, rest_faces = strip_mesh(rest, width, actuator.thickness_mm, options)
 
+
+def _animation(
+    reconstruction: Reconstruction,
+    t_s: np.ndarray,
+    rest: Helix,
+    s: np.ndarray,
+    width: float,
+    thickness: float,
+    checkpoint: Callable[[], None],
+) -> tuple[bytes, meshio.AnimationReport]:
+    """``animated.glb``: the rest shape, then every frame, on the stations ``s``."""
     blocks = []
     for start in range(0, reconstruction.helix.frames, FRAMES_PER_CHECKPOINT):
         checkpoint()
@@ -182,10 +220,4 @@ def export_meshes(
         rest_time_s=0.0 if t_s[0] > 0 else None,
         checkpoint=checkpoint,
     )
-    files = {
-        "final.stl": meshio.stl_bytes(final_vertices, final_faces),
-        "final.glb": meshio.glb_bytes(final_vertices, final_faces),
-        "animated.glb": animated,
-        "rest.stl": meshio.stl_bytes(rest_vertices, rest_faces),
-    }
-    return MeshExport(files=files, frame_index=index, animation=report)
+    return animated, report

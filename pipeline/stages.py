@@ -479,9 +479,14 @@ EXPORT_INPUTS = (
 FIGURE_FILES = tuple(f"{name}.{fmt}" for name in FIGURE_NAMES for fmt in ("png", "svg"))
 RECORD_NAME = "record.mcap"
 EXPORT_OUTPUTS = (*MESH_NAMES, *FIGURE_FILES, RECORD_NAME)
+#: the animation: its keyframe basis (a few hundred frames of the whole mesh) was most of a
+#: job's export, and of a 640×480 run's whole job as much as its tracking (bench/bench_job.py)
+ANIMATION_NAME = "animated.glb"
 #: made on first request (``Stage.deferred``): together they cost several times the rest of
 #: the job, and many runs are only fitted, compared and meshed
-EXPORT_DEFERRED = (*FIGURE_FILES, RECORD_NAME)
+EXPORT_DEFERRED = (ANIMATION_NAME, *FIGURE_FILES, RECORD_NAME)
+#: the meshes the job makes itself
+JOB_MESH_NAMES = tuple(name for name in MESH_NAMES if name not in EXPORT_DEFERRED)
 
 #: per camera, (t_s on that camera's clock, BGR image) in order
 Images = Mapping[str, Iterable[tuple[float, np.ndarray]]]
@@ -519,10 +524,12 @@ def mesh_files(
     params: ExportParams,
     max_vertices: int = MAX_MESH_VERTICES,
     checkpoint: Callable[[], None] = never_stopped,
+    names: Iterable[str] = MESH_NAMES,
 ) -> dict[str, bytes]:
-    """The four meshes (``MESH_NAMES``) of a reconstruction.json, with ``params``' options,
-    of at most ``max_vertices`` vertices together (``pipeline.mesh.MeshBudgetError``);
-    ``checkpoint`` as :func:`pipeline.model.export_meshes` calls it."""
+    """The meshes ``names`` (of ``MESH_NAMES``) of a reconstruction.json, with ``params``'
+    options, the four of at most ``max_vertices`` vertices together
+    (``pipeline.mesh.MeshBudgetError``); ``checkpoint`` as
+    :func:`pipeline.model.export_meshes` calls it."""
     actuator = Actuator.from_dict(params.actuator)
     rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
     export = export_meshes(
@@ -533,6 +540,7 @@ def mesh_files(
         time_s=params.time_s,
         max_vertices=max_vertices,
         checkpoint=checkpoint,
+        names=names,
     )
     return dict(export.files)
 
@@ -540,11 +548,12 @@ def mesh_files(
 def export_files(
     inputs: Mapping[str, Any], params: ExportParams, progress: Progress
 ) -> dict[str, bytes]:
-    """What the job's ``export`` makes: the meshes (``MESH_NAMES``) of the reconstruction.
+    """What the job's ``export`` makes: the meshes but the animation (``JOB_MESH_NAMES``).
 
-    The figures and record.mcap are its deferred outputs (:func:`deferred_export_files`).
+    The animation, the figures and record.mcap are its deferred outputs
+    (:func:`deferred_export_files`).
     """
-    files = mesh_files(inputs["reconstruction.json"], params)
+    files = mesh_files(inputs["reconstruction.json"], params, names=JOB_MESH_NAMES)
     progress(1.0)
     return files
 
@@ -555,7 +564,8 @@ def deferred_export_files(
     names: Iterable[str],
     images: Callable[[], Images] | None = None,
 ) -> dict[str, bytes]:
-    """The figures and record.mcap of ``names`` (``EXPORT_DEFERRED``), from the run's documents.
+    """The animation, figures and record.mcap of ``names`` (``EXPORT_DEFERRED``), from the
+    run's documents.
 
     Each figure file is drawn alone (one figure in one format); ``images()`` gives the frames
     for the record's image channels (``services.stages`` decodes them from the videos) and is
@@ -572,6 +582,9 @@ def deferred_export_files(
     reconstruction = json.loads(inputs["reconstruction.json"])
     files = {}
     for file_name in names:
+        if file_name == ANIMATION_NAME:
+            files.update(mesh_files(inputs["reconstruction.json"], params, names=(file_name,)))
+            continue
         if file_name == RECORD_NAME:
             files[RECORD_NAME] = record_bytes(
                 track=documents["track.json"],

@@ -609,6 +609,7 @@ def mesh(
     variants: VariantCache,
     run: str | None = None,
     checkpoint: Callable[[], None] = never_stopped,
+    ctx: RunnerContext | None = None,
 ) -> Result:
     """A mesh file of the run, for export options other than the run's if asked.
 
@@ -617,13 +618,14 @@ def mesh(
     ``variants``, by the digest of the reconstruction, the export stage's version and every
     option it was made with: evicted, it is made again, the same bytes. ``checkpoint`` is
     called while a variant is built (``pipeline.model.export_meshes``); what it raises
-    (``services.cancel.Cancelled``) stops the build, and nothing is kept.
+    (``services.cancel.Cancelled``) stops the build, and nothing is kept. The run's own
+    animation is made on its first request (:func:`run_result`, with ``ctx``).
     """
     if name not in MESH_NAMES:
         raise NotFound(f"no mesh {name}; there are {', '.join(MESH_NAMES)}")
     given = {k: v for k, v in options.items() if v is not None}
     if not given:
-        return run_result(session, experiment.id, name, run)
+        return run_result(session, experiment.id, name, run, ctx)
     reconstruction = run_result(session, experiment.id, "reconstruction.json", run)
     export = next(
         (r for r in stage_runs(session, reconstruction.job_id) if r.name == "export"), None
@@ -636,7 +638,7 @@ def mesh(
     if params == params_from_dict(ExportParams, made_with, "export"):
         # options that change nothing (?min_thickness_mm=0): the run's own meshes, which its
         # export made within the job's vertex budget, not a copy held to a request's
-        return run_result(session, experiment.id, name, reconstruction.job_id)
+        return run_result(session, experiment.id, name, reconstruction.job_id, ctx)
     key = variant_key(
         "meshes",
         reconstruction=reconstruction.digest,

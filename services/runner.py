@@ -23,6 +23,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
+from pipeline.model import MESH_NAMES
 from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, params_from_dict
 from services import lists
 from services.artifacts import artifact_bytes, store_artifact
@@ -403,6 +404,10 @@ def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
                 digest = store_artifact(session, name, data)
             run = session.get(StageRun, run_id, with_for_update=True)
             run.outputs = {**run.outputs, name: digest}  # a new dict: the JSON column sees it
+            if name in MESH_NAMES:
+                experiment_id = session.get(Job, run.job_id).experiment_id
+                reconstruction = run.inputs["reconstruction.json"]
+                _index_mesh(session, experiment_id, reconstruction, name, digest)
     return digest
 
 
@@ -443,19 +448,28 @@ def _record_results(session: Session, job: Job, digests: Mapping[str, str]) -> N
         made = None
     if made is not None:
         session.execute(made.on_conflict_do_nothing(index_elements=["job_id"]))
-    options_key = DEFAULT_OPTIONS_KEY
-    for name in ("final.stl", "final.glb", "animated.glb", "rest.stl"):
-        session.execute(
-            insert(Mesh)
-            .values(
-                experiment_id=experiment.id,
-                reconstruction_digest=digests["reconstruction.json"],
-                name=name,
-                options_key=options_key,
-                artifact_digest=digests[name],
-            )
-            .on_conflict_do_nothing()
+    for name in MESH_NAMES:
+        if name in digests:  # a deferred mesh (the animation) is indexed when it is made
+            _index_mesh(session, experiment.id, digests["reconstruction.json"], name, digests[name])
+
+
+def _index_mesh(
+    session: Session, experiment_id: str, reconstruction_digest: str, name: str, digest: str
+) -> None:
+    """The ``meshes`` row of a run's mesh ``name`` with the run's own export options."""
+    dialect = session.get_bind().dialect.name
+    insert = pg_insert if dialect == "postgresql" else sqlite_insert
+    session.execute(
+        insert(Mesh)
+        .values(
+            experiment_id=experiment_id,
+            reconstruction_digest=reconstruction_digest,
+            name=name,
+            options_key=DEFAULT_OPTIONS_KEY,
+            artifact_digest=digest,
         )
+        .on_conflict_do_nothing()
+    )
 
 
 def _make_reference_outputs(ctx: RunnerContext, job_id: str) -> None:

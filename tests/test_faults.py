@@ -226,8 +226,10 @@ def test_a_worker_killed_mid_stage_on_sqlite_leaves_the_job_to_the_other(tmp_pat
         earlier = succeeded(server, runs[0])
         before = results(server, earlier["experiment_id"])
         ids = server.post_experiment(long_run).json()
-        # killed in the last stage: five finished stages must not run again
-        pid = kill_mid_stage(sqlite_url(data), ids["job_id"], "export", started)
+        # killed while it refines the calibration over a minute of frames: the ingest and
+        # the tracking, finished, must not run again (the export, the last stage, makes its
+        # three meshes in a few tens of milliseconds, too short to be caught reliably)
+        pid = kill_mid_stage(sqlite_url(data), ids["job_id"], "triangulate", started)
         first = dict(
             sql(
                 sqlite_url(data),
@@ -251,8 +253,11 @@ def test_a_worker_killed_mid_stage_on_sqlite_leaves_the_job_to_the_other(tmp_pat
             )
         )
         assert sorted(again) == sorted(STAGES)
-        assert {s: again[s] for s in STAGES[:-1]} == {s: first[s] for s in STAGES[:-1]}
-        assert again["export"] > first["export"]
+        done = STAGES[: STAGES.index("triangulate")]
+        assert {s: again[s] for s in done} == {s: first[s] for s in done}
+        assert again["triangulate"] > first["triangulate"]
+        assert results(server, earlier["experiment_id"]) == before
+        results(server, ids["experiment_id"])  # the deferred outputs, the animation among them
         for table, count in (("parameter_sets", 1), ("meshes", len(MESH_NAMES))):
             rows = sql(
                 sqlite_url(data),
@@ -260,8 +265,6 @@ def test_a_worker_killed_mid_stage_on_sqlite_leaves_the_job_to_the_other(tmp_pat
                 e=ids["experiment_id"],
             )
             assert rows == [(count,)], table
-        assert results(server, earlier["experiment_id"]) == before
-        results(server, ids["experiment_id"])
         assert sum(w.poll() is None for w in started) == 1
 
 

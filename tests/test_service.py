@@ -18,7 +18,13 @@ from mcap.reader import make_reader
 
 from api.schemas import FitOut, ReconstructionOut, TrackOut
 from pipeline.figures import FIGURE_NAMES, FIGURE_SIZES_PX
-from pipeline.stages import EXPORT_DEFERRED, EXPORT_OUTPUTS, FIGURE_FILES, RECORD_NAME
+from pipeline.stages import (
+    ANIMATION_NAME,
+    EXPORT_DEFERRED,
+    EXPORT_OUTPUTS,
+    FIGURE_FILES,
+    RECORD_NAME,
+)
 from pipeline.synthetic import PAPER_ACTUATORS
 from tests.service import helixlab, serve, synth, truth
 
@@ -58,7 +64,7 @@ def test_every_job_succeeds_through_every_stage(service):
         assert all(s["status"] == "succeeded" and s["progress"] == 1.0 for s in job["stages"])
 
 
-def test_figures_and_the_record_are_made_on_first_request_then_kept(service):
+def test_the_animation_figures_and_record_are_made_on_first_request_then_kept(service):
     # the job leaves them to their first request (EXPORT_DEFERRED), which stores them by
     # digest: the export stage's outputs name them from then on, and later requests read them
     server, _, posted, _ = service
@@ -69,7 +75,8 @@ def test_figures_and_the_record_are_made_on_first_request_then_kept(service):
         return next(r for r in rows if r["job_id"] == job_id and r["stage"] == "export")["outputs"]
 
     assert set(export_outputs()) == set(EXPORT_OUTPUTS) - set(EXPORT_DEFERRED)
-    paths = {RECORD_NAME: "/record.mcap"} | {name: f"/figures/{name}" for name in FIGURE_FILES}
+    paths = {RECORD_NAME: "/record.mcap", ANIMATION_NAME: f"/meshes/{ANIMATION_NAME}"}
+    paths |= {name: f"/figures/{name}" for name in FIGURE_FILES}
     first = {
         name: server.client.get(f"/experiments/{experiment}{path}") for name, path in paths.items()
     }

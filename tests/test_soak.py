@@ -26,7 +26,7 @@ import sqlalchemy
 from sqlalchemy.pool import NullPool
 
 from services import synth as synth_command
-from services.experiments import MESH_NAMES
+from pipeline.stages import JOB_MESH_NAMES
 from services.stages import PIPELINE
 from tests.service import API, Server, postgres_database, serve, start_worker
 
@@ -220,13 +220,14 @@ def test_a_soak_of_concurrent_experiments_runs_each_job_once(tmp_path, capsys):
         assert all(sorted(names) == sorted(STAGES) for names in per_job.values())
 
         # no duplicates: one parameter set per experiment, each its own fit; one index row per
-        # mesh; every artifact row is an output of some stage run, each stored once
+        # mesh the job made (the animation is made on its first request); every artifact row
+        # is an output of some stage run, each stored once
         sets = sql(database, "SELECT experiment_id, fit_digest FROM parameter_sets")
         assert len(sets) == SOAK_COUNT
         assert len({s[0] for s in sets}) == SOAK_COUNT
         assert len({s[1] for s in sets}) == SOAK_COUNT
         meshes = sql(database, "SELECT experiment_id, name, options_key FROM meshes")
-        assert len(meshes) == len(MESH_NAMES) * SOAK_COUNT == len(set(meshes))
+        assert len(meshes) == len(JOB_MESH_NAMES) * SOAK_COUNT == len(set(meshes))
         artifacts = [row[0] for row in sql(database, "SELECT digest FROM artifacts")]
         assert len(artifacts) == len(set(artifacts))
         outputs = sql(database, "SELECT outputs FROM stage_runs")
