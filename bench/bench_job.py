@@ -21,8 +21,8 @@ repeat and per run, in alternation:
 ``--renders DIR`` keeps the rendered runs (a few minutes of ``helixlab synth`` on 2 cores) for
 the next call, which reuses them: two checkouts measured on the same videos.
 
-After each job, record.mcap and the six figures are fetched once each (timed): what a job
-leaves to be made on first request is paid there.
+After each job, animated.glb, record.mcap and the six figures are fetched once each (timed):
+what a job leaves to be made on first request is paid there.
 
 The ratio job / decode is taken per repeat (the two measured back to back, so the load of a
 shared machine weighs on both alike) and its median is printed against the target (issue 14:
@@ -91,7 +91,12 @@ def one_job(server: Server, run: Path) -> dict[str, float]:
     parts["rest"] = seconds - posted - sum(parts[name] for name in STAGES)
     # what the job leaves to the first request (the export's deferred outputs), one by one
     base = f"/experiments/{response.json()['experiment_id']}"
-    for name, path in (("GET record", "/record.mcap"), ("GET figures", None)):
+    firsts = (
+        ("GET animation", "/meshes/animated.glb"),
+        ("GET record", "/record.mcap"),
+        ("GET figures", None),
+    )
+    for name, path in firsts:
         start = time.perf_counter()
         for url in [base + path] if path else [f"{base}/figures/{f}" for f in FIGURES]:
             assert server.client.get(url).status_code == 200, url
@@ -157,9 +162,12 @@ def main() -> None:
         print(f"  median s (x decode): {stages}")
         firsts = ", ".join(
             f"{key} {median[key]:.3f} s ({median[key] / median['decode']:.2f}x)"
-            for key in ("GET record", "GET figures")
+            for key in ("GET animation", "GET record", "GET figures")
         )
-        print(f"  then the first GET of record.mcap, and of the six figures in turn: {firsts}")
+        print(
+            "  then the first GET of animated.glb, of record.mcap, and of the six figures in "
+            f"turn: {firsts}"
+        )
     print("rest = job - POST - stages: the queue's wake-up, the runner's bookkeeping, the poll")
 
 
