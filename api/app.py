@@ -6,25 +6,21 @@ import csv
 import hashlib
 import io
 import logging
-import re
 import time
 from collections.abc import Callable
 from typing import Annotated, Any, TypeVar
 
 import anyio
 from fastapi import APIRouter, Body, FastAPI, Header, Path, Query, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import Field
-from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
-from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.calibrations import router as calibrations_router
 from api.deps import JobSlotDep, ReadToken, ServicesDep, SessionDep, WriteToken
 from api.downloads import Download
-from api.errors import InternalErrors, shown_detail
+from api.errors import install
 from api.foxglove import router as foxglove_router
 from api.limits import Limits
 from api.schemas import (
@@ -53,18 +49,17 @@ from api.schemas import (
 )
 from api.web import router as web_router
 from helixlab.names import run_prefix
-from pipeline.nesting import MAX_NESTING
 from pipeline.stages import FIGURE_FILES, RECORD_NAME, media_type
 from services import deletion, lists
 from services import experiments as ex
-from services.blobs import BlobStoreError
-from services.cancel import Cancelled, CancelToken, run_while_wanted
+from services.cancel import CancelToken, run_while_wanted
 from services.context import Services
 from services.db import session_scope
+from services.errors import Invalid, NotFound, TooLarge
 from services.figures import comparison_figure_bytes, experiment_figure
 from services.metadata import json_schema as metadata_json_schema
 from services.previews import first_frame_png
-from services.uploads import UploadError, read_multipart
+from services.uploads import read_multipart
 
 V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
@@ -280,9 +275,9 @@ async def post_experiment(
     if track is not None:
         others = sorted(set(upload.files) - {"track"})
         if others:
-            raise ex.Invalid(f"give a track or videos, not both ({', '.join(others)} too)")
+            raise Invalid(f"give a track or videos, not both ({', '.join(others)} too)")
         if track.blob.size > MAX_TRACK_BYTES:
-            raise ex.ServiceError(f"track: larger than {MAX_TRACK_BYTES} bytes", 413)
+            raise TooLarge(f"track: larger than {MAX_TRACK_BYTES} bytes")
 
     def create() -> tuple[str, str, bool, str | None]:
         with session_scope(services.sessions) as session:
@@ -568,7 +563,7 @@ def get_figure(
     """``trajectory``, ``shape`` or ``sequence``, as ``.png`` or ``.svg``, for a journal's
     single or double column."""
     if name not in FIGURE_FILES:
-        raise ex.NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
+        raise NotFound(f"no figure {name}; there are {', '.join(FIGURE_FILES)}")
     found = experiment_figure(
         session, experiment_id, name, services.variants, width, run, services.runner
     )
@@ -839,28 +834,6 @@ def get_comparison_figure(
     return _drawn(services, data, f"comparisons-{width}.{fmt}", inline=True)
 
 
-_PATH_PARAMETER = re.compile(r"\\\{[^/]+?\\\}")  # a {name} of a path template, re.escape'd
-
-
-def _documented_methods(app: FastAPI, path: str) -> str:
-    """The methods the API documents for ``path``, for a 405's ``Allow``: Starlette's names
-    only those of the first route on the path (POST of ``/experiments``, not its GET).
-
-    As OpenAPI matches paths, a template with fewer parameters wins (``/calibrations/anipose``
-    over ``/calibrations/{calibration_id}``).
-    """
-    matches: dict[int, set[str]] = {}
-    for template, operations in app.openapi()["paths"].items():
-        # /experiments/{experiment_id} matches /experiments/ followed by one path segment
-        pattern, parameters = _PATH_PARAMETER.subn("[^/]+", re.escape(template))
-        if re.fullmatch(pattern, path):
-            matches.setdefault(parameters, set()).update(m.upper() for m in operations)
-    methods = matches[min(matches)] if matches else set()
-    if "GET" in methods:
-        methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
-    return ", ".join(sorted(methods))
-
-
 def create_app(services: Services) -> FastAPI:
     """The application, on the given services."""
     app = FastAPI(
@@ -881,66 +854,5 @@ def create_app(services: Services) -> FastAPI:
     )
     app.include_router(foxglove_router, responses=errors(401, 422, 429, 503))
     app.include_router(web_router)
-    # inside Starlette's outermost middleware, which would close the connection after a 500
-    app.add_middleware(InternalErrors)
-
-    @app.exception_handler(ex.ServiceError)
-    def _service_error(_request: Request, error: ex.ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
-
-    @app.exception_handler(UploadError)
-    def _upload_error(_request: Request, error: UploadError) -> JSONResponse:
-        return JSONResponse({"detail": shown_detail(error.detail)}, status_code=error.status)
-
-    @app.exception_handler(BlobStoreError)
-    def _blob_error(_request: Request, error: BlobStoreError) -> JSONResponse:
-        return JSONResponse({"detail": shown_detail(str(error))}, status_code=error.status)
-
-    @app.exception_handler(RequestValidationError)
-    def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:
-        parts = []
-        for item in error.errors():
-            where = ".".join(str(p) for p in item["loc"] if p not in ("body",))
-            parts.append(f"{where}: {item['msg']}")
-        return JSONResponse({"detail": shown_detail("; ".join(parts))}, status_code=422)
-
-    @app.exception_handler(StarletteHTTPException)
-    def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
-        # the headers carry Allow (405) and Retry-After (429)
-        headers = dict(error.headers or {})
-        if error.status_code == 400 and isinstance(error.__cause__, RecursionError):
-            # FastAPI's json.loads of the body recursed as deep as the body nests
-            detail = (
-                "the JSON body nests too deeply to be parsed (no request here needs more than "
-                f"{MAX_NESTING} levels)"
-            )
-            return JSONResponse({"detail": detail}, status_code=400)
-        allowed = _documented_methods(app, request.url.path) if error.status_code == 405 else ""
-        if allowed:
-            headers["Allow"] = allowed
-        return JSONResponse(
-            {"detail": shown_detail(error.detail)}, status_code=error.status_code, headers=headers
-        )
-
-    @app.exception_handler(Cancelled)
-    def _cancelled(request: Request, error: Cancelled) -> Response:
-        # nobody reads this answer; the log says the work stopped, and where
-        log.warning("%s %s %s", request.method, request.url.path, error)
-        return Response(status_code=CLIENT_GONE)
-
-    @app.exception_handler(OperationalError)
-    def _database_away(_request: Request, error: OperationalError) -> JSONResponse:
-        # restarting, unreachable, locked or out of disk: the request may be tried again
-        reason = str(error.orig).strip().splitlines()[0][:200] if error.orig else "unknown"
-        return JSONResponse(
-            {"detail": f"the database is unavailable ({reason}); try again shortly"},
-            status_code=503,
-            headers={"Retry-After": "5"},
-        )
-
-    @app.exception_handler(Exception)
-    def _unexpected(_request: Request, error: Exception) -> JSONResponse:
-        # never a stack trace to a client; the server's log has it
-        return JSONResponse({"detail": "internal error"}, status_code=500)
-
+    install(app)
     return app

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from api.limits import JobSlot, Limits
 from services.context import Services
 from services.db import session_scope
-from services.experiments import ServiceError
+from services.errors import Forbidden, Unauthorized
 from services.tokens import Bearer
 
 bearer = HTTPBearer(auto_error=False, description="a token made by `helixlab token create`")
@@ -45,13 +45,13 @@ def _token(
     services: Services, credentials: HTTPAuthorizationCredentials | None, limits: Limits
 ) -> Bearer:
     if credentials is None or credentials.scheme.lower() != "bearer":
-        raise ServiceError("missing bearer token (Authorization: Bearer <token>)", 401)
+        raise Unauthorized("missing bearer token (Authorization: Bearer <token>)")
     # a session of its own, closed at once, if any: the request's would hold a pooled
     # connection for as long as the request runs (an upload streaming for minutes, a
     # reproduction waiting)
     token = services.tokens.find(lambda: session_scope(services.sessions), credentials.credentials)
     if token is None:
-        raise ServiceError("unknown token", 401)
+        raise Unauthorized("unknown token")
     limits.check_rate(token.id)
     return token
 
@@ -71,7 +71,7 @@ def write_token(
 ) -> Bearer:
     token = _token(services, credentials, limits)
     if token.scope != "write":
-        raise ServiceError("this token may only read; writing needs a write token", 403)
+        raise Forbidden("this token may only read; writing needs a write token")
     return token
 
 

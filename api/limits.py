@@ -16,11 +16,11 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from fastapi import HTTPException
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.db import session_scope
+from services.errors import TooManyRequests
 from services.models import Job
 from services.settings import Settings
 
@@ -126,7 +126,7 @@ class JobQuota:
 
         Raises
         ------
-        fastapi.HTTPException
+        TooManyRequests
             429 when the token has ``max_active`` jobs queued or running already.
         """
         slot = JobSlot(self, token_id)
@@ -134,8 +134,7 @@ class JobQuota:
             active = self._active(token_id)
             if active >= self.max_active:
                 jobs = "1 job" if active == 1 else f"{active} jobs"
-                raise HTTPException(
-                    429,
+                raise TooManyRequests(
                     f"this token has {jobs} queued or running, as many as it may "
                     f"(HELIXLAB_MAX_ACTIVE_JOBS_PER_TOKEN={self.max_active}); wait for one "
                     "to finish",
@@ -194,8 +193,7 @@ class Limits:
         wait_s = self.rate.wait_s(token_id)
         if wait_s > 0:
             retry = max(1, math.ceil(wait_s))
-            raise HTTPException(
-                429,
+            raise TooManyRequests(
                 f"too many requests with this token (HELIXLAB_RATE_LIMIT_PER_S="
                 f"{self.rate.rate_per_s:g}, HELIXLAB_RATE_LIMIT_BURST={self.rate.burst}); "
                 f"retry after {retry} s",

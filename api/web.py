@@ -18,7 +18,7 @@ from fastapi import APIRouter, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
-from services.experiments import NotFound
+from services.errors import NotFound
 
 STATIC = Path(__file__).resolve().parent / "static"
 VENDOR_MANIFEST = STATIC / "vendor" / "manifest.json"

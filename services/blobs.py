@@ -19,6 +19,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO, Self
 
+from services.errors import BlobStoreError, BlobStoreFull
+
 _DIGEST = re.compile(r"[0-9a-f]{64}")
 _TEMP_SUFFIX = ".part"
 _PROBE = b"helixlab blob store probe\n"
@@ -45,21 +47,6 @@ class BlobTooLarge(Exception):
         self.seen = seen
 
 
-class BlobStoreError(Exception):
-    """The store cannot do its job: disk full, read-only, unreachable.
-
-    Attributes
-    ----------
-    status : int
-        The HTTP status for a client that was refused because of it: 507 (Insufficient
-        Storage) when the store is full, 503 otherwise.
-    """
-
-    def __init__(self, message: str, *, status: int = 503) -> None:
-        super().__init__(message)
-        self.status = status
-
-
 @dataclass(frozen=True, slots=True)
 class BlobInfo:
     """A stored blob: its sha256 as 64 lowercase hex characters and its size in bytes."""
@@ -71,7 +58,7 @@ class BlobInfo:
 def _store_error(e: OSError, doing: str) -> BlobStoreError:
     reason = e.strerror or str(e)
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return BlobStoreError(f"blob store is full ({reason})", status=507)
+        return BlobStoreFull(f"blob store is full ({reason})")
     if e.errno == errno.EROFS:
         return BlobStoreError(f"blob store is read-only ({reason})")
     if e.errno in (errno.EACCES, errno.EPERM):

@@ -50,7 +50,7 @@ from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
-from services.experiments import Invalid, NotFound, ServiceError
+from services.errors import Invalid, NotFound, UnsupportedMedia
 from services.metadata import BaseFrameModel, another_world, check_in_front
 from services.models import Calibration
 from services.runner import utcnow
@@ -291,16 +291,17 @@ def read_images(blobs: BlobStore, images_zip: UploadedFile) -> dict[str, tuple[l
 
     Raises
     ------
-    ServiceError
-        415 when the upload is not a ZIP; :class:`Invalid` (422) for every refusal of the
-        module docstring, naming the member.
+    UnsupportedMedia
+        415 when the upload is not a ZIP.
+    Invalid
+        422 for every refusal of the module docstring, naming the member.
     """
     out: dict[str, tuple[list, list[str]]] = {}
     with blobs.open(images_zip.blob.digest) as file:
         try:
             archive = zipfile.ZipFile(file)
         except (zipfile.BadZipFile, EOFError):
-            raise ServiceError("images: not a ZIP archive", 415) from None
+            raise UnsupportedMedia("images: not a ZIP archive") from None
         with archive:
             members = _members(archive, images_zip.blob.size)
             _check_headers(archive, members)
@@ -413,7 +414,7 @@ def create_calibration(
         the pipeline's reason, with image names), or one that puts the base frame's origin
         behind a camera (named); a bad ``base_frame`` (named), or one that puts the clamp
         behind a camera.
-    ServiceError
+    UnsupportedMedia
         415 when ``images`` is not a ZIP.
     """
     board = parse_board(board_text)

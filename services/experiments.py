@@ -37,6 +37,7 @@ from pipeline.stages import (
 from services import lists
 from services.artifacts import artifact_bytes, artifact_path, store_artifact
 from services.blobs import BlobStore
+from services.errors import Conflict, Invalid, NotFound, UnsupportedMedia
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
@@ -78,30 +79,6 @@ MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 REQUEST_MESH_VERTICES = 2_000_000
 
 
-class ServiceError(Exception):
-    """A refusal with the HTTP status it is answered with and a message for the client."""
-
-    status = 400
-
-    def __init__(self, detail: str, status: int | None = None) -> None:
-        super().__init__(detail)
-        self.detail = detail
-        if status is not None:
-            self.status = status
-
-
-class NotFound(ServiceError):
-    status = 404
-
-
-class Conflict(ServiceError):
-    status = 409
-
-
-class Invalid(ServiceError):
-    status = 422
-
-
 def _insert(session: Session):
     return pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
 
@@ -141,9 +118,9 @@ def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int])
     try:
         check_start(blobs.path(upload.blob.digest), expected_size=size)
     except VideoError as e:
-        status = 415 if e.reason.startswith("not a video") else 422
+        kind = UnsupportedMedia if e.reason.startswith("not a video") else Invalid
         # the reason alone: the path is the store's, not the client's
-        raise ServiceError(f"{camera}: {e.reason}", status) from None
+        raise kind(f"{camera}: {e.reason}") from None
 
 
 def _split(
@@ -154,8 +131,8 @@ def _split(
     try:
         stored = split_recording(blobs.path(upload.blob.digest), topics, blobs)
     except RecordingError as e:
-        status = 415 if str(e).startswith("not an MCAP") else 422
-        raise ServiceError(f"recording: {e}", status) from None
+        kind = UnsupportedMedia if str(e).startswith("not an MCAP") else Invalid
+        raise kind(f"recording: {e}") from None
     return tuple(UploadedFile(stored[c], f"{c}.mcap", "application/x-mcap") for c in topics)
 
 

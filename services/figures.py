@@ -11,9 +11,8 @@ from sqlalchemy.orm import Session
 
 from pipeline import figures
 from pipeline.stages import media_type
+from services.errors import Invalid, NotFound
 from services.experiments import (
-    Invalid,
-    NotFound,
     Result,
     _document,
     comparison_selection,

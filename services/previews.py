@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 from starlette.requests import Request
 
-from services.blobs import BlobStore, BlobStoreError
-from services.experiments import ServiceError
+from services.blobs import BlobStore
+from services.errors import BlobStoreError, Invalid, UnsupportedMedia
 from services.uploads import read_multipart
 from services.video import VideoError, read_frames
 
@@ -87,12 +87,10 @@ async def first_frame_png(request: Request, max_file_bytes: int) -> bytes:
 
     Raises
     ------
-    UploadError
-        As ``read_multipart``: 415 not multipart, 400 malformed, 413 over the limit, 422 no
-        ``video`` field.
     ServiceError
-        415 when the file is not a video; 422 when it is one that cannot serve (a single
-        frame, over the frame or pixel limits); 503 without temporary space.
+        As ``read_multipart``: 415 not multipart, 400 malformed, 413 over the limit, 422 no
+        ``video`` field; 415 when the file is not a video; 422 when it is one that cannot
+        serve (a single frame, over the frame or pixel limits); 503 without temporary space.
     """
     try:
         scratch = tempfile.TemporaryDirectory(prefix="helixlab-preview-")
@@ -112,7 +110,7 @@ async def first_frame_png(request: Request, max_file_bytes: int) -> bytes:
         try:
             image = await anyio.to_thread.run_sync(first_frame, path)
         except VideoError as e:
-            status = 415 if e.reason.startswith("not a video") else 422
+            kind = UnsupportedMedia if e.reason.startswith("not a video") else Invalid
             # the reason alone: the scratch path means nothing to the client
-            raise ServiceError(f"{FIELD}: {e.reason}", status) from None
+            raise kind(f"{FIELD}: {e.reason}") from None
         return await anyio.to_thread.run_sync(png, image)

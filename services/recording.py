@@ -41,7 +41,8 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
-from services.blobs import BlobInfo, BlobStore, BlobStoreError, BlobWriter
+from services.blobs import BlobInfo, BlobStore, BlobWriter
+from services.errors import BlobStoreError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: the compressed-image schemas a camera topic may have: (schema name, schema encoding,

@@ -30,6 +30,7 @@ from python_multipart.multipart import (
 from starlette.requests import ClientDisconnect, Request
 
 from services.blobs import BlobInfo, BlobStore, BlobWriter
+from services.errors import Invalid, Malformed, TooLarge, UnsupportedMedia
 
 MAX_FILENAME_CHARS = 255
 # file bytes gathered before one hop to a worker thread writes and hashes them: big enough
@@ -40,23 +41,6 @@ _PART_FRAMING_BYTES = (
     MAX_BOUNDARY_LENGTH + 8 + DEFAULT_MAX_HEADER_COUNT * (DEFAULT_MAX_HEADER_SIZE + 2) + 2
 )
 _MEDIA_TYPE = re.compile(r"[a-z0-9][a-z0-9!#$&^_.+-]*/[a-z0-9][a-z0-9!#$&^_.+-]*")
-
-
-class UploadError(Exception):
-    """A refused upload, with the HTTP status to answer and a detail for the client.
-
-    Attributes
-    ----------
-    status : int
-        400 malformed body or unknown/duplicated field, 413 too large, 415 not
-        multipart/form-data, 422 a required field missing.
-    detail : str
-    """
-
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,18 +183,18 @@ class _Receiver:
             headers.get(b"content-disposition", b"").decode("latin-1")
         )
         if disposition != b"form-data":
-            raise UploadError(400, "a part has no Content-Disposition: form-data header")
+            raise Malformed("a part has no Content-Disposition: form-data header")
         if b"name" not in options:
-            raise UploadError(400, "a part's Content-Disposition has no field name")
+            raise Malformed("a part's Content-Disposition has no field name")
         try:
             name = options[b"name"].decode("utf-8")
         except UnicodeDecodeError:
-            raise UploadError(400, "a part's field name is not UTF-8") from None
+            raise Malformed("a part's field name is not UTF-8") from None
         if name not in self.file_fields and name not in self.json_fields:
             expected = ", ".join(sorted(self.file_fields | self.json_fields))
-            raise UploadError(400, f"unknown field {_field_label(name)} (expected {expected})")
+            raise Malformed(f"unknown field {_field_label(name)} (expected {expected})")
         if name in self.seen:
-            raise UploadError(400, f"field {_field_label(name)} is given more than once")
+            raise Malformed(f"field {_field_label(name)} is given more than once")
         self.seen.add(name)
         self._name = name
         if name in self.file_fields:
@@ -229,8 +213,7 @@ class _Receiver:
             # counted here rather than by the writer, which sees bytes a batch later
             self._file.received += end - start
             if self._file.received > self.max_file_bytes:
-                raise UploadError(
-                    413,
+                raise TooLarge(
                     f"file {_field_label(self._name)} is larger than the limit of "
                     f"{self.max_file_bytes} bytes",
                 )
@@ -238,8 +221,7 @@ class _Receiver:
             self.queued_bytes += end - start
         elif self._text is not None:
             if len(self._text) + end - start > self.max_json_bytes:
-                raise UploadError(
-                    413,
+                raise TooLarge(
                     f"field {_field_label(self._name)} is larger than the limit of "
                     f"{self.max_json_bytes} bytes",
                 )
@@ -252,9 +234,7 @@ class _Receiver:
             try:
                 self.fields[self._name] = self._text.decode("utf-8")
             except UnicodeDecodeError:
-                raise UploadError(
-                    400, f"field {_field_label(self._name)} is not UTF-8 text"
-                ) from None
+                raise Malformed(f"field {_field_label(self._name)} is not UTF-8 text") from None
         self._file = None
         self._text = None
 
@@ -319,20 +299,27 @@ async def read_multipart(
 
     Raises
     ------
-    UploadError
-        415 not multipart/form-data; 400 malformed, truncated, unknown or repeated field, or
-        the client gone mid-body; 413 a field over its limit, or a Content-Length (or a body)
-        larger than the limits allow, refused before reading; 422 a field missing, named.
+    UnsupportedMedia
+        Not multipart/form-data (415).
+    Malformed
+        A malformed or truncated body, an unknown or repeated field, or the client gone
+        mid-body (400).
+    TooLarge
+        A field over its limit, or a Content-Length (or a body) larger than the limits allow,
+        refused before reading (413).
+    Invalid
+        A field missing, named (422).
     BlobStoreError
-        The store cannot take the file (full: ``status`` 507; read-only, unreachable: 503).
+        The store cannot take the file (:class:`~services.errors.BlobStoreFull`, 507, when it
+        is full; read-only, unreachable: 503).
     """
     ctype, params = parse_options_header(request.headers.get("content-type"))
     if ctype != b"multipart/form-data":
         shown = ctype.decode("latin-1")[:64] or "none"
-        raise UploadError(415, f"expected a multipart/form-data body, not {shown}")
+        raise UnsupportedMedia(f"expected a multipart/form-data body, not {shown}")
     boundary = params.get(b"boundary")
     if not boundary:
-        raise UploadError(400, "the multipart/form-data Content-Type has no boundary")
+        raise Malformed("the multipart/form-data Content-Type has no boundary")
     max_body = (
         len(file_fields) * max_file_bytes
         + len(json_fields) * max_json_bytes
@@ -341,10 +328,9 @@ async def read_multipart(
     announced = request.headers.get("content-length")
     if announced is not None:
         if not (announced.isascii() and announced.isdigit()):
-            raise UploadError(400, f"Content-Length is not a number: {announced[:32]!r}")
+            raise Malformed(f"Content-Length is not a number: {announced[:32]!r}")
         if int(announced) > max_body:
-            raise UploadError(
-                413,
+            raise TooLarge(
                 f"the body of {int(announced)} bytes is larger than the {max_body} the upload "
                 f"limits allow ({max_file_bytes} bytes per file)",
             )
@@ -353,15 +339,14 @@ async def read_multipart(
     try:
         parser = MultipartParser(boundary, receiver.callbacks())
     except FormParserError as e:
-        raise UploadError(400, f"malformed multipart body: {e}") from None
+        raise Malformed(f"malformed multipart body: {e}") from None
     received = 0
     try:
         async with aclosing(request.stream()) as body:
             async for chunk in body:
                 received += len(chunk)
                 if received > max_body:
-                    raise UploadError(
-                        413,
+                    raise TooLarge(
                         f"the body is larger than the {max_body} bytes the upload limits "
                         f"allow ({max_file_bytes} bytes per file)",
                     )
@@ -370,18 +355,18 @@ async def read_multipart(
                     await anyio.to_thread.run_sync(receiver.apply, receiver.take_queue())
         parser.finalize()
         if not receiver.ended:
-            raise UploadError(400, "the body ended before the closing multipart boundary")
+            raise Malformed("the body ended before the closing multipart boundary")
         await anyio.to_thread.run_sync(receiver.apply, receiver.take_queue())
     except ClientDisconnect:
-        raise UploadError(400, "the client disconnected before the body was complete") from None
+        raise Malformed("the client disconnected before the body was complete") from None
     except FormParserError as e:
-        raise UploadError(400, f"malformed multipart body: {e}") from None
+        raise Malformed(f"malformed multipart body: {e}") from None
     finally:
         receiver.discard_unfinished()
 
     missing = sorted((file_fields | json_fields) - set(optional_fields) - receiver.seen)
     if missing:
-        raise UploadError(422, f"missing field(s): {', '.join(missing)}")
+        raise Invalid(f"missing field(s): {', '.join(missing)}")
     files = {
         part.name: UploadedFile(part.info, part.filename, part.content_type)
         for part in receiver.files

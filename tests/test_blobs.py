@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.blobs import BlobInfo, BlobStore, BlobStoreError, BlobTooLarge, InvalidDigest
+from services.blobs import BlobInfo, BlobStore, BlobTooLarge, InvalidDigest
+from services.errors import BlobStoreError
 
 EMPTY_SHA256 = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
 

@@ -21,8 +21,9 @@ from fastapi.responses import JSONResponse
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.blobs import BlobStore, BlobStoreError
-from services.uploads import MAX_FILENAME_CHARS, UploadError, display_filename, read_multipart
+from services.blobs import BlobStore
+from services.errors import ServiceError
+from services.uploads import MAX_FILENAME_CHARS, display_filename, read_multipart
 
 ROOT = Path(__file__).resolve().parents[1]
 MIB = 1 << 20
@@ -33,13 +34,9 @@ def create_app(store: BlobStore) -> FastAPI:
     """The upload route as the API will have it: one call into ``read_multipart``."""
     app = FastAPI()
 
-    @app.exception_handler(UploadError)
-    async def upload_error(request: Request, e: UploadError) -> JSONResponse:
+    @app.exception_handler(ServiceError)
+    async def refused(request: Request, e: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": e.detail}, status_code=e.status)
-
-    @app.exception_handler(BlobStoreError)
-    async def store_error(request: Request, e: BlobStoreError) -> JSONResponse:
-        return JSONResponse({"detail": str(e)}, status_code=e.status)
 
     @app.post("/upload")
     async def upload(
