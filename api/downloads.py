@@ -4,10 +4,14 @@ it asks for nothing the file has), and a file name that says which run it is."""
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any, TypeVar
 
+from fastapi import APIRouter
+from sqlalchemy.orm import Session
 from starlette.datastructures import Headers
 from starlette.responses import (
     FileResponse,
@@ -17,6 +21,14 @@ from starlette.responses import (
     Response,
 )
 from starlette.types import Receive, Scope, Send
+
+from pipeline.stages import media_type
+from services import experiments as ex
+from services.context import Services
+
+#: the headers every result answer says its run and its bytes' digest in (docs/rest.md)
+RUN_HEADER, STAGE_HEADER, DIGEST_HEADER = "Helixlab-Run", "Helixlab-Stage", "Helixlab-Digest"
+Endpoint = TypeVar("Endpoint", bound=Callable[..., Any])
 
 #: what a URL naming its run (``?run=``) answers never changes: a cache keeps it for a year
 IMMUTABLE = "private, max-age=31536000, immutable"
@@ -117,3 +129,57 @@ class Download(FileResponse):
                 headers={"Content-Range": f"bytes */{size}"},
             )
         return None
+
+
+def file_route(router: APIRouter, path: str, **kwargs: Any) -> Callable[[Endpoint], Endpoint]:
+    """``router.get`` for a route that answers with a file, and the same endpoint for
+    ``HEAD`` (FastAPI routes only the methods it is given); the OpenAPI document lists GET,
+    which implies HEAD."""
+
+    def register(endpoint: Endpoint) -> Endpoint:
+        router.get(path, **kwargs)(endpoint)
+        router.add_api_route(path, endpoint, methods=["HEAD"], include_in_schema=False, **kwargs)
+        return endpoint
+
+    return register
+
+
+def result_file(
+    session: Session,
+    experiment_id: str,
+    found: ex.Result,
+    name: str,
+    run: str | None,
+    *,
+    inline: bool = False,
+) -> Download:
+    """A result as a file named after its run, as ``helixlab get`` names it
+    (``17mm-1.5V-LABEL-final.stl``); an older run's (``?run=``) names that run too. Only a
+    URL that names its run answers the same bytes for ever: it alone is cached as immutable."""
+    prefix = ex.download_prefix(session, experiment_id, found.job_id, run)
+    return Download(
+        found.path,
+        found.digest,
+        found.media_type,
+        f"{prefix}-{name}",
+        immutable=run is not None,
+        headers={RUN_HEADER: found.job_id, STAGE_HEADER: found.stage, DIGEST_HEADER: found.digest},
+        inline=inline,
+    )
+
+
+def drawn_file(services: Services, data: bytes, filename: str, *, inline: bool = False) -> Download:
+    """Bytes drawn for this request from many runs (a comparison) as a download like the
+    others: kept in the variant cache by their own digest, revalidated (the next run changes
+    them)."""
+    key = ex.variant_key("drawn", digest=hashlib.sha256(data).hexdigest())
+    made = services.variants.get_or_make(key, lambda: {filename: data})[filename]
+    return Download(
+        services.variants.path(made),
+        made.digest,
+        media_type(filename),
+        filename,
+        immutable=False,
+        headers={DIGEST_HEADER: made.digest},
+        inline=inline,
+    )

@@ -70,6 +70,10 @@ def errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
+#: what a read of one thing can answer besides 200
+READ_ONE = errors(401, 404, 422, 429)
+
+
 class ExperimentCreated(BaseModel):
     experiment_id: str = Field(description="the new experiment's id (a UUID)")
     job_id: str = Field(description="its first job, to poll at GET /jobs/{job_id}")

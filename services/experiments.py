@@ -20,6 +20,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
+from helixlab.names import run_prefix
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.fit import fit_voltage_model
@@ -37,7 +38,7 @@ from pipeline.stages import (
 from services import lists
 from services.artifacts import artifact_bytes, artifact_path, store_artifact
 from services.blobs import BlobStore
-from services.errors import Conflict, Invalid, NotFound, UnsupportedMedia
+from services.errors import Conflict, Invalid, NotFound, TooLarge, UnsupportedMedia
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
@@ -68,7 +69,7 @@ from services.stages import (
     stage_params,
 )
 from services.tracks import TrackError, import_track
-from services.uploads import UploadedFile
+from services.uploads import MultipartUpload, UploadedFile
 from services.variants import VariantCache
 from services.video import VideoError, check_start
 
@@ -77,6 +78,8 @@ MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
 #: paper run's default meshes have under a million
 REQUEST_MESH_VERTICES = 2_000_000
+#: the largest imported track (64 MiB: hours of frames at 1 kHz), read whole to parse it
+MAX_TRACK_BYTES = 64 * 1024**2
 
 
 def _insert(session: Session):
@@ -134,6 +137,60 @@ def _split(
         kind = UnsupportedMedia if str(e).startswith("not an MCAP") else Invalid
         raise kind(f"recording: {e}") from None
     return tuple(UploadedFile(stored[c], f"{c}.mcap", "application/x-mcap") for c in topics)
+
+
+def create_from_upload(
+    session: Session,
+    blobs: BlobStore,
+    upload: MultipartUpload,
+    idempotency_key: str | None,
+    *,
+    token_id: int | None,
+    bind: Callable[[str], None],
+) -> tuple[str, str, bool, str | None]:
+    """The experiment of a ``POST /experiments`` upload: its two videos, one recording, or a
+    track (:func:`create_imported_experiment`), and its job.
+
+    ``bind`` is told the job's id before the session commits (the request's slot counts the
+    job once). Returns the experiment's and the job's ids, whether they are new, and the
+    experiment an identical upload duplicates (None unless it does).
+
+    Raises
+    ------
+    Invalid
+        A track with videos or a recording too.
+    TooLarge
+        A track over :data:`MAX_TRACK_BYTES`.
+    """
+    track = upload.files.get("track")
+    if track is not None:
+        others = sorted(set(upload.files) - {"track"})
+        if others:
+            raise Invalid(f"give a track or videos, not both ({', '.join(others)} too)")
+        if track.blob.size > MAX_TRACK_BYTES:
+            raise TooLarge(f"track: larger than {MAX_TRACK_BYTES} bytes")
+        experiment, job, created = create_imported_experiment(
+            session,
+            upload.fields["metadata"],
+            track,
+            blobs.path(track.blob.digest).read_bytes(),
+            idempotency_key,
+            token_id=token_id,
+        )
+        duplicate_of = None
+    else:
+        experiment, job, created, duplicate_of = create_experiment(
+            session,
+            blobs,
+            upload.fields["metadata"],
+            upload.files.get("side"),
+            upload.files.get("iso"),
+            idempotency_key,
+            recording=upload.files.get("recording"),
+            token_id=token_id,
+        )
+    bind(job.id)
+    return experiment.id, job.id, created, duplicate_of
 
 
 def create_experiment(
@@ -418,6 +475,21 @@ def get_experiment(session: Session, experiment_id: str) -> Experiment:
     if experiment is None:
         raise NotFound(f"no experiment {experiment_id}")
     return experiment
+
+
+def download_prefix(session: Session, experiment_id: str, job_id: str, run: str | None) -> str:
+    """The start of a result's file name, as ``helixlab get`` names it (``17mm-1.5V-LABEL``);
+    an older run's (``?run=``, the job ``job_id``) names that run too."""
+    experiment = get_experiment(session, experiment_id)
+    prefix = run_prefix(
+        {
+            "experiment_id": experiment.id,
+            "label": experiment.label,
+            "voltage_v": experiment.voltage_v,
+            "outer_diameter_mm": experiment.metadata_doc["actuator"]["outer_diameter_mm"],
+        }
+    )
+    return prefix if run is None else f"{prefix}-run-{job_id[:8]}"
 
 
 def get_job(session: Session, job_id: str) -> Job:

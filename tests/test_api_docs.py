@@ -15,7 +15,7 @@ import jsonschema_rs
 import pytest
 import yaml
 
-from api import web
+from api.routes import web
 from services.metadata import EXAMPLES, parse_metadata
 from tests.service import API, serve, synth
 from tests.test_web import CHROMIUM, CHROMIUM_ARGS, required

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from api import web
+from api.routes import web
 from pipeline.stages import RECORD_NAME, media_type
 from tests.service import API, serve, synth
 

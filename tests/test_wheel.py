@@ -26,7 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from api import web
+from api.routes import web
 from tests.service import API, Server, free_port, wait_healthy
 from tests.test_web import CHROMIUM, CHROMIUM_ARGS, required
 

@@ -8,11 +8,12 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 from api.deps import ReadToken
+from api.params import V1
 
 #: in the repository too, for Foxglove's *Import layout…* without a running service
-LAYOUT = Path(__file__).resolve().parent / "static" / "foxglove" / "layout.json"
+LAYOUT = Path(__file__).resolve().parents[1] / "static" / "foxglove" / "layout.json"
 
-router = APIRouter(prefix="/api/v1", tags=["experiments"])
+router = APIRouter(prefix=V1, tags=["experiments"])
 
 
 @router.get(

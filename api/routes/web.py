@@ -20,7 +20,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from services.errors import NotFound
 
-STATIC = Path(__file__).resolve().parent / "static"
+STATIC = Path(__file__).resolve().parents[1] / "static"
 VENDOR_MANIFEST = STATIC / "vendor" / "manifest.json"
 
 # explicit, so a module script never depends on the host's /etc/mime.types (browsers refuse a

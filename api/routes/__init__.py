@@ -1,0 +1,1 @@
+"""One module per resource, each with its ``router``; ``api.app`` includes them all."""
