@@ -16,15 +16,12 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.db import session_scope
 from services.errors import TooManyRequests
-from services.models import Job
 from services.settings import Settings
-
-ACTIVE = ("queued", "running")
+from services.tokens import active_jobs
 
 
 class RateLimiter:
@@ -109,15 +106,8 @@ class JobQuota:
         """The token's jobs queued or running and its slots here, each request once."""
         slots = self._slots.get(token_id, [])
         bound = [slot.job_id for slot in slots if slot.job_id is not None]
-        query = (
-            select(func.count())
-            .select_from(Job)
-            .where(Job.token_id == token_id, Job.status.in_(ACTIVE))
-        )
-        if bound:
-            query = query.where(Job.id.not_in(bound))
         with session_scope(self._sessions) as session:
-            stored = session.scalar(query)
+            stored = active_jobs(session, token_id, besides=bound)
         return stored + len(slots)
 
     @contextmanager

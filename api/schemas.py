@@ -6,12 +6,12 @@ import json
 import math
 import re
 import secrets
+from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 from pydantic_core import PydanticCustomError
-from sqlalchemy.orm import Session
 
 from pipeline.stages import FIGURE_FILES
 from services import experiments as ex
@@ -178,24 +178,8 @@ class ExperimentOut(BaseModel):
     links: dict[str, str] = Field(description="name → path of each of its results")
 
 
-def job_out(session: Session, job: Job) -> dict[str, Any]:
-    runs = {r.name: r for r in ex.stage_runs(session, job.id)}
-    stages = []
-    experiment = session.get(Experiment, job.experiment_id)
-    for stage in ex.pipeline_of_experiment(experiment):
-        run = runs.get(stage.name)
-        stages.append(
-            {
-                "name": stage.name,
-                "version": stage.version,
-                "status": run.status if run else "pending",
-                "progress": run.progress if run else 0.0,
-                "cache_hit": run.cache_hit if run else False,
-                "started_at": run.started_at if run else None,
-                "finished_at": run.finished_at if run else None,
-                "error": run.error if run else None,
-            }
-        )
+def job_out(job: Job, stages: list[dict[str, Any]]) -> dict[str, Any]:
+    """The job as ``GET /jobs/{id}`` shows it, with its stages (``ex.job_status``)."""
     return JobOut(
         job_id=job.id,
         experiment_id=job.experiment_id,
@@ -254,9 +238,8 @@ def _experiment_body(experiment: Experiment, state: ex.ExperimentState) -> dict[
     }
 
 
-def experiment_out(session: Session, experiment: Experiment) -> dict[str, Any]:
-    """The experiment as ``GET /experiments/{id}`` shows it."""
-    state = ex.experiment_states(session, [experiment.id])[experiment.id]
+def experiment_out(experiment: Experiment, state: ex.ExperimentState) -> dict[str, Any]:
+    """The experiment as ``GET /experiments/{id}`` shows it (``ex.experiment_status``)."""
     return _experiment_body(experiment, state)
 
 
@@ -319,13 +302,17 @@ class _Template:
 _TEMPLATES: ex.LruCache[_Template] = ex.LruCache(10_000)
 
 
-def experiments_json(session: Session, experiment_ids: list[str]) -> bytes:
-    """The JSON array of these experiments as ``GET /experiments`` lists them: two queries
-    (their jobs, their verdicts not known yet) and one more for the rows not seen before."""
-    states = ex.experiment_states(session, experiment_ids)
+def experiments_json(
+    experiment_ids: list[str],
+    states: Mapping[str, ex.ExperimentState],
+    rows: Callable[[list[str]], Mapping[str, Experiment]],
+) -> bytes:
+    """The JSON array of these experiments as ``GET /experiments`` lists them, from their
+    states (``ex.experiment_states``) and, for the rows not seen before, ``rows``
+    (``ex.experiments_by_id``): an experiment's row never changes, so it is read once."""
     templates = {i: t for i in experiment_ids if (t := _TEMPLATES.lookup(i)) is not None}
     unseen = [i for i in experiment_ids if i not in templates]
-    for i, experiment in ex.experiments_by_id(session, unseen).items():
+    for i, experiment in rows(unseen).items():
         templates[i] = _TEMPLATES.store(i, _Template(experiment))
     return b"[" + b",".join(templates[i].render(states[i]) for i in experiment_ids) + b"]"
 

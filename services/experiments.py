@@ -518,6 +518,47 @@ def stage_runs(session: Session, job_id: str) -> list[StageRun]:
     return sorted(runs, key=lambda r: order.get(r.name, len(order)))
 
 
+def job_status(session: Session, job_id: str) -> tuple[Job, list[dict[str, Any]]]:
+    """The job, and each stage of its experiment's pipeline in order: version, status,
+    progress, cache hit, times and error (``pending`` for a stage not started).
+
+    Raises
+    ------
+    NotFound
+        No such job.
+    """
+    job = get_job(session, job_id)
+    runs = {r.name: r for r in stage_runs(session, job.id)}
+    stages = []
+    for stage in pipeline_of_experiment(session.get(Experiment, job.experiment_id)):
+        run = runs.get(stage.name)
+        stages.append(
+            {
+                "name": stage.name,
+                "version": stage.version,
+                "status": run.status if run else "pending",
+                "progress": run.progress if run else 0.0,
+                "cache_hit": run.cache_hit if run else False,
+                "started_at": run.started_at if run else None,
+                "finished_at": run.finished_at if run else None,
+                "error": run.error if run else None,
+            }
+        )
+    return job, stages
+
+
+def experiment_status(session: Session, experiment_id: str) -> tuple[Experiment, ExperimentState]:
+    """The experiment and its :class:`ExperimentState`.
+
+    Raises
+    ------
+    NotFound
+        No such experiment.
+    """
+    experiment = get_experiment(session, experiment_id)
+    return experiment, experiment_states(session, [experiment.id])[experiment.id]
+
+
 def list_experiments(
     session: Session,
     outer_diameter_mm: float | None,

@@ -7,14 +7,14 @@ import hmac
 import secrets
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from services.models import Token
+from services.models import Job, Token
 
 SCOPES = ("read", "write")
 PREFIX = "hlx_"
@@ -96,3 +96,19 @@ class KnownTokens:
 
 def has_tokens(session: Session) -> bool:
     return session.scalar(select(Token.id).limit(1)) is not None
+
+
+#: the job statuses that count against a token's limit of active jobs
+ACTIVE = ("queued", "running")
+
+
+def active_jobs(session: Session, token_id: int, besides: Collection[str] = ()) -> int:
+    """The token's jobs queued or running, but for those of ids ``besides``."""
+    query = (
+        select(func.count())
+        .select_from(Job)
+        .where(Job.token_id == token_id, Job.status.in_(ACTIVE))
+    )
+    if besides:
+        query = query.where(Job.id.not_in(list(besides)))
+    return session.scalar(query)

@@ -3,6 +3,7 @@ one, delete one."""
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request
@@ -133,7 +134,9 @@ def get_experiments(
 
     def make() -> tuple[bytes, str | None]:
         page = ex.list_experiments(session, outer_diameter_mm, voltage_v, label, limit, cursor)
-        return experiments_json(session, page.items), page.next_cursor
+        states = ex.experiment_states(session, page.items)
+        rows = partial(ex.experiments_by_id, session)
+        return experiments_json(page.items, states, rows), page.next_cursor
 
     asked = ("experiments", outer_diameter_mm, voltage_v, label, limit, cursor)
     body, next_cursor = ex.per_version(session, asked, make, lists.EXPERIMENTS)
@@ -148,7 +151,7 @@ def get_experiments(
 )
 def get_experiment(experiment_id: ExperimentId, session: SessionDep, _token: ReadToken) -> dict:
     """An experiment's metadata, status and links to its results."""
-    return experiment_out(session, ex.get_experiment(session, experiment_id))
+    return experiment_out(*ex.experiment_status(session, experiment_id))
 
 
 @router.delete(

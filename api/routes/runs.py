@@ -66,7 +66,7 @@ def post_run(
     slot.release()
     services.queue.enqueue(job_id)
     with session_scope(services.sessions) as session:
-        out = job_out(session, ex.get_job(session, job_id))
+        out = job_out(*ex.job_status(session, job_id))
     return JSONResponse(out, status_code=202, headers={"Location": f"{V1}/jobs/{job_id}"})
 
 
@@ -132,4 +132,4 @@ async def post_reproduce(
 @router.get("/jobs/{job_id}", response_model=JobOut, tags=["experiments"], responses=READ_ONE)
 def get_job(job_id: JobId, session: SessionDep, _token: ReadToken) -> dict:
     """A job's status and, per stage: version, status, progress, cache hit, times, error."""
-    return job_out(session, ex.get_job(session, job_id))
+    return job_out(*ex.job_status(session, job_id))
