@@ -36,12 +36,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 
 from pipeline.camera import CalibrationError, Camera
+from pipeline.lazy import lazy
 from pipeline.nesting import check_nesting
 from pipeline.tolerances import TOL
+
+cv2 = lazy("cv2")
 
 CAMERA_NAMES = ("side", "iso")
 

@@ -11,10 +11,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
+from pipeline.lazy import lazy
 from pipeline.tolerances import TOL
+
+cv2 = lazy("cv2")
 
 #: how far from orthonormal (max |RᵀR − I|) and from det +1 a rotation may be
 ROTATION_ATOL = 1e-6

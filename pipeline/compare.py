@@ -38,12 +38,15 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy import optimize, stats
 
 from pipeline.actuator import Actuator
 from pipeline.fit import AXES, TrajectoryFit, fit_voltage_model
 from pipeline.kinematics import Model, backbone, stations
+from pipeline.lazy import lazy
 from pipeline.model import reconstruct, rest_helix
+
+optimize = lazy("scipy.optimize")
+stats = lazy("scipy.stats")
 
 #: the fraction of the final displacement that t90 measures the time to
 RISE_FRACTION = 0.9

@@ -50,24 +50,23 @@ import threading
 import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-import cv2
-import matplotlib
-import matplotlib.style
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.gridspec import GridSpec
-from matplotlib.lines import Line2D
-from matplotlib.ticker import MaxNLocator
 
 from pipeline.actuator import Actuator
 from pipeline.compare import fit_from_document
 from pipeline.fit import AXES, TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
+from pipeline.lazy import lazy
 from pipeline.model import reconstruction_from_document, rest_helix
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.gridspec import GridSpec
+
+cv2 = lazy("cv2")
 
 #: the figures of one run, each written as ``<name>.<format>``
 FIGURE_NAMES = ("trajectory", "shape", "sequence")
@@ -404,6 +403,12 @@ def _render(
     name: str, draw: Callable[[Figure], None], formats: tuple[str, ...], width: str
 ) -> dict:
     """``{"<name>.<format>": bytes}`` of the figure ``draw`` makes on a blank one of its size."""
+    # here, not at the module's top: an API that never draws does not hold matplotlib
+    import matplotlib.style
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
     write = {"png": _png, "svg": _svg}
     with _RENDER_LOCK, matplotlib.rc_context():
         matplotlib.style.use(_STYLE)
@@ -444,6 +449,8 @@ def _view(axes: Axes, j: int, title: str) -> None:
 def _draw_trajectory(
     figure: Figure, t_s: np.ndarray, tip_mm: np.ndarray, fit: TrajectoryFit
 ) -> None:
+    from matplotlib.lines import Line2D
+
     grid = _grid(figure, 3, 1, margins_pt=(40, 8, 40, 28), gaps_pt=(0, 8))
     panels = grid.subplots(sharex=True)
     t_fit = fit.onset_s + np.linspace(0.0, fit.window_s, FIT_SAMPLES)
@@ -553,6 +560,8 @@ def _draw_sequence(
     count = min(SEQUENCE_INSTANTS, len(t_s))
     index = np.unique(np.round(np.linspace(0, len(t_s) - 1, count)).astype(int))
     curves = _curve(reconstruction, index)
+    import matplotlib
+
     # viridis without its last tenth, whose yellow is faint on white
     shades = matplotlib.colormaps["viridis"](np.linspace(0.0, 0.9, len(index)))
     single = _single(figure)
@@ -783,6 +792,8 @@ def _draw_comparison(
     footnote: Sequence[str],
     groups: Mapping[tuple[float, float], GroupInterval],
 ) -> None:
+    from matplotlib.lines import Line2D
+
     # the footnote's lines, wrapped to the figure's width, take room from the plots below the
     # x axis' label
     width_pt, height_pt = _size_pt(figure)

@@ -32,9 +32,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import optimize, stats
 
+from pipeline.lazy import lazy
 from pipeline.tolerances import TOL
+
+optimize = lazy("scipy.optimize")
+stats = lazy("scipy.stats")
 
 AXES = ("x", "y", "z")
 

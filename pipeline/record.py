@@ -60,7 +60,6 @@ from collections.abc import Iterable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CircleAnnotation_pb2 import CircleAnnotation
@@ -90,9 +89,12 @@ from pipeline.calibration import CAMERA_NAMES, cameras_from_metadata
 from pipeline.camera import Camera
 from pipeline.compare import fit_from_document
 from pipeline.kinematics import Reconstruction, backbone, stations
+from pipeline.lazy import lazy
 from pipeline.mesh import strip_faces, strip_vertices
 from pipeline.model import reconstruction_from_document
 from pipeline.serialize import canonical_json
+
+cv2 = lazy("cv2")
 
 #: the MCAP header's library field; a fixed name, so that the bytes do not depend on versions
 LIBRARY = "helixlab pipeline.record"

@@ -43,16 +43,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
-from scipy import optimize
 
 from pipeline.actuator import Actuator
 from pipeline.camera import Camera
 from pipeline.fit import OnsetNotFoundError, detect_onset
+from pipeline.lazy import lazy
 from pipeline.rig import rest_tip_mm
 from pipeline.tolerances import TOL
 from pipeline.triangulate import triangulate
+
+cv2 = lazy("cv2")
+optimize = lazy("scipy.optimize")
 
 VIEWS = ("side", "iso")
 #: per camera: Rodrigues increment (3, rad), translation increment (3, mm), focal (1, relative)

@@ -35,7 +35,6 @@ from pipeline.model import (
     reconstruction_document,
     reconstruction_from_document,
 )
-from pipeline.record import record_bytes
 from pipeline.serialize import canonical_json
 from pipeline.stereo import track_csv, track_document
 from pipeline.tolerances import TOL
@@ -572,6 +571,10 @@ def deferred_export_files(
     files = {}
     for file_name in names:
         if file_name == RECORD_NAME:
+            # here: MCAP, protobuf and SciPy's rotations weigh on every process that imports
+            # the stage catalogue (an idle API among them), and only an export writes a record
+            from pipeline.record import record_bytes
+
             files[RECORD_NAME] = record_bytes(
                 track=documents["track.json"],
                 side_track=documents["side_track.json"],

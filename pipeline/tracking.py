@@ -29,10 +29,12 @@ import math
 from collections.abc import Callable, Iterable, Sized
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from pipeline.lazy import lazy
 from pipeline.tolerances import TOL
+
+cv2 = lazy("cv2")
 
 #: ``progress(done, total)``: frames tracked so far, and all frames (None when unknown)
 ProgressCallback = Callable[[int, int | None], None]

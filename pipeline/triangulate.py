@@ -18,12 +18,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.fit import OnsetNotFoundError, detect_onset
+from pipeline.lazy import lazy
 from pipeline.tolerances import TOL
+
+cv2 = lazy("cv2")
 
 
 def _times(t: Any, name: str) -> np.ndarray:

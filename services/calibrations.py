@@ -41,13 +41,13 @@ import zlib
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
-import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from sqlalchemy.orm import Session
 
 from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera, check_distances
+from pipeline.lazy import lazy
 from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
 from services.errors import Invalid, NotFound, UnsupportedMedia
@@ -56,6 +56,8 @@ from services.models import Calibration
 from services.runner import utcnow
 from services.uploads import UploadedFile
 from services.video import jpeg_size
+
+cv2 = lazy("cv2")
 
 CAMERAS = ("side", "iso")
 MAX_MEMBERS = 200

@@ -19,14 +19,16 @@ from itertools import islice
 from pathlib import Path
 
 import anyio.to_thread
-import cv2
 import numpy as np
 from starlette.requests import Request
 
+from pipeline.lazy import lazy
 from services.blobs import BlobStore
 from services.errors import BlobStoreError, Invalid, UnsupportedMedia
 from services.uploads import read_multipart
 from services.video import VideoError, read_frames
+
+cv2 = lazy("cv2")
 
 #: the multipart field that carries the video
 FIELD = "video"

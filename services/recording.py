@@ -32,17 +32,16 @@ import os
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
-
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
-from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
-from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+from typing import IO, TYPE_CHECKING, Any
 
 from services.blobs import BlobInfo, BlobStore, BlobWriter
 from services.errors import BlobStoreError
+
+# the mcap libraries (and protobuf under them) are imported by the functions that read or
+# write a recording: every process that can take an upload imports this module, few read one
+if TYPE_CHECKING:
+    from mcap.reader import SeekingReader
+    from mcap.records import Channel, Schema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: the compressed-image schemas a camera topic may have: (schema name, schema encoding,
@@ -130,11 +129,16 @@ def _limit(f: IO[bytes]) -> int:
 
 
 def _reader(f: IO[bytes]) -> SeekingReader:
+    from mcap.reader import SeekingReader
+
     return SeekingReader(f, validate_crcs=True, record_size_limit=_limit(f))
 
 
 def _topics(reader: SeekingReader, f: IO[bytes]) -> dict[str, list[_Topic]]:
     """Every topic's channels, from the summary or, without one, from a pass over the file."""
+    from mcap.records import Channel, Schema
+    from mcap.stream_reader import StreamReader
+
     summary = reader.get_summary()
     if summary is not None and summary.channels:
         schemas, channels = summary.schemas, list(summary.channels.values())
@@ -212,6 +216,8 @@ def split_recording(path: Path, topics: Mapping[str, str], store: BlobStore) -> 
         Not an MCAP, not readable, a topic missing or not compressed images, fewer than 2
         frames on a topic, two frames of a topic at one log time.
     """
+    from mcap.writer import CompressionType, Writer
+
     path = Path(path)
     cameras = {topic: camera for camera, topic in topics.items()}
     with _reading(path) as f:
@@ -364,6 +370,9 @@ def read_images(path: Path) -> Iterator[EncodedImage]:
 def _decoder(topic: _Topic) -> Any:
     """The topic's message decoder; a schema the libraries cannot parse is named as such, not
     taken for a corrupt file (their errors are not one type either)."""
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
     for factory in (Ros2DecoderFactory(), ProtobufDecoderFactory()):
         try:
             decode = factory.decoder_for(topic.channel.message_encoding, topic.schema)

@@ -49,18 +49,25 @@ import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 from typing import Literal
 
-import cv2
 import numpy as np
 
+from pipeline.lazy import lazy
 from services import recording
 from services.settings import Settings
 
 # FFmpeg's and OpenCV's own log lines would reach the terminal beside helixlab's one-line
 # refusals, which give their reasons; set before the first capture opens the backend
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+
+def _quiet(cv2: ModuleType) -> None:
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+
+cv2 = lazy("cv2", configure=_quiet)
 
 TimestampsSource = Literal["container", "frame-rate"]
 
