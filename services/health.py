@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from services.context import Services
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # only its type: the services are built at the edge and handed here
+    from services.context import Services
 
 
 def readiness(services: Services) -> dict[str, str]:
