@@ -43,7 +43,7 @@ from scipy import optimize, stats
 from pipeline.actuator import Actuator
 from pipeline.fit import AXES, TrajectoryFit, fit_voltage_model
 from pipeline.kinematics import Model, backbone, stations
-from pipeline.model import reconstruct, rest_helix
+from pipeline.model import final_shape, reconstruct, rest_helix
 
 #: the fraction of the final displacement that t90 measures the time to
 RISE_FRACTION = 0.9
@@ -63,134 +63,6 @@ QUANTITIES = (
     "t90_s",
     "fit_rmse_mm",
 )
-
-#: keys of a fit document that :func:`fit_from_document` reads
-FIT_KEYS = (
-    "degree",
-    "onset_s",
-    "onset_detected",
-    "window_s",
-    "voltage_v",
-    "anchored",
-    "robust",
-    "rest_mm",
-    "coefficients_u",
-    "ci95_u",
-    "rmse_mm",
-    "r2",
-    "n_samples",
-    "residuals_mm",
-)
-
-
-# -- documents ------------------------------------------------------------------------------
-
-
-def _array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"fit document: {name} must be numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise ValueError(f"fit document: {name} must have shape {shape}, got {a.shape}")
-    # JSON has no NaN: canonical JSON writes it as null, which numpy reads back as NaN
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"fit document: {name} must be finite numbers, got {value!r}")
-    a = a.copy()
-    a.setflags(write=False)
-    return a
-
-
-def _per_axis(doc: Mapping[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:
-    value = doc[key]
-    if not isinstance(value, Mapping) or set(value) != set(AXES):
-        raise ValueError(f"fit document: {key} must be an object with keys x, y, z")
-    return np.stack([_array(value[axis], shape, f"{key}.{axis}") for axis in AXES])
-
-
-def fit_from_document(doc: Mapping[str, Any]) -> TrajectoryFit:
-    """Rebuild a :class:`~pipeline.fit.TrajectoryFit` from its fit document.
-
-    Parameters
-    ----------
-    doc : mapping
-        What :meth:`TrajectoryFit.to_dict` made, as made or after a JSON round trip.
-
-    Returns
-    -------
-    TrajectoryFit
-        Equal to the original in every field but ``tau_s``: the document does not carry the
-        sample times, so they are NaN, ``(n_samples,)``. Evaluating the curve does not need
-        them; neither does :func:`~pipeline.fit.fit_voltage_model`.
-
-    Raises
-    ------
-    ValueError
-        If ``doc`` is not a mapping, misses a key of :data:`FIT_KEYS`, or a value has the
-        wrong type or shape; the message names the key.
-    """
-    if not isinstance(doc, Mapping):
-        raise ValueError(f"fit document must be an object, got {type(doc).__name__}")
-    missing = [key for key in FIT_KEYS if key not in doc]
-    if missing:
-        raise ValueError(f"fit document: missing {', '.join(missing)}")
-    degree = doc["degree"]
-    if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
-        raise ValueError(f"fit document: degree must be a whole number ≥ 1, got {degree!r}")
-    n_samples = doc["n_samples"]
-    if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 0:
-        raise ValueError(f"fit document: n_samples must be a whole number, got {n_samples!r}")
-    window = _array(doc["window_s"], (2,), "window_s")
-    if window[0] != 0 or not window[1] > 0:
-        raise ValueError(f"fit document: window_s must be [0, T] with T > 0, got {window}")
-    onset = _array(doc["onset_s"], (), "onset_s")
-    voltage = doc["voltage_v"]
-    if voltage is not None:
-        voltage = float(_array(voltage, (), "voltage_v"))
-    for key in ("anchored", "robust", "onset_detected"):
-        if not isinstance(doc[key], bool):
-            raise ValueError(f"fit document: {key} must be true or false, got {doc[key]!r}")
-    tau = np.full(n_samples, np.nan)
-    tau.setflags(write=False)
-    return TrajectoryFit(
-        degree=degree,
-        onset_s=float(onset),
-        onset_detected=doc["onset_detected"],
-        window_s=float(window[1]),
-        voltage_v=voltage,
-        anchored=doc["anchored"],
-        robust=doc["robust"],
-        rest_mm=_array(doc["rest_mm"], (3,), "rest_mm"),
-        coefficients_u=_per_axis(doc, "coefficients_u", (degree + 1,)),
-        ci95_u=_per_axis(doc, "ci95_u", (degree + 1, 2)),
-        rmse_mm=_per_axis(doc, "rmse_mm", ()),
-        r2=_per_axis(doc, "r2", ()),
-        tau_s=tau,
-        residuals_mm=_per_axis(doc, "residuals_mm", (n_samples,)).T.copy(),
-    )
-
-
-def _last_frame(reconstruction_doc: Mapping[str, Any]) -> tuple[float, float]:
-    """``height_mm`` and ``rotation_rad`` of the last frame of a reconstruction document."""
-    if not isinstance(reconstruction_doc, Mapping):
-        raise ValueError(
-            f"reconstruction document must be an object, got {type(reconstruction_doc).__name__}"
-        )
-    frames = reconstruction_doc.get("frames")
-    if not isinstance(frames, Sequence) or not frames:
-        raise ValueError("reconstruction document: frames must be a non-empty list")
-    last = frames[-1]
-    values = []
-    for key in ("height_mm", "rotation_rad"):
-        value = last.get(key) if isinstance(last, Mapping) else None
-        number = isinstance(value, int | float) and not isinstance(value, bool)
-        if not (number and math.isfinite(value)):
-            raise ValueError(
-                f"reconstruction document: frames[-1].{key} must be a finite number, got {value!r}"
-            )
-        values.append(float(value))
-    return values[0], values[1]
-
 
 # -- one run --------------------------------------------------------------------------------
 
@@ -299,8 +171,8 @@ def run_summary(fit_doc: Mapping[str, Any], reconstruction_doc: Mapping[str, Any
     ValueError
         If either document is malformed (the message names the key).
     """
-    fit = fit_from_document(fit_doc)
-    height, rotation = _last_frame(reconstruction_doc)
+    fit = TrajectoryFit.from_dict(fit_doc)
+    height, rotation = final_shape(reconstruction_doc)
     final, t90 = rise_time(fit.coefficients_u, fit.window_s)
     coefficients = fit.coefficients_u.copy()
     coefficients.setflags(write=False)
@@ -665,7 +537,7 @@ def predict(
     fits, volts = [], []
     for i, (doc, volt) in enumerate(fit_docs_with_voltages):
         try:
-            fit = fit_from_document(doc)
+            fit = TrajectoryFit.from_dict(doc)
         except ValueError as error:
             raise ValueError(f"runs[{i}]: {error}") from None
         v = float(volt)

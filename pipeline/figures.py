@@ -64,10 +64,10 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
 from pipeline.actuator import Actuator
-from pipeline.compare import fit_from_document
 from pipeline.fit import AXES, TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
-from pipeline.model import reconstruction_from_document, rest_helix
+from pipeline.model import ReconstructionDocument, rest_helix
+from pipeline.stereo import TrackDocument
 
 #: the figures of one run, each written as ``<name>.<format>``
 FIGURE_NAMES = ("trajectory", "shape", "sequence")
@@ -221,80 +221,10 @@ def _number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def measured_tips(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Times and tips of the frames of a track document that have a tip.
-
-    Parameters
-    ----------
-    track : mapping
-        The docs/rest.md track document: ``frames``, each with ``t_s`` and ``tip_mm`` (``[x, y, z]``
-        or null; y is null in a side-only frame), and ``lost``.
-
-    Returns
-    -------
-    t_s : (K,) float, s
-        Times of the frames that are not lost and have a tip.
-    tip_mm : (K, 3) float, mm
-        Their tips; NaN where a coordinate is null.
-
-    Raises
-    ------
-    ValueError
-        If the document has no list of frames, or a frame with a tip has no finite ``t_s`` or
-        a ``tip_mm`` that is not three numbers or nulls; the message names the frame.
-
-    Examples
-    --------
-    >>> t, tip = measured_tips({"frames": [
-    ...     {"t_s": 0.0, "tip_mm": [8.0, 0.0, 0.0], "lost": False},
-    ...     {"t_s": 0.1, "tip_mm": None, "lost": True},
-    ...     {"t_s": 0.2, "tip_mm": [7.9, None, -0.1], "lost": False}]})
-    >>> t, tip
-    (array([0. , 0.2]), array([[ 8. ,  0. ,  0. ],
-           [ 7.9,  nan, -0.1]]))
-    """
-    frames = track.get("frames") if isinstance(track, Mapping) else None
-    if not isinstance(frames, Sequence) or isinstance(frames, str):
-        raise ValueError("track document: frames must be a list")
-    times, tips = [], []
-    for i, frame in enumerate(frames):
-        if not isinstance(frame, Mapping):
-            raise ValueError(f"track document: frames[{i}] must be an object")
-        tip = frame.get("tip_mm")
-        if frame.get("lost") or tip is None:
-            continue
-        t = frame.get("t_s")
-        if not _number(t):
-            raise ValueError(f"track document: frames[{i}].t_s must be a finite number, got {t!r}")
-        if not isinstance(tip, Sequence) or isinstance(tip, str) or len(tip) != 3:
-            raise ValueError(f"track document: frames[{i}].tip_mm must be [x, y, z], got {tip!r}")
-        if not all(c is None or _number(c) for c in tip):
-            raise ValueError(
-                f"track document: frames[{i}].tip_mm must hold finite numbers or nulls, got {tip!r}"
-            )
-        times.append(float(t))
-        tips.append([math.nan if c is None else float(c) for c in tip])
-    return np.array(times, dtype=np.float64), np.array(tips, dtype=np.float64).reshape(-1, 3)
-
-
 def _reconstruction(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray, Actuator]:
     """The reconstruction, frame times ``(F,)`` s and actuator of a reconstruction document."""
-    if not isinstance(document, Mapping):
-        raise ValueError(
-            f"reconstruction document must be an object, got {type(document).__name__}"
-        )
-    frames = document.get("frames")
-    if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
-        raise ValueError("reconstruction document: frames must be a non-empty list")
-    if not isinstance(document.get("actuator"), Mapping):
-        raise ValueError("reconstruction document: actuator must be an object")
-    try:
-        reconstruction, t_s = reconstruction_from_document(document)
-    except (KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"reconstruction document: malformed frames ({e!r})") from None
-    if not np.all(np.isfinite(t_s)):
-        raise ValueError("reconstruction document: frames[].t_s must be finite numbers")
-    return reconstruction, t_s, Actuator.from_dict(document["actuator"])
+    read = ReconstructionDocument.from_dict(document)
+    return read.reconstruction, read.t_s, read.actuator
 
 
 def _curve(reconstruction: Reconstruction, index: int | np.ndarray) -> np.ndarray:
@@ -623,8 +553,8 @@ def experiment_figures(
     unknown = [n for n in names if n not in FIGURE_NAMES]
     if unknown or not names:
         raise ValueError(f"names must be out of {', '.join(FIGURE_NAMES)}, got {list(names)}")
-    trajectory = fit_from_document(fit)
-    t_measured, tip_measured = measured_tips(track)
+    trajectory = TrajectoryFit.from_dict(fit)
+    t_measured, tip_measured = TrackDocument.from_dict(track).tips()
     rec, t_s, actuator = _reconstruction(reconstruction)
     rest = _rest_curve(actuator)
     final = _curve(rec, -1)[0]
@@ -742,13 +672,13 @@ class ComparisonRun:
         ValueError
             If a document is malformed; the message names the document and the key.
         """
-        trajectory = fit_from_document(fit)
+        trajectory = TrajectoryFit.from_dict(fit)
         rec, _, actuator = _reconstruction(reconstruction)
         tau = np.linspace(0.0, trajectory.window_s, FIT_SAMPLES)
         displacement = trajectory.displacement_u(tau / trajectory.window_s)
         measured_tau, measured = np.empty(0), np.empty(0)
         if track is not None:
-            t_s, tip_mm = measured_tips(track)
+            t_s, tip_mm = TrackDocument.from_dict(track).tips()
             tau_k = t_s - trajectory.onset_s
             inside = np.isfinite(tip_mm).all(axis=1) & (tau_k >= 0) & (tau_k <= trajectory.window_s)
             measured_tau = tau_k[inside]

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -118,6 +118,46 @@ def check_track(
 
 
 # -- the fitted trajectory ------------------------------------------------------------------
+
+#: keys of a fit document that :meth:`TrajectoryFit.from_dict` reads
+FIT_KEYS = (
+    "degree",
+    "onset_s",
+    "onset_detected",
+    "window_s",
+    "voltage_v",
+    "anchored",
+    "robust",
+    "rest_mm",
+    "coefficients_u",
+    "ci95_u",
+    "rmse_mm",
+    "r2",
+    "n_samples",
+    "residuals_mm",
+)
+
+
+def _read_array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"fit document: {name} must be numbers of shape {shape}") from None
+    if a.shape != shape:
+        raise ValueError(f"fit document: {name} must have shape {shape}, got {a.shape}")
+    # JSON has no NaN: canonical JSON writes it as null, which numpy reads back as NaN
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"fit document: {name} must be finite numbers, got {value!r}")
+    a = a.copy()
+    a.setflags(write=False)
+    return a
+
+
+def _read_per_axis(doc: Mapping[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:
+    value = doc[key]
+    if not isinstance(value, Mapping) or set(value) != set(AXES):
+        raise ValueError(f"fit document: {key} must be an object with keys x, y, z")
+    return np.stack([_read_array(value[axis], shape, f"{key}.{axis}") for axis in AXES])
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,6 +270,68 @@ class TrajectoryFit:
             "residuals_mm": _per_axis(self.residuals_mm.T),
             "onset_detected": self.onset_detected,
         }
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> TrajectoryFit:
+        """Rebuild a fit from its fit document (``fit.json``, :meth:`to_dict`).
+
+        Parameters
+        ----------
+        doc : mapping
+            What :meth:`to_dict` made, as made or after a JSON round trip.
+
+        Returns
+        -------
+        TrajectoryFit
+            Equal to the original in every field but ``tau_s``: the document does not carry the
+            sample times, so they are NaN, ``(n_samples,)``. Evaluating the curve does not need
+            them; neither does :func:`~pipeline.fit.fit_voltage_model`.
+
+        Raises
+        ------
+        ValueError
+            If ``doc`` is not a mapping, misses a key of :data:`FIT_KEYS`, or a value has the
+            wrong type or shape; the message names the key.
+        """
+        if not isinstance(doc, Mapping):
+            raise ValueError(f"fit document must be an object, got {type(doc).__name__}")
+        missing = [key for key in FIT_KEYS if key not in doc]
+        if missing:
+            raise ValueError(f"fit document: missing {', '.join(missing)}")
+        degree = doc["degree"]
+        if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
+            raise ValueError(f"fit document: degree must be a whole number ≥ 1, got {degree!r}")
+        n_samples = doc["n_samples"]
+        if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 0:
+            raise ValueError(f"fit document: n_samples must be a whole number, got {n_samples!r}")
+        window = _read_array(doc["window_s"], (2,), "window_s")
+        if window[0] != 0 or not window[1] > 0:
+            raise ValueError(f"fit document: window_s must be [0, T] with T > 0, got {window}")
+        onset = _read_array(doc["onset_s"], (), "onset_s")
+        voltage = doc["voltage_v"]
+        if voltage is not None:
+            voltage = float(_read_array(voltage, (), "voltage_v"))
+        for key in ("anchored", "robust", "onset_detected"):
+            if not isinstance(doc[key], bool):
+                raise ValueError(f"fit document: {key} must be true or false, got {doc[key]!r}")
+        tau = np.full(n_samples, np.nan)
+        tau.setflags(write=False)
+        return cls(
+            degree=degree,
+            onset_s=float(onset),
+            onset_detected=doc["onset_detected"],
+            window_s=float(window[1]),
+            voltage_v=voltage,
+            anchored=doc["anchored"],
+            robust=doc["robust"],
+            rest_mm=_read_array(doc["rest_mm"], (3,), "rest_mm"),
+            coefficients_u=_read_per_axis(doc, "coefficients_u", (degree + 1,)),
+            ci95_u=_read_per_axis(doc, "ci95_u", (degree + 1, 2)),
+            rmse_mm=_read_per_axis(doc, "rmse_mm", ()),
+            r2=_read_per_axis(doc, "r2", ()),
+            tau_s=tau,
+            residuals_mm=_read_per_axis(doc, "residuals_mm", (n_samples,)).T.copy(),
+        )
 
 
 def _soft_l1(

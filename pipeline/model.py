@@ -6,7 +6,8 @@ each function takes arrays and returns values or bytes; callers do the file I/O.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,48 +62,148 @@ def reconstruct(
     )
 
 
+#: the per-frame fields of the reconstruction document, in the order of
+#: :meth:`pipeline.kinematics.Reconstruction.frame_records`
+FRAME_FIELDS = (
+    "t_s",
+    "height_mm",
+    "rotation_rad",
+    "outer_radius_mm",
+    "coils",
+    "torsion_factor",
+    "arc_length_mm",
+    "tip_residual_mm",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructionDocument:
+    """``reconstruction.json`` (docs/rest.md ``GET .../reconstruction``): the reconstruction
+    of a run, its frame times, the actuator, and the rest and final backbones as a chain.
+
+    Attributes
+    ----------
+    reconstruction : Reconstruction
+        Per-frame helix, ``(F,)`` each. Read back, every frame counts as feasible: the
+        document keeps only the count of the others (``infeasible_frames``).
+    t_s : (F,) float, s
+    actuator : Actuator
+    links : int
+        The kinematic resolution: the backbones are given at its ``links + 1`` stations (the
+        paper's 60-link chain), for plotting the shape.
+    infeasible_frames : int
+    rest_backbone_mm, final_backbone_mm : (links + 1, 3) float, mm
+    """
+
+    reconstruction: Reconstruction
+    t_s: np.ndarray
+    actuator: Actuator
+    links: int
+    infeasible_frames: int
+    rest_backbone_mm: np.ndarray
+    final_backbone_mm: np.ndarray
+
+    @classmethod
+    def of(
+        cls, reconstruction: Reconstruction, t_s: np.ndarray, actuator: Actuator, links: int = 60
+    ) -> ReconstructionDocument:
+        """The document of a reconstruction, with its backbones at ``links + 1`` stations."""
+        s = stations(links)
+        return cls(
+            reconstruction=reconstruction,
+            t_s=np.asarray(t_s, dtype=np.float64),
+            actuator=actuator,
+            links=int(links),
+            infeasible_frames=int(np.count_nonzero(~reconstruction.feasible)),
+            rest_backbone_mm=backbone(rest_helix(actuator), s)[0],
+            final_backbone_mm=backbone(reconstruction.helix[-1], s)[0],
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.reconstruction.model,
+            "links": self.links,
+            "torsion_factor": float(self.reconstruction.helix.torsion_factor[0]),
+            "actuator": self.actuator.to_dict(),
+            "rest_length_mm": self.actuator.rest_length_mm,
+            "frames": self.reconstruction.frame_records(self.t_s),
+            "infeasible_frames": self.infeasible_frames,
+            "rest_backbone_mm": self.rest_backbone_mm,
+            "final_backbone_mm": self.final_backbone_mm,
+        }
+
+    @classmethod
+    def from_dict(cls, document: object) -> ReconstructionDocument:
+        """The document as made or after a JSON round trip; ValueError names the field."""
+        if not isinstance(document, Mapping):
+            raise ValueError(
+                f"reconstruction document must be an object, got {type(document).__name__}"
+            )
+        frames = document.get("frames")
+        if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
+            raise ValueError("reconstruction document: frames must be a non-empty list")
+        if not isinstance(document.get("actuator"), Mapping):
+            raise ValueError("reconstruction document: actuator must be an object")
+        actuator = Actuator.from_dict(document["actuator"])
+        try:
+            column = {k: np.array([f[k] for f in frames], dtype=np.float64) for k in FRAME_FIELDS}
+            model, links = document["model"], int(document["links"])
+            infeasible = int(document["infeasible_frames"])
+            rest = np.asarray(document["rest_backbone_mm"], dtype=np.float64)
+            final = np.asarray(document["final_backbone_mm"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(
+                f"reconstruction document: malformed frames or fields ({e!r})"
+            ) from None
+        if not np.all(np.isfinite(column["t_s"])):
+            raise ValueError("reconstruction document: frames[].t_s must be finite numbers")
+        helix = Helix(
+            actuator.inner_radius_mm,
+            column["outer_radius_mm"],
+            column["coils"],
+            column["height_mm"],
+            column["rotation_rad"],
+            column["torsion_factor"],
+            q=actuator.q,
+        )
+        feasible = np.ones(len(frames), dtype=bool)
+        rec = Reconstruction(
+            model, helix, column["arc_length_mm"], column["tip_residual_mm"], feasible
+        )
+        return cls(rec, column["t_s"], actuator, links, infeasible, rest, final)
+
+
 def reconstruction_document(
     reconstruction: Reconstruction, t_s: np.ndarray, actuator: Actuator, links: int = 60
 ) -> dict[str, Any]:
-    """The docs/rest.md ``reconstruction`` JSON, with the rest and final backbones as a chain.
+    """The docs/rest.md ``reconstruction`` JSON (:class:`ReconstructionDocument`)."""
+    return ReconstructionDocument.of(reconstruction, t_s, actuator, links).to_dict()
 
-    ``links`` is the kinematic resolution: the backbones are given at its ``links + 1``
-    stations (the paper's 60-link chain), for plotting the shape.
+
+def final_shape(document: object) -> tuple[float, float]:
+    """``height_mm`` and ``rotation_rad`` of the last frame of a reconstruction document.
+
+    Reads that frame alone (a comparison reads it of every run it compares), with the
+    messages of :meth:`ReconstructionDocument.from_dict`.
     """
-    s = stations(links)
-    final = reconstruction.helix[-1]
-    return {
-        "model": reconstruction.model,
-        "links": int(links),
-        "torsion_factor": float(reconstruction.helix.torsion_factor[0]),
-        "actuator": actuator.to_dict(),
-        "rest_length_mm": actuator.rest_length_mm,
-        "frames": reconstruction.frame_records(t_s),
-        "infeasible_frames": int(np.count_nonzero(~reconstruction.feasible)),
-        "rest_backbone_mm": backbone(rest_helix(actuator), s)[0],
-        "final_backbone_mm": backbone(final, s)[0],
-    }
-
-
-def reconstruction_from_document(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray]:
-    """The reconstruction and frame times a ``reconstruction.json`` holds."""
-    actuator = Actuator.from_dict(document["actuator"])
-    frames = document["frames"]
-    column = {k: np.array([f[k] for f in frames], dtype=np.float64) for k in frames[0]}
-    helix = Helix(
-        actuator.inner_radius_mm,
-        column["outer_radius_mm"],
-        column["coils"],
-        column["height_mm"],
-        column["rotation_rad"],
-        column["torsion_factor"],
-        q=actuator.q,
-    )
-    feasible = np.ones(len(frames), dtype=bool)
-    rec = Reconstruction(
-        document["model"], helix, column["arc_length_mm"], column["tip_residual_mm"], feasible
-    )
-    return rec, column["t_s"]
+    if not isinstance(document, Mapping):
+        raise ValueError(
+            f"reconstruction document must be an object, got {type(document).__name__}"
+        )
+    frames = document.get("frames")
+    if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
+        raise ValueError("reconstruction document: frames must be a non-empty list")
+    last = frames[-1]
+    values = []
+    for key in ("height_mm", "rotation_rad"):
+        value = last.get(key) if isinstance(last, Mapping) else None
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not (number and math.isfinite(value)):
+            raise ValueError(
+                f"reconstruction document: frames[-1].{key} must be a finite number, got {value!r}"
+            )
+        values.append(float(value))
+    return values[0], values[1]
 
 
 @dataclass(frozen=True)

@@ -88,11 +88,12 @@ from scipy.spatial.transform import Rotation
 from pipeline.actuator import Actuator
 from pipeline.calibration import CAMERA_NAMES, cameras_from_metadata
 from pipeline.camera import Camera
-from pipeline.compare import fit_from_document
+from pipeline.fit import TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.mesh import strip_faces, strip_vertices
-from pipeline.model import reconstruction_from_document
+from pipeline.model import ReconstructionDocument
 from pipeline.serialize import canonical_json
+from pipeline.stereo import TrackDocument
 
 #: the MCAP header's library field; a fixed name, so that the bytes do not depend on versions
 LIBRARY = "helixlab pipeline.record"
@@ -205,7 +206,8 @@ def record_bytes(
     offsets = {"side": 0.0, "iso": _number(track.get("iso_offset_s", 0.0), "iso_offset_s")}
     small: list[_Message] = []
     try:
-        rec, t_rec = reconstruction_from_document(reconstruction)
+        read = ReconstructionDocument.from_dict(reconstruction)
+        rec, t_rec = read.reconstruction, read.t_s
         model_tip_mm = backbone(rec.helix, np.array([1.0]))[:, 0]
         actuator = Actuator.from_dict(reconstruction["actuator"])
         small += _tip_messages(track, fit)
@@ -368,25 +370,10 @@ def _resample(t_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarr
 # -- messages -------------------------------------------------------------------------------
 
 
-def _tracked_frames(track: Mapping) -> tuple[np.ndarray, np.ndarray]:
-    """Times (F,) s and tips (F, 3) mm of the track's frames with a whole 3D tip."""
-    frames = track.get("frames")
-    if not isinstance(frames, list):
-        raise ValueError("track: frames must be a list")
-    rows = [
-        (f["t_s"], f["tip_mm"])
-        for f in frames
-        if f.get("tip_mm") is not None and None not in f["tip_mm"]
-    ]
-    t = np.array([r[0] for r in rows], dtype=np.float64)
-    tip = np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3)
-    return t, tip
-
-
 def _tip_messages(track: Mapping, fit: Mapping) -> list[_Message]:
     """``/tip`` and ``/fit``: one each per frame with a 3D tip."""
-    t, measured = _tracked_frames(track)
-    model = fit_from_document(fit)
+    t, measured = TrackDocument.from_dict(track).tips(whole=True)
+    model = TrajectoryFit.from_dict(fit)
     fitted = model.evaluate(t) if len(t) else np.zeros((0, 3))
     tau = t - model.onset_s
     fitted[tau < 0] = model.rest_mm

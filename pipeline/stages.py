@@ -30,14 +30,14 @@ from pipeline.mesh import MAX_MESH_VERTICES, MeshOptions
 from pipeline.meshio import never_stopped
 from pipeline.model import (
     MESH_NAMES,
+    ReconstructionDocument,
     export_meshes,
     reconstruct,
     reconstruction_document,
-    reconstruction_from_document,
 )
 from pipeline.record import record_bytes
 from pipeline.serialize import canonical_json
-from pipeline.stereo import track_csv, track_document
+from pipeline.stereo import TrackDocument, track_csv, track_document
 from pipeline.tolerances import TOL
 
 Progress = Callable[[float], None]
@@ -392,15 +392,13 @@ class FitParams:
 
 def _tracked(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Times and tips of the frames of a track document that have a 3D tip."""
-    # a side-only frame has no y: it counts as lost for the 3D model
-    rows = [
-        (f["t_s"], f["tip_mm"])
-        for f in track["frames"]
-        if f.get("tip_mm") is not None and None not in f["tip_mm"]
-    ]
-    if len(rows) < 2:
-        raise StageFailed(f"{len(rows)} frame(s) with a 3D tip; at least 2 are needed")
-    return np.array([t for t, _ in rows]), np.array([p for _, p in rows], dtype=np.float64)
+    try:
+        t_s, tip = TrackDocument.from_dict(track).tips(whole=True)
+    except ValueError as e:
+        raise StageFailed(str(e)) from None
+    if len(t_s) < 2:
+        raise StageFailed(f"{len(t_s)} frame(s) with a 3D tip; at least 2 are needed")
+    return t_s, tip
 
 
 def run_fit(inputs: Mapping[str, Any], params: FitParams, progress: Progress) -> dict[str, bytes]:
@@ -523,7 +521,8 @@ def mesh_files(
     of at most ``max_vertices`` vertices together (``pipeline.mesh.MeshBudgetError``);
     ``checkpoint`` as :func:`pipeline.model.export_meshes` calls it."""
     actuator = Actuator.from_dict(params.actuator)
-    rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
+    read = ReconstructionDocument.from_dict(json.loads(reconstruction_json))
+    rec, t_s = read.reconstruction, read.t_s
     export = export_meshes(
         rec,
         t_s,

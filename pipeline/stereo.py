@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -63,6 +64,188 @@ def camera_track_document(
         "interpolated": track.interpolated.tolist(),
         "timestamps_source": timestamps_source,
     }
+
+
+# -- the track document (track.json): its type, reader and writer ----------------------------
+
+XYZ = tuple[float, float | None, float]
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _pair(value: object, where: str) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 2:
+        raise ValueError(f"track document: {where} must be [u, v] px or null, got {value!r}")
+    if not all(_number(v) for v in value):
+        raise ValueError(f"track document: {where} must hold finite numbers, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+@dataclass(frozen=True)
+class TrackFrame:
+    """One side frame of the track document (docs/rest.md ``GET .../track``).
+
+    ``tip_mm`` is ``(x, y, z)`` mm in the base frame, or None when the frame has no tip; a
+    side-only frame (``side_only``) has x and z at the bending plane and y None.
+    """
+
+    t_s: float
+    tip_mm: XYZ | None
+    side_px: tuple[float, float] | None = None
+    iso_px: tuple[float, float] | None = None
+    reprojection_error_px: float | None = None
+    confidence: float = 0.0
+    lost: bool = False
+    interpolated: bool = False
+    side_only: bool = False
+
+    @property
+    def has_tip(self) -> bool:
+        """The one rule every reader keeps: a frame has a tip when it is not lost and has
+        ``tip_mm``; a side-only frame has one, in the bending plane, with y unknown."""
+        return not self.lost and self.tip_mm is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "t_s": self.t_s,
+            "tip_mm": None if self.tip_mm is None else list(self.tip_mm),
+            "side_px": None if self.side_px is None else list(self.side_px),
+            "iso_px": None if self.iso_px is None else list(self.iso_px),
+            "reprojection_error_px": self.reprojection_error_px,
+            "confidence": self.confidence,
+            "lost": self.lost,
+            "interpolated": self.interpolated,
+            "side_only": self.side_only,
+        }
+
+    @classmethod
+    def from_dict(cls, frame: object, i: int) -> TrackFrame:
+        """A frame of the document as made, or after a JSON round trip; ValueError names
+        ``frames[i]`` and the field. Fields other than ``t_s`` and ``tip_mm`` may be missing
+        (a hand-made track): they take the defaults a frame of that tip has."""
+        if not isinstance(frame, Mapping):
+            raise ValueError(f"track document: frames[{i}] must be an object")
+        tip = frame.get("tip_mm")
+        t = frame.get("t_s")
+        if not _number(t):
+            raise ValueError(f"track document: frames[{i}].t_s must be a finite number, got {t!r}")
+        if tip is not None:
+            if not isinstance(tip, Sequence) or isinstance(tip, str) or len(tip) != 3:
+                raise ValueError(
+                    f"track document: frames[{i}].tip_mm must be [x, y, z], got {tip!r}"
+                )
+            if not all(c is None or _number(c) for c in tip):
+                raise ValueError(
+                    f"track document: frames[{i}].tip_mm must hold finite numbers or nulls, "
+                    f"got {tip!r}"
+                )
+            tip = tuple(None if c is None else float(c) for c in tip)
+        error = frame.get("reprojection_error_px")
+        if error is not None and not _number(error):
+            raise ValueError(
+                f"track document: frames[{i}].reprojection_error_px must be a number or null"
+            )
+        flags = {}
+        for key, default in (
+            ("lost", tip is None),
+            ("interpolated", False),
+            ("side_only", tip is not None and None in tip),
+        ):
+            flags[key] = frame.get(key, default)
+            if not isinstance(flags[key], bool):
+                raise ValueError(f"track document: frames[{i}].{key} must be true or false")
+        confidence = frame.get("confidence", 0.0)
+        if not _number(confidence):
+            raise ValueError(f"track document: frames[{i}].confidence must be a number")
+        return cls(
+            t_s=float(t),
+            tip_mm=tip,
+            side_px=_pair(frame.get("side_px"), f"frames[{i}].side_px"),
+            iso_px=_pair(frame.get("iso_px"), f"frames[{i}].iso_px"),
+            reprojection_error_px=None if error is None else float(error),
+            confidence=float(confidence),
+            **flags,
+        )
+
+
+#: the track document's optional fields: written only when set (an imported track has no
+#: offset estimate, no timestamps and no refinement; a video track no ``imported``)
+_OPTIONAL = (
+    "iso_offset_estimated",
+    "quality",
+    "timestamps_source",
+    "calibration_refinement",
+    "imported",
+)
+
+
+@dataclass(frozen=True)
+class TrackDocument:
+    """``track.json``: the 3D tip track (docs/rest.md ``GET .../track``).
+
+    Written by :func:`track_document` (from the two cameras) and by the track import
+    (``services.tracks``); read by the fit, reconstruct and export stages, the figures and
+    the record through :meth:`from_dict` and :meth:`tips`, so that all of them see the same
+    frames.
+    """
+
+    frames: tuple[TrackFrame, ...]
+    iso_offset_s: float = 0.0
+    iso_offset_estimated: bool | None = None
+    quality: dict[str, Any] | None = None
+    timestamps_source: dict[str, str | None] | None = None
+    calibration_refinement: dict[str, Any] | None = None
+    imported: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        document: dict[str, Any] = {
+            "frames": [frame.to_dict() for frame in self.frames],
+            "iso_offset_s": self.iso_offset_s,
+        }
+        for key in _OPTIONAL:
+            if getattr(self, key) is not None:
+                document[key] = getattr(self, key)
+        return document
+
+    @classmethod
+    def from_dict(cls, document: object) -> TrackDocument:
+        """The document as made or after a JSON round trip; ValueError names the field."""
+        frames = document.get("frames") if isinstance(document, Mapping) else None
+        if not isinstance(frames, Sequence) or isinstance(frames, str):
+            raise ValueError("track document: frames must be a list")
+        offset = document.get("iso_offset_s", 0.0)
+        if not _number(offset):
+            raise ValueError(f"track document: iso_offset_s must be a number, got {offset!r}")
+        return cls(
+            frames=tuple(TrackFrame.from_dict(frame, i) for i, frame in enumerate(frames)),
+            iso_offset_s=float(offset),
+            **{key: document[key] for key in _OPTIONAL if document.get(key) is not None},
+        )
+
+    def tips(self, *, whole: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Times ``(K,)`` s and tips ``(K, 3)`` mm of the frames that have a tip.
+
+        A side-only frame's tip has NaN for y; ``whole`` leaves those frames out, for the
+        readers that need a 3D tip (the fit, the reconstruction, the record's ``/tip``).
+
+        >>> track = TrackDocument.from_dict({"frames": [
+        ...     {"t_s": 0.0, "tip_mm": [8.0, 0.0, 0.0]},
+        ...     {"t_s": 0.1, "tip_mm": None},
+        ...     {"t_s": 0.2, "tip_mm": [7.9, None, -0.1]}]})
+        >>> track.tips()
+        (array([0. , 0.2]), array([[ 8. ,  0. ,  0. ],
+               [ 7.9,  nan, -0.1]]))
+        >>> track.tips(whole=True)
+        (array([0.]), array([[8., 0., 0.]]))
+        """
+        kept = [f for f in self.frames if f.has_tip and not (whole and None in f.tip_mm)]
+        t_s = np.array([f.t_s for f in kept], dtype=np.float64)
+        tips = [[math.nan if c is None else c for c in f.tip_mm] for f in kept]
+        return t_s, np.array(tips, dtype=np.float64).reshape(-1, 3)
 
 
 def _columns(document: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
@@ -168,41 +351,39 @@ def track_document(
     fallback_rows = iter(plane)
     for k, t in enumerate(t_side):
         if valid[k]:
-            tip = [float(x) for x in tri.tip_mm[k]]
+            tip = tuple(float(x) for x in tri.tip_mm[k])
         elif fallback[k]:
             x, _, z = next(fallback_rows)
-            tip = [float(x), None, float(z)] if np.isfinite([x, z]).all() else None
+            tip = (float(x), None, float(z)) if np.isfinite([x, z]).all() else None
         else:
             tip = None
         s_px = side_px[k] if np.isfinite(side_px[k]).all() else None
         i_px = iso_on_side[k] if np.isfinite(iso_on_side[k]).all() else None
         error = tri.combined_error_px[k]
         frames.append(
-            {
-                "t_s": float(t),
-                "tip_mm": tip,
-                "side_px": None if s_px is None else [float(v) for v in s_px],
-                "iso_px": None if i_px is None else [float(v) for v in i_px],
-                "reprojection_error_px": float(error) if np.isfinite(error) else None,
-                "confidence": float(min(side_conf[k], conf_on_side[k])) if valid[k] else 0.0,
-                "lost": bool(lost[k] or tip is None),
-                "interpolated": bool(side_interp[k] or interp_on_side[k]),
-                "side_only": bool(fallback[k] and tip is not None),
-            }
+            TrackFrame(
+                t_s=float(t),
+                tip_mm=tip,
+                side_px=None if s_px is None else (float(s_px[0]), float(s_px[1])),
+                iso_px=None if i_px is None else (float(i_px[0]), float(i_px[1])),
+                reprojection_error_px=float(error) if np.isfinite(error) else None,
+                confidence=float(min(side_conf[k], conf_on_side[k])) if valid[k] else 0.0,
+                lost=bool(lost[k] or tip is None),
+                interpolated=bool(side_interp[k] or interp_on_side[k]),
+                side_only=bool(fallback[k] and tip is not None),
+            )
         )
-    document = {
-        "frames": frames,
-        "iso_offset_s": offset,
-        "iso_offset_estimated": estimated,
-        "quality": quality.to_dict(),
-        "timestamps_source": {
+    return TrackDocument(
+        frames=tuple(frames),
+        iso_offset_s=offset,
+        iso_offset_estimated=estimated,
+        quality=quality.to_dict(),
+        timestamps_source={
             "side": side_track.get("timestamps_source"),
             "iso": iso_track.get("timestamps_source"),
         },
-    }
-    if actuator is not None:
-        document["calibration_refinement"] = refinement
-    return document
+        calibration_refinement=refinement if actuator is not None else None,
+    ).to_dict()
 
 
 def _first_found(track: Mapping[str, Any]) -> np.ndarray | None:

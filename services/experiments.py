@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
-from pipeline.fit import fit_voltage_model
+from pipeline.fit import TrajectoryFit, fit_voltage_model
 from pipeline.mesh import MeshBudgetError
 from pipeline.meshio import never_stopped
 from pipeline.serialize import canonical_json
@@ -1116,9 +1116,9 @@ _FITS: LruCache[Any] = LruCache(5_000)
 
 
 def _fit(session: Session, digest: str) -> Any:
-    """The fit of a fit document (:func:`pipeline.compare.fit_from_document`), shared: the
+    """The fit of a fit document (:meth:`pipeline.fit.TrajectoryFit.from_dict`), shared: the
     voltage model only reads it."""
-    return _FITS.get(digest, lambda: compare.fit_from_document(_document(session, digest)))
+    return _FITS.get(digest, lambda: TrajectoryFit.from_dict(_document(session, digest)))
 
 
 def _fit_kind(session: Session, row: ParameterSet) -> tuple[int, bool]:

@@ -19,7 +19,7 @@ import trimesh
 
 from pipeline.actuator import Actuator
 from pipeline.mesh import MeshOptions, mesh_stations, strip_vertices
-from pipeline.model import reconstruction_from_document, rest_helix
+from pipeline.model import ReconstructionDocument, rest_helix
 from tests.service import helixlab
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,7 +83,8 @@ def test_final_glb_comes_in_upright_at_its_size(run, tmp_path):
 
 def test_animated_glb_plays_every_frame_within_its_tolerance(run, tmp_path):
     document = json.loads((run / "reconstruction.json").read_text())
-    reconstruction, t_s = reconstruction_from_document(document)
+    read = ReconstructionDocument.from_dict(document)
+    reconstruction, t_s = read.reconstruction, read.t_s
     actuator = Actuator.from_dict(document["actuator"])
     # the stations and vertices pipeline.model.export_meshes animates
     options = MeshOptions()

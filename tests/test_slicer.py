@@ -17,7 +17,7 @@ import pytest
 
 from pipeline.actuator import Actuator
 from pipeline.mesh import MeshOptions
-from pipeline.model import export_meshes, reconstruction_from_document
+from pipeline.model import ReconstructionDocument, export_meshes
 from tests.service import helixlab
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "17mm"
@@ -48,7 +48,8 @@ def meshes(tmp_path_factory) -> dict[str, Path]:
     )
     assert done.returncode == 0, done.stderr
     document = json.loads((out / "reconstruction.json").read_text())
-    reconstruction, t_s = reconstruction_from_document(document)
+    read = ReconstructionDocument.from_dict(document)
+    reconstruction, t_s = read.reconstruction, read.t_s
     actuator = Actuator.from_dict(document["actuator"])
     # what GET .../meshes/final.stl?thickness_scale=4 serves
     thick = export_meshes(reconstruction, t_s, actuator, MeshOptions(thickness_scale=4.0))

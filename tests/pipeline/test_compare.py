@@ -16,14 +16,12 @@ from hypothesis import strategies as st
 from scipy import optimize, stats
 
 from pipeline.compare import (
-    FIT_KEYS,
     LENGTHS,
     QUANTITIES,
     GroupComparison,
     RunSummary,
     coefficient_degree,
     compare,
-    fit_from_document,
     normalised_name,
     predict,
     rise_time,
@@ -31,7 +29,7 @@ from pipeline.compare import (
     to_csv_rows,
     voltage_response,
 )
-from pipeline.fit import TrajectoryFit, fit_trajectory
+from pipeline.fit import FIT_KEYS, TrajectoryFit, fit_trajectory
 from pipeline.kinematics import backbone
 from pipeline.model import reconstruct, reconstruction_document
 from pipeline.serialize import canonical_json
@@ -128,7 +126,7 @@ def test_noise_free_summary(diameter):
 def test_summary_definitions():
     fit_doc, rec_doc, _, _ = measured_run(17.0, 1.5, 0)
     summary = run_summary(fit_doc, rec_doc)
-    fit = fit_from_document(fit_doc)
+    fit = TrajectoryFit.from_dict(fit_doc)
     # pooled over the samples and the three axes
     assert summary.fit_rmse_mm == pytest.approx(np.sqrt(np.mean(fit.residuals_mm**2)), rel=1e-9)
     np.testing.assert_array_equal(summary.coefficients_u, fit.coefficients_u)
@@ -159,7 +157,7 @@ def test_summary_reads_the_documents_as_made_or_stored():
 def test_fit_from_document_rebuilds_the_fit():
     t, tip, _ = tip_track(PAPER_ACTUATORS[8.5], noise_mm=NOISE_MM, seed=5)
     fit = fit_ok(t, tip, voltage_v=1.5, robust=True)
-    loaded = fit_from_document(json_round_trip(fit.to_dict()))
+    loaded = TrajectoryFit.from_dict(json_round_trip(fit.to_dict()))
     for name in ("degree", "onset_s", "onset_detected", "window_s", "voltage_v", "anchored"):
         assert getattr(loaded, name) == pytest.approx(getattr(fit, name), rel=1e-11)
     assert loaded.robust
@@ -446,7 +444,9 @@ def test_prediction_between_two_voltages(diameter):
 
     # two voltages make every coefficient a line in V, so 1.25 V lies halfway
     finals = {
-        v: np.mean([fit_from_document(d).displacement_u(1.0)[0] for d, dv in docs if dv == v], 0)
+        v: np.mean(
+            [TrajectoryFit.from_dict(d).displacement_u(1.0)[0] for d, dv in docs if dv == v], 0
+        )
         for v in VOLTAGES
     }
     low, high = rest + finals[1.0], rest + finals[1.5]

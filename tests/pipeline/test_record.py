@@ -353,8 +353,8 @@ def test_frames_before_the_side_cameras_first_are_left_out():
             {"images": {"side": [(0.5, np.zeros((4, 4, 3), np.uint8))] * 2}},
             "frame 1's time does not come after frame 0's",
         ),
-        ({"track": {"frames": None}}, "track: frames must be a list"),
-        ({"reconstruction": {"frames": []}}, "a document lacks what the record reads"),
+        ({"track": {"frames": None}}, "track document: frames must be a list"),
+        ({"reconstruction": {"frames": []}}, "reconstruction document: frames must be a non-empty"),
     ],
 )
 def test_bad_input_is_a_value_error_that_says_what(run, change, message):
