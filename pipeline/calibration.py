@@ -39,11 +39,9 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from pipeline.camera import CalibrationError, Camera
+from pipeline.camera import CAMERA_NAMES, CalibrationError, Camera, CameraPair
 from pipeline.nesting import check_nesting
 from pipeline.tolerances import TOL
-
-CAMERA_NAMES = ("side", "iso")
 
 #: base-frame axes of the board's x, y, z (columns): X_base = BOARD_PLANES[plane] · X_board
 BOARD_PLANES = {
@@ -55,57 +53,9 @@ BOARD_PLANES = {
 ANIPOSE_FIELDS = ("size", "matrix", "distortions", "rotation", "translation")
 
 
-def cameras_from_metadata(cameras: Mapping[str, Any]) -> dict[str, Camera]:
-    """The two cameras of the ``cameras`` object (docs/rig-and-metadata.md).
-
-    Parameters
-    ----------
-    cameras : mapping
-        ``{"side": {...}, "iso": {...}}``, each with ``K`` (3, 3), ``dist`` (5,), ``R`` (3, 3),
-        ``t`` (3,) mm and ``image_size`` [w, h] px; ``offset_s`` (s) on the iso camera only,
-        since the side camera's clock is the reference.
-
-    Returns
-    -------
-    dict
-        ``{"side": Camera, "iso": Camera}``.
-
-    Raises
-    ------
-    CalibrationError
-        Naming the field (``cameras.iso.R`` …): missing or unknown cameras or fields, numbers
-        that are not finite, focal lengths that are not positive, R not orthonormal with
-        det +1, sizes that are not positive whole numbers, a side camera with an offset.
-
-    Examples
-    --------
-    >>> camera = {"K": [[900, 0, 320], [0, 900, 240], [0, 0, 1]], "dist": [0, 0, 0, 0, 0],
-    ...           "R": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "t": [0, 0, 150],
-    ...           "image_size": [640, 480]}
-    >>> cameras_from_metadata({"side": camera, "iso": camera | {"offset_s": 0.2}})["iso"].offset_s
-    0.2
-    >>> cameras_from_metadata({"side": camera})
-    Traceback (most recent call last):
-    ...
-    pipeline.camera.CalibrationError: cameras.iso is missing
-    """
-    if not isinstance(cameras, Mapping):
-        raise CalibrationError("cameras must be an object with side and iso")
-    unknown = sorted(set(cameras) - set(CAMERA_NAMES))
-    if unknown:
-        raise CalibrationError(
-            f"cameras: unknown camera(s) {', '.join(map(str, unknown))}; expected side and iso"
-        )
-    for name in CAMERA_NAMES:
-        if name not in cameras:
-            raise CalibrationError(f"cameras.{name} is missing")
-    result = {name: Camera.from_dict(cameras[name], name) for name in CAMERA_NAMES}
-    if result["side"].offset_s != 0.0:
-        raise CalibrationError(
-            f"cameras.side.offset_s must be 0, got {result['side'].offset_s:g}: the side "
-            "camera's clock is the reference; give the iso camera's offset instead"
-        )
-    return result
+#: the metadata's ``cameras`` object parsed (:meth:`pipeline.camera.CameraPair.from_dict`),
+#: by the name the metadata's validation and the tests call it
+cameras_from_metadata = CameraPair.from_dict
 
 
 def rebase_cameras(

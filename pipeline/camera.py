@@ -7,7 +7,7 @@ distortion ``dist = [k1, k2, p1, p2, k3]`` and the intrinsics K to pixels: exact
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -191,6 +191,110 @@ class Camera:
             "image_size": list(self.image_size),
             "offset_s": self.offset_s,
         }
+
+
+#: the two cameras of a run, in the order every per-camera result is given
+CAMERA_NAMES = ("side", "iso")
+
+
+@dataclass(frozen=True, eq=False)
+class CameraPair(Mapping[str, Camera]):
+    """The run's two cameras, side and iso, parsed once from the metadata's ``cameras``.
+
+    A mapping ``{"side": Camera, "iso": Camera}`` (what the functions taking
+    ``Mapping[str, Camera]`` read) that also projects and triangulates, as aniposelib's
+    ``CameraGroup`` does for its cameras. Not called a rig: ``pipeline.rig`` is where the
+    base frame is placed, and ``pipeline.render.Rig`` the synthetic rig's geometry.
+    """
+
+    side: Camera
+    iso: Camera
+
+    def __getitem__(self, name: str) -> Camera:
+        if name not in CAMERA_NAMES:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(CAMERA_NAMES)
+
+    def __len__(self) -> int:
+        return len(CAMERA_NAMES)
+
+    @classmethod
+    def of(cls, cameras: Mapping[str, Camera]) -> CameraPair:
+        """The pair of a ``{"side": Camera, "iso": Camera}`` mapping (itself if it is one)."""
+        if isinstance(cameras, CameraPair):
+            return cameras
+        return cls(cameras["side"], cameras["iso"])
+
+    @classmethod
+    def from_dict(cls, cameras: Mapping[str, Any]) -> CameraPair:
+        """The two cameras of the ``cameras`` object (docs/rig-and-metadata.md).
+
+        Parameters
+        ----------
+        cameras : mapping
+            ``{"side": {...}, "iso": {...}}``, each with ``K`` (3, 3), ``dist`` (5,), ``R`` (3, 3),
+            ``t`` (3,) mm and ``image_size`` [w, h] px; ``offset_s`` (s) on the iso camera only,
+            since the side camera's clock is the reference.
+
+        Returns
+        -------
+        CameraPair
+
+        Raises
+        ------
+        CalibrationError
+            Naming the field (``cameras.iso.R`` …): missing or unknown cameras or fields, numbers
+            that are not finite, focal lengths that are not positive, R not orthonormal with
+            det +1, sizes that are not positive whole numbers, a side camera with an offset.
+
+        Examples
+        --------
+        >>> camera = {"K": [[900, 0, 320], [0, 900, 240], [0, 0, 1]], "dist": [0, 0, 0, 0, 0],
+        ...           "R": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "t": [0, 0, 150],
+        ...           "image_size": [640, 480]}
+        >>> CameraPair.from_dict({"side": camera, "iso": camera | {"offset_s": 0.2}}).iso.offset_s
+        0.2
+        >>> CameraPair.from_dict({"side": camera})
+        Traceback (most recent call last):
+        ...
+        pipeline.camera.CalibrationError: cameras.iso is missing
+        """
+        if not isinstance(cameras, Mapping):
+            raise CalibrationError("cameras must be an object with side and iso")
+        unknown = sorted(set(cameras) - set(CAMERA_NAMES))
+        if unknown:
+            raise CalibrationError(
+                f"cameras: unknown camera(s) {', '.join(map(str, unknown))}; expected side and iso"
+            )
+        for name in CAMERA_NAMES:
+            if name not in cameras:
+                raise CalibrationError(f"cameras.{name} is missing")
+        result = {name: Camera.from_dict(cameras[name], name) for name in CAMERA_NAMES}
+        if result["side"].offset_s != 0.0:
+            raise CalibrationError(
+                f"cameras.side.offset_s must be 0, got {result['side'].offset_s:g}: the side "
+                "camera's clock is the reference; give the iso camera's offset instead"
+            )
+        return cls(result["side"], result["iso"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The metadata's ``cameras`` object; :meth:`from_dict` reads it back."""
+        return {name: camera.to_dict() for name, camera in self.items()}
+
+    def project(self, points_mm: np.ndarray) -> dict[str, np.ndarray]:
+        """``(N, 3)`` mm base-frame points in each view, ``{name: (N, 2) px}``; NaN where a
+        point is behind the camera."""
+        return {name: camera.project(points_mm) for name, camera in self.items()}
+
+    def triangulate(self, side_px: Any, iso_px: Any) -> Any:
+        """:func:`pipeline.triangulate.triangulate` of ``(N, 2)`` px in each view."""
+        # triangulate.py imports this module for Camera
+        from pipeline.triangulate import triangulate
+
+        return triangulate(self.side, self.iso, side_px, iso_px)
 
 
 def look_at(

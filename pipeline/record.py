@@ -86,8 +86,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from scipy.spatial.transform import Rotation
 
 from pipeline.actuator import Actuator
-from pipeline.calibration import CAMERA_NAMES, cameras_from_metadata
-from pipeline.camera import Camera
+from pipeline.camera import CAMERA_NAMES, Camera, CameraPair
 from pipeline.fit import TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.mesh import strip_faces, strip_vertices
@@ -155,7 +154,7 @@ def record_bytes(
     iso_track: Mapping,
     fit: Mapping,
     reconstruction: Mapping,
-    cameras: Mapping | None,
+    cameras: CameraPair | Mapping | None,
     images: Mapping[str, Iterable[tuple[float, np.ndarray]]] | None = None,
     jpeg_quality: int = 80,
 ) -> bytes:
@@ -173,9 +172,9 @@ def record_bytes(
         The ``fit.json`` document (:meth:`pipeline.fit.TrajectoryFit.to_dict`).
     reconstruction : mapping
         The ``reconstruction.json`` document (:func:`pipeline.model.reconstruction_document`).
-    cameras : mapping or None
-        The metadata's ``cameras``; None leaves out the cameras' transforms and calibrations and
-        the projected model tips.
+    cameras : CameraPair, mapping or None
+        The run's cameras, or the metadata's ``cameras`` to parse; None leaves out the
+        cameras' transforms and calibrations and the projected model tips.
     images : mapping of str to iterable of (float, (H, W, 3) uint8), optional
         Per camera (``side``, ``iso``), its frames in order: the time on that camera's own
         clock, s, and the BGR image. Consumed one frame at a time; a camera left out has no
@@ -202,7 +201,9 @@ def record_bytes(
     unknown = sorted(set(images) - set(CAMERA_NAMES))
     if unknown:
         raise ValueError(f"images: unknown camera(s) {', '.join(unknown)}; expected side, iso")
-    cams = None if cameras is None else cameras_from_metadata(cameras)
+    cams = cameras
+    if cameras is not None and not isinstance(cameras, CameraPair):
+        cams = CameraPair.from_dict(cameras)
     offsets = {"side": 0.0, "iso": _number(track.get("iso_offset_s", 0.0), "iso_offset_s")}
     small: list[_Message] = []
     try:

@@ -10,6 +10,7 @@ tests in ``tests/pipeline/test_stages.py`` fail loudly when that is forgotten).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.actuator import Actuator
-from pipeline.calibration import cameras_from_metadata
+from pipeline.camera import CameraPair
 from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
 from pipeline.kinematics import MODELS
@@ -297,7 +298,7 @@ class TriangulateParams:
     max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter
 
     def __post_init__(self) -> None:
-        cameras_from_metadata(self.cameras)
+        self.camera_pair  # noqa: B018 (parsed here, so that bad cameras are refused at once)
         Actuator.from_dict(self.actuator)
         if self.base_points_px is not None:
             for view in ("side", "iso"):
@@ -317,6 +318,11 @@ class TriangulateParams:
         if not 0 < self.max_rest_fraction <= 100:
             raise ValueError("params.triangulate.max_rest_fraction must be in (0, 100]")
 
+    @functools.cached_property
+    def camera_pair(self) -> CameraPair:
+        """``cameras`` parsed, once (the params stay the plain dict the cache key hashes)."""
+        return CameraPair.from_dict(self.cameras)
+
 
 def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
     """The clicked clamp of both views, or None when either is missing."""
@@ -335,7 +341,7 @@ def triangulate_document(
     return track_document(
         side_track,
         iso_track,
-        cameras_from_metadata(params.cameras),
+        params.camera_pair,
         iso_offset_s=params.iso_offset_s,
         actuator=Actuator.from_dict(params.actuator),
         method=params.method,
@@ -500,8 +506,7 @@ class ExportParams:
     def __post_init__(self) -> None:
         Actuator.from_dict(self.actuator)
         self.mesh_options()
-        if self.cameras is not None:
-            cameras_from_metadata(self.cameras)
+        self.camera_pair  # noqa: B018 (parsed here, so that bad cameras are refused at once)
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(
                 f"params.export.jpeg_quality must be 1 to 100, got {self.jpeg_quality}"
@@ -509,6 +514,11 @@ class ExportParams:
 
     def mesh_options(self) -> MeshOptions:
         return MeshOptions(self.links, self.thickness_scale, self.min_thickness_mm)
+
+    @functools.cached_property
+    def camera_pair(self) -> CameraPair | None:
+        """``cameras`` parsed, once; None without them."""
+        return None if self.cameras is None else CameraPair.from_dict(self.cameras)
 
 
 def mesh_files(
@@ -577,7 +587,7 @@ def deferred_export_files(
                 iso_track=documents["iso_track.json"],
                 fit=documents["fit.json"],
                 reconstruction=reconstruction,
-                cameras=params.cameras,
+                cameras=params.camera_pair,
                 images=None if images is None else images(),
                 jpeg_quality=params.jpeg_quality,
             )

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.actuator import Actuator
-from pipeline.camera import Camera
+from pipeline.camera import Camera, CameraPair
 from pipeline.refine import refine_cameras
 from pipeline.rig import rest_gates, rest_scale_px_per_mm
 from pipeline.tolerances import TOL
@@ -30,7 +30,6 @@ from pipeline.triangulate import (
     estimate_offset,
     rms_threshold_px,
     side_only,
-    triangulate,
 )
 
 TRACK_CSV_COLUMNS = (
@@ -296,7 +295,7 @@ def track_document(
     view sees it, up to a strip's width from the other's (1–2 px of disagreement on a right
     calibration), which a refinement would take for a calibration error.
     """
-    side, iso = cameras["side"], cameras["iso"]
+    cameras = used = CameraPair.of(cameras)
     t_side, side_px, side_conf, side_interp = _columns(side_track)
     t_iso, iso_px, iso_conf, iso_interp = _columns(iso_track)
     estimated = iso_offset_s is None
@@ -319,26 +318,26 @@ def track_document(
         )
     elif actuator is not None and refine:
         refined = refine_cameras(
-            {"side": side, "iso": iso},
+            cameras,
             t_side,
             side_px,
             iso_on_side,
             actuator,
             base_points_px=base_points_px,
         )
-        side, iso = refined.cameras["side"], refined.cameras["iso"]
+        used = CameraPair.of(refined.cameras)
         refinement = refined.to_dict()
-    tri = triangulate(side, iso, side_px, iso_on_side)
+    tri = used.triangulate(side_px, iso_on_side)
     valid = tri.valid
     fallback = ~valid & np.isfinite(side_px).all(axis=1) & ~np.isfinite(iso_on_side).all(axis=1)
-    plane = side_only(side, side_px[fallback]) if fallback.any() else np.zeros((0, 3))
+    plane = side_only(used.side, side_px[fallback]) if fallback.any() else np.zeros((0, 3))
     lost = ~valid & ~fallback
     lost_fraction = float(np.mean(~valid)) if len(valid) else 1.0
     quality = _quality(
         tri,
         lost_fraction,
         cameras,
-        {"side": side, "iso": iso},
+        used,
         actuator,
         method,
         max_rms_px,
@@ -394,8 +393,8 @@ def _first_found(track: Mapping[str, Any]) -> np.ndarray | None:
 def _quality(
     tri: Triangulation,
     lost_fraction: float,
-    given: Mapping[str, Camera],
-    used: Mapping[str, Camera],
+    given: CameraPair,
+    used: CameraPair,
     actuator: Actuator | None,
     method: str,
     max_rms_px: float | None,
@@ -409,16 +408,14 @@ def _quality(
         threshold = TOL.quality_max_rms_px if max_rms_px is None else max_rms_px
         return assess(tri, lost_fraction, threshold, max_lost_fraction)
     if max_rms_px is None:
-        scale = rest_scale_px_per_mm(actuator, {"side": used["side"], "iso": used["iso"]})
+        scale = rest_scale_px_per_mm(actuator, used)
         strip_px = actuator.width_mm * float(np.mean(list(scale.values())))
         threshold = rms_threshold_px(method, strip_px)
         fraction = threshold / strip_px if math.isfinite(strip_px) and strip_px > 0 else math.nan
         basis = f"{fraction:.2g} of the strip's {strip_px:.3g} px width, {method} tracking"
     else:
         threshold, basis = max_rms_px, "set by params.triangulate.max_rms_px"
-    more = rest_gates(
-        actuator, {"side": given["side"], "iso": given["iso"]}, first_px, max_rest_fraction
-    )
+    more = rest_gates(actuator, given, first_px, max_rest_fraction)
     return assess(tri, lost_fraction, threshold, max_lost_fraction, rms_basis=basis, more=more)
 
 
