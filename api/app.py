@@ -30,6 +30,7 @@ from api.limits import Limits
 from api.schemas import (
     EXPERIMENT_UPLOAD,
     PREVIEW_UPLOAD,
+    V1,
     ComparisonsOut,
     ExperimentCreated,
     ExperimentOut,
@@ -66,7 +67,6 @@ from services.metadata import json_schema as metadata_json_schema
 from services.previews import first_frame_png
 from services.uploads import UploadError, read_multipart
 
-V1 = "/api/v1"
 #: what a read of one thing can answer besides 200
 READ_ONE = errors(401, 404, 422, 429)
 Finite = Annotated[float, Field(allow_inf_nan=False)]

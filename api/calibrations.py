@@ -10,14 +10,12 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
-from api.schemas import multipart_body
+from api.schemas import V1, multipart_body
 from services import calibrations as cal
 from services.db import session_scope
 from services.metadata import BaseFrameModel, CamerasModel
 from services.models import Calibration
 from services.uploads import read_multipart
-
-V1 = "/api/v1"
 
 router = APIRouter(prefix=V1, tags=["calibrations"])
 

@@ -17,6 +17,7 @@ from pipeline.stages import FIGURE_FILES
 from services import experiments as ex
 from services.models import Experiment, Job
 
+#: the prefix of every REST path (docs/rest.md)
 V1 = "/api/v1"
 
 

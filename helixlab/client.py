@@ -24,11 +24,10 @@ from typing import Any
 
 import httpx
 
-from helixlab.names import run_prefix
+from helixlab.names import MESH_NAMES, run_prefix
 
 API = "/api/v1"
 FINISHED = ("succeeded", "failed")
-MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 FIGURE_NAMES = ("trajectory", "shape", "sequence")
 #: every result of an experiment: the file name ``download`` takes → its path under the experiment
 RESULTS: dict[str, str] = {

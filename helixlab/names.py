@@ -7,6 +7,9 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
+#: the meshes of a run (``GET .../meshes/{name}``), in the order the export makes them
+MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
+
 
 def safe_name(text: str) -> str:
     """``text`` as a file name part every file system takes: letters, digits, ``.``, ``_``

@@ -26,7 +26,6 @@ from pipeline.mesh import (
     strip_vertices,
 )
 
-MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 #: frames of the animation built between two calls of export_meshes' ``checkpoint``: a
 #: fraction of a second of work at the largest mesh a request may build
 FRAMES_PER_CHECKPOINT = 16

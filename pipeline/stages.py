@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+# the meshes' names are the client's too; helixlab.names is standard library only
+from helixlab.names import MESH_NAMES
 from pipeline.actuator import Actuator
 from pipeline.camera import CameraPair
 from pipeline.figures import FIGURE_NAMES, experiment_figures
@@ -30,7 +32,6 @@ from pipeline.kinematics import MODELS
 from pipeline.mesh import MAX_MESH_VERTICES, MeshOptions
 from pipeline.meshio import never_stopped
 from pipeline.model import (
-    MESH_NAMES,
     ReconstructionDocument,
     export_meshes,
     reconstruct,

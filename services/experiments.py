@@ -20,6 +20,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
+from helixlab.names import MESH_NAMES
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
 from pipeline.fit import TrajectoryFit, fit_voltage_model
@@ -71,7 +72,6 @@ from services.uploads import UploadedFile
 from services.variants import VariantCache
 from services.video import VideoError, check_start
 
-MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 #: vertices a mesh request may build, its four meshes together: it is built while the request
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
 #: paper run's default meshes have under a million

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.model import MESH_NAMES
+from helixlab.names import MESH_NAMES
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 
 ROOT = Path(__file__).resolve().parents[1]
