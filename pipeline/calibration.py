@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from pipeline.camera import CAMERA_NAMES, CalibrationError, Camera, CameraPair
+from pipeline.checks import as_array
 from pipeline.nesting import check_nesting
 from pipeline.tolerances import TOL
 
@@ -78,13 +79,8 @@ def rebase_cameras(
         Each camera with R' = R·rotation and t' = R·t + t_cam, so that it maps new-frame points
         to the pixels the old camera gave the same physical points.
     """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    translation = np.asarray(translation_mm, dtype=np.float64)
-    if rotation.shape != (3, 3) or translation.shape != (3,):
-        raise ValueError(
-            f"rotation must have shape (3, 3) and translation_mm (3,), got {rotation.shape} "
-            f"and {translation.shape}"
-        )
+    rotation = as_array(rotation, (3, 3), "rotation")
+    translation = as_array(translation_mm, (3,), "translation_mm")
     return {
         name: Camera(
             K=camera.K,
@@ -493,20 +489,8 @@ def calibrate_stereo(
 
 
 def _anipose_array(table: Mapping[str, Any], key: str, field: str, shape: tuple[int, ...]):
-    value = table[field]
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(
-            f"calibration.toml [{key}].{field} must be numbers of shape {shape}"
-        ) from None
-    if a.shape != shape:
-        raise CalibrationError(
-            f"calibration.toml [{key}].{field} must have shape {shape}, got {a.shape}"
-        )
-    if not np.all(np.isfinite(a)):
-        raise CalibrationError(f"calibration.toml [{key}].{field} must be finite")
-    return a
+    where = f"calibration.toml [{key}].{field}"
+    return as_array(table[field], shape, where, error=CalibrationError)
 
 
 def _anipose_camera(tables: Mapping[str, Any], key: str, role: str) -> Camera:

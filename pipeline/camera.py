@@ -14,26 +14,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.checks import as_array
 from pipeline.tolerances import TOL
-
-#: how far from orthonormal (max |RᵀR − I|) and from det +1 a rotation may be
-ROTATION_ATOL = 1e-6
 
 
 class CalibrationError(ValueError):
     """A camera that cannot be; the message names the camera and the field."""
-
-
-def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(f"{where} must be numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise CalibrationError(f"{where} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise CalibrationError(f"{where} must be finite")
-    return a
 
 
 #: a frame's width or height: 16 bits, as JPEG and the video containers store them
@@ -72,18 +58,18 @@ class Camera:
 
     def __post_init__(self) -> None:
         where = f"cameras.{self.name}"
-        K = _matrix(self.K, (3, 3), f"{where}.K")
+        K = as_array(self.K, (3, 3), f"{where}.K", error=CalibrationError)
         if not (K[0, 0] > 0 and K[1, 1] > 0):
             raise CalibrationError(f"{where}.K must have positive focal lengths fx, fy")
         if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise CalibrationError(f"{where}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
-        dist = _matrix(self.dist, (5,), f"{where}.dist")
-        R = _matrix(self.R, (3, 3), f"{where}.R")
-        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL:
+        dist = as_array(self.dist, (5,), f"{where}.dist", error=CalibrationError)
+        R = as_array(self.R, (3, 3), f"{where}.R", error=CalibrationError)
+        if np.abs(R.T @ R - np.eye(3)).max() > TOL.rotation_atol:
             raise CalibrationError(f"{where}.R must be orthonormal (RᵀR = I)")
-        if abs(np.linalg.det(R) - 1) > ROTATION_ATOL:
+        if abs(np.linalg.det(R) - 1) > TOL.rotation_atol:
             raise CalibrationError(f"{where}.R must be a rotation (det +1), not a reflection")
-        t = _matrix(self.t, (3,), f"{where}.t")
+        t = as_array(self.t, (3,), f"{where}.t", error=CalibrationError)
         size = np.asarray(self.image_size)
         if size.shape != (2,) or not np.all(np.isfinite(size.astype(float))):
             raise CalibrationError(f"{where}.image_size must be [width, height]")

@@ -44,6 +44,7 @@ from pipeline.actuator import Actuator
 from pipeline.fit import AXES, TrajectoryFit, fit_voltage_model
 from pipeline.kinematics import Model, backbone, stations
 from pipeline.model import final_shape, reconstruct, rest_helix
+from pipeline.tolerances import TOL
 
 #: the fraction of the final displacement that t90 measures the time to
 RISE_FRACTION = 0.9
@@ -541,7 +542,9 @@ def predict(
         except ValueError as error:
             raise ValueError(f"runs[{i}]: {error}") from None
         v = float(volt)
-        if fit.voltage_v is not None and not math.isclose(fit.voltage_v, v, rel_tol=1e-9):
+        if fit.voltage_v is not None and not math.isclose(
+            fit.voltage_v, v, rel_tol=TOL.voltage_match_rtol
+        ):
             raise ValueError(
                 f"runs[{i}] is given at {v:g} V, but its fit document says {fit.voltage_v:g} V"
             )

@@ -64,6 +64,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
 from pipeline.actuator import Actuator
+from pipeline.checks import as_points, check_finite
 from pipeline.fit import AXES, TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.model import ReconstructionDocument, rest_helix
@@ -587,12 +588,13 @@ _NO_POINTS.setflags(write=False)
 
 def _array(value: object, name: str, columns: int | None) -> np.ndarray:
     """``value`` as a read-only float array of shape ``(M,)``, or ``(M, columns)``."""
-    a = np.array(value, dtype=np.float64)
-    expected = "(M,)" if columns is None else f"(M, {columns})"
-    if a.ndim != (1 if columns is None else 2) or (columns is not None and a.shape[1] != columns):
-        raise ValueError(f"{name} must have shape {expected}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
+    if columns is None:
+        a = np.array(value, dtype=np.float64)
+        if a.ndim != 1:
+            raise ValueError(f"{name} must have shape (M,), got {a.shape}")
+        a = check_finite(a, name)
+    else:
+        a = np.array(as_points(value, columns, name, rows="M"))
     a.setflags(write=False)
     return a
 

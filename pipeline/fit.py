@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from scipy import optimize, stats
 
+from pipeline.checks import as_array, as_points, as_vector, check_finite
 from pipeline.tolerances import TOL
 
 AXES = ("x", "y", "z")
@@ -70,13 +71,6 @@ def _per_axis(a: np.ndarray) -> dict[str, Any]:
     return {axis: a[i].tolist() for i, axis in enumerate(AXES)}
 
 
-def _as_1d(x: object, name: str) -> np.ndarray:
-    a = np.atleast_1d(np.asarray(x, dtype=np.float64))
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be a scalar or have shape (M,), got {a.shape}")
-    return a
-
-
 def _polynomial(coefficients: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``(3, P)`` coefficients, constant first, evaluated at ``(M,)`` points: ``(M, 3)``."""
     return (x[:, None] ** np.arange(coefficients.shape[1])) @ coefficients.T
@@ -93,21 +87,14 @@ def check_track(
     t = np.asarray(t_s, dtype=np.float64)
     if t.ndim != 1:
         raise ValueError(f"t_s must have shape (N,), got {t.shape}")
-    p = np.asarray(tip_mm, dtype=np.float64)
-    shape = f"(N, {columns if columns is not None else 'D'})"
-    if p.ndim != 2 or (columns is not None and p.shape[1] != columns) or p.shape[1] < 1:
-        raise ValueError(f"{name} must have shape {shape}, got {p.shape}")
+    p = as_points(tip_mm, columns, name, finite=False)
     if len(p) != len(t):
+        shape = f"(N, {columns if columns is not None else 'D'})"
         raise ValueError(
             f"{name} must have shape {shape} with N = len(t_s) = {len(t)}, got {p.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(t))
-    if bad.size:
-        raise ValueError(f"t_s must be finite: t_s[{bad[0]}]={t[bad[0]]}")
-    bad = np.argwhere(~np.isfinite(p))
-    if bad.size:
-        i, j = bad[0]
-        raise ValueError(f"{name} must be finite: {name}[{i}, {j}]={p[i, j]}")
+    check_finite(t, "t_s")
+    check_finite(p, name)
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         i = back[0] + 1
@@ -139,16 +126,9 @@ FIT_KEYS = (
 
 
 def _read_array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"fit document: {name} must be numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise ValueError(f"fit document: {name} must have shape {shape}, got {a.shape}")
-    # JSON has no NaN: canonical JSON writes it as null, which numpy reads back as NaN
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"fit document: {name} must be finite numbers, got {value!r}")
-    a = a.copy()
+    # JSON has no NaN: canonical JSON writes it as null, which numpy reads back as NaN, so
+    # a null where a number belongs is refused as not finite
+    a = as_array(value, shape, f"fit document: {name}").copy()
     a.setflags(write=False)
     return a
 
@@ -238,7 +218,7 @@ class TrajectoryFit:
 
         The polynomial is extrapolated outside [0, 1], where it was not fitted.
         """
-        return _polynomial(self.coefficients_u, _as_1d(u, "u"))
+        return _polynomial(self.coefficients_u, as_vector(u, "u"))
 
     def evaluate(self, t_s: object) -> np.ndarray:
         """Fitted tip position ``p_rest + Δp``, ``(M, 3)`` mm, at times ``t_s`` ``(M,)`` s.
@@ -246,7 +226,7 @@ class TrajectoryFit:
         Times are on the input's clock; outside [onset_s, onset_s + T] the polynomial is
         extrapolated, where it was not fitted.
         """
-        tau = _as_1d(t_s, "t_s") - self.onset_s
+        tau = as_vector(t_s, "t_s") - self.onset_s
         return self.rest_mm + self.displacement_u(tau / self.window_s)
 
     def to_dict(self) -> dict[str, Any]:
@@ -667,7 +647,7 @@ class PredictedTrajectory:
     def evaluate_displacement(self, tau_s: object) -> np.ndarray:
         """Predicted displacement Δp, ``(M, 3)`` mm, at times ``tau_s`` ``(M,)`` s since the
         onset (extrapolated outside [0, T])."""
-        return _polynomial(self.coefficients_u, _as_1d(tau_s, "tau_s") / self.window_s)
+        return _polynomial(self.coefficients_u, as_vector(tau_s, "tau_s") / self.window_s)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form."""
@@ -793,9 +773,7 @@ def fit_voltage_model(fits: Sequence[TrajectoryFit], voltages_v: Sequence[float]
         )
     if not fits:
         raise ValueError("fit_voltage_model needs at least one fit")
-    bad = np.flatnonzero(~np.isfinite(volts))
-    if bad.size:
-        raise ValueError(f"voltages_v must be finite: voltages_v[{bad[0]}]={volts[bad[0]]}")
+    check_finite(volts, "voltages_v")
     for i, fit in enumerate(fits):
         if isinstance(fit, FailedFit):
             raise ValueError(f"fits[{i}] is a failed fit: {fit.reason}")

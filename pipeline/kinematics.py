@@ -18,16 +18,10 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.checks import as_points, as_vector
 from pipeline.tolerances import TOL
 
 TWO_PI = 2.0 * np.pi
-
-
-def _as_frames(x: object, name: str) -> np.ndarray:
-    a = np.atleast_1d(np.asarray(x, dtype=np.float64))
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be a scalar or have shape (F,), got {a.shape}")
-    return a
 
 
 @dataclass(frozen=True)
@@ -66,7 +60,7 @@ class Helix:
         if self.q not in (-1, 1):
             raise ValueError(f"q must be -1 (left) or +1 (right), got {self.q!r}")
         names = [f.name for f in fields(self) if f.name != "q"]
-        arrays = np.broadcast_arrays(*(_as_frames(getattr(self, n), n) for n in names))
+        arrays = np.broadcast_arrays(*(as_vector(getattr(self, n), n, rows="F") for n in names))
         for name, value in zip(names, arrays, strict=True):
             value = np.array(value)  # own, writable-free copy of the broadcast view
             value.setflags(write=False)
@@ -132,7 +126,7 @@ def _polar_trig(start: np.ndarray, rate: np.ndarray, s: np.ndarray) -> tuple[np.
     two transcendental calls, the largest cost of the chain. The product's rounding grows by
     one ulp a station (3e-13 over 3,000 stations), far below a nanometre.
     """
-    if len(s) > 2 and s[0] == 0.0 and np.all(np.abs(np.diff(s) - s[1]) <= 1e-15):
+    if len(s) > 2 and s[0] == 0.0 and np.all(np.abs(np.diff(s) - s[1]) <= TOL.even_stations_atol):
         z = np.empty((len(s), len(start)), dtype=np.complex128)
         z[0] = np.exp(1j * start)
         z[1:] = np.exp(1j * rate * s[1])
@@ -572,9 +566,7 @@ def inverse_kinematics(
     -------
     Reconstruction
     """
-    tip = np.asarray(tip_mm, dtype=np.float64)
-    if tip.ndim != 2 or tip.shape[1] != 3:
-        raise ValueError(f"tip_mm must have shape (F, 3), got {tip.shape}")
+    tip = as_points(tip_mm, 3, "tip_mm", rows="F", finite=False)
     if not np.all(np.isfinite(tip)):
         raise ValueError("tip_mm must be finite (a lost frame has no tip to reconstruct)")
     if model not in MODELS:

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.checks import as_points, check_finite
 from pipeline.tolerances import TOL
 
 __all__ = ["STL_HEADER", "AnimationReport", "animated_glb_bytes", "glb_bytes", "stl_bytes"]
@@ -250,7 +251,7 @@ def animated_glb_bytes(
     (11, 11, 1, True)
     """
     rest, faces = _checked_mesh(rest_vertices, faces)
-    frames = _as_finite(frame_vertices, "frame_vertices")
+    frames = check_finite(np.asarray(frame_vertices, dtype=np.float64), "frame_vertices")
     if frames.ndim != 3 or frames.shape[1:] != rest.shape:
         raise ValueError(
             f"frame_vertices must have shape (K, {len(rest)}, 3) to match rest_vertices, "
@@ -258,7 +259,7 @@ def animated_glb_bytes(
         )
     if len(frames) == 0:
         raise ValueError("frame_vertices must hold at least one frame, got 0")
-    times = _as_finite(times_s, "times_s")
+    times = check_finite(np.asarray(times_s, dtype=np.float64), "times_s")
     if times.shape != (len(frames),):
         raise ValueError(
             f"times_s must have shape ({len(frames)},), one time per frame, got {times.shape}"
@@ -456,9 +457,7 @@ def _within(
 
 
 def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
-    vertices = _as_finite(vertices, "vertices")
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-        raise ValueError(f"vertices must have shape (V, 3) with V >= 1, got {vertices.shape}")
+    vertices = as_points(vertices, 3, "vertices", rows="V", min_rows=1)
     faces = np.asarray(faces)
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {faces.shape}")
@@ -471,14 +470,6 @@ def _checked_mesh(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
             f"got [{low}, {high}]"
         )
     return vertices, faces.astype(np.int64)
-
-
-def _as_finite(values: Any, what: str) -> np.ndarray:
-    values = np.asarray(values, dtype=np.float64)
-    if not np.all(np.isfinite(values)):
-        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(values))[0])
-        raise ValueError(f"{what} must be finite, got {values[bad]} at {bad}")
-    return values
 
 
 def _check_times(times: np.ndarray) -> None:

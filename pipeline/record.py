@@ -93,6 +93,7 @@ from pipeline.mesh import strip_faces, strip_vertices
 from pipeline.model import ReconstructionDocument
 from pipeline.serialize import canonical_json
 from pipeline.stereo import TrackDocument
+from pipeline.tolerances import TOL
 
 #: the MCAP header's library field; a fixed name, so that the bytes do not depend on versions
 LIBRARY = "helixlab pipeline.record"
@@ -119,8 +120,6 @@ STATIC_REPEAT_NS = NS_PER_S
 #: a model tip is interpolated between reconstructed frames at most this many (median) frame
 #: intervals apart; a wider gap is lost frames, across which there is no model to show
 MAX_GAP_INTERVALS = 1.5
-#: times closer than this are one frame's, s (a nanosecond: MCAP's resolution)
-SAME_TIME_S = 1e-9
 #: the annotations' colours (RGBA in [0, 1]) and sizes, px
 TRACKED_RGBA = (0.1, 0.9, 0.2, 1.0)
 MODEL_RGBA = (1.0, 0.2, 0.9, 1.0)
@@ -351,18 +350,18 @@ def _resample(t_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarr
     if len(t_s) == 0:
         return out
     if len(t_s) == 1:
-        out[np.abs(at_s - t_s[0]) <= SAME_TIME_S] = values[0]
+        out[np.abs(at_s - t_s[0]) <= TOL.same_time_s] = values[0]
         return out
     interval = float(np.median(np.diff(t_s)))
     after = np.clip(np.searchsorted(t_s, at_s), 1, len(t_s) - 1)
     span = t_s[after] - t_s[after - 1]
     weight = np.clip((at_s - t_s[after - 1]) / span, 0.0, 1.0)[:, None]
-    inside = (at_s >= t_s[0] - SAME_TIME_S) & (at_s <= t_s[-1] + SAME_TIME_S)
-    near = np.minimum(np.abs(at_s - t_s[after - 1]), np.abs(at_s - t_s[after])) <= SAME_TIME_S
+    inside = (at_s >= t_s[0] - TOL.same_time_s) & (at_s <= t_s[-1] + TOL.same_time_s)
+    near = np.minimum(np.abs(at_s - t_s[after - 1]), np.abs(at_s - t_s[after])) <= TOL.same_time_s
     keep = inside & ((span <= MAX_GAP_INTERVALS * interval) | near)
     mixed = (1.0 - weight) * values[after - 1] + weight * values[after]
     # at a frame itself, its own value, not a blend that float rounding made of it
-    own = np.where(np.abs(at_s - t_s[after - 1]) <= SAME_TIME_S, after - 1, after)
+    own = np.where(np.abs(at_s - t_s[after - 1]) <= TOL.same_time_s, after - 1, after)
     mixed[near] = values[own[near]]
     out[keep] = mixed[keep]
     return out

@@ -25,7 +25,8 @@ import numpy as np
 
 from pipeline.actuator import Actuator
 from pipeline.calibration import rebase_cameras
-from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera
+from pipeline.camera import CalibrationError, Camera
+from pipeline.checks import as_array
 from pipeline.kinematics import backbone
 from pipeline.model import rest_helix
 from pipeline.tolerances import TOL
@@ -94,13 +95,9 @@ class BaseFrame:
     t_mm: np.ndarray
 
     def __post_init__(self) -> None:
-        R = np.array(self.R, dtype=np.float64)
-        t = np.array(self.t_mm, dtype=np.float64)
-        if R.shape != (3, 3) or t.shape != (3,):
-            raise ValueError(f"R must have shape (3, 3) and t_mm (3,), got {R.shape} and {t.shape}")
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-            raise ValueError("R and t_mm must be finite")
-        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL or np.linalg.det(R) < 0:
+        R = np.array(as_array(self.R, (3, 3), "R"))
+        t = np.array(as_array(self.t_mm, (3,), "t_mm"))
+        if np.abs(R.T @ R - np.eye(3)).max() > TOL.rotation_atol or np.linalg.det(R) < 0:
             raise ValueError("R must be a rotation: orthonormal (RᵀR = I) with det +1")
         for name, value in (("R", R), ("t_mm", t)):
             value.setflags(write=False)
@@ -108,7 +105,7 @@ class BaseFrame:
 
     def place(self, cameras: Mapping[str, Camera]) -> dict[str, Camera]:
         """The cameras moved from their world into the base frame (the same pixels)."""
-        # R is a rotation to ROTATION_ATOL, and so is each camera's; their product could
+        # R is a rotation to TOL.rotation_atol, and so is each camera's; their product could
         # drift past it, so the cameras are turned by the rotation nearest R
         u, _, vt = np.linalg.svd(self.R)
         return rebase_cameras(cameras, u @ vt, self.t_mm)

@@ -9,6 +9,9 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Tolerances:
     # -- kinematics ------------------------------------------------------------------------
+    # stations whose steps all agree to this are evenly spaced (the phasor recurrence of the
+    # backbone applies): ``np.linspace`` steps differ by a few ulps of 1
+    even_stations_atol: float = 1e-15
     # relative Newton step at which the coil-count root of the fixed-length IK stops (the
     # convergence is quadratic: the step after it is below float resolution, and is taken)
     coil_root_rtol: float = 1e-12
@@ -28,6 +31,9 @@ class Tolerances:
     degenerate_face_mm2: float = 1e-12
 
     # -- parametric fit --------------------------------------------------------------------
+    # a run's given voltage and its fit document's are one when they agree to this, relative:
+    # both are the same metadata number, through float formatting at most
+    voltage_match_rtol: float = 1e-9
     ci_level: float = 0.95
     # voltages equal to this many decimals (1 mV) count as one in the voltage model
     voltage_decimals: int = 3
@@ -55,6 +61,9 @@ class Tolerances:
     onset_noise_floor_mm: float = 1e-6
 
     # -- vision ----------------------------------------------------------------------------
+    # how far from orthonormal (max |RᵀR − I|) and from det +1 a rotation may be: a rotation
+    # written to 7 decimals, as calibration files hold them, is one
+    rotation_atol: float = 1e-6
     # a checkerboard calibration whose RMS reprojection error (per camera or stereo) is over
     # this is refused: corners found to a tenth of a pixel calibrate well under it
     calibration_max_rms_px: float = 1.0
@@ -341,6 +350,10 @@ class Tolerances:
     # overlap a stereo rig that sees one actuator has
     common_view_grid: int = 17
     common_view_depths_mm: tuple[float, float, int] = (1.0, 1e5, 61)
+
+    # -- the record (pipeline.record) ------------------------------------------------------
+    # times closer than this are one frame's, s: a nanosecond, MCAP's resolution
+    same_time_s: float = 1e-9
 
 
 TOL = Tolerances()

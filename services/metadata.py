@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.actuator import Actuator, GeometryError
 from pipeline.calibration import cameras_from_metadata
-from pipeline.camera import ROTATION_ATOL, CalibrationError, Camera, check_distances
+from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.nesting import check_nesting
 from pipeline.rig import (
     BaseFrame,
@@ -23,6 +23,7 @@ from pipeline.rig import (
     rest_tip_mm,
     rest_tip_px,
 )
+from pipeline.tolerances import TOL
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -221,7 +222,7 @@ class BaseFrameModel(Strict):
     @model_validator(mode="after")
     def _rotation(self) -> BaseFrameModel:
         R = np.asarray(self.R, dtype=np.float64)
-        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL or np.linalg.det(R) < 0:
+        if np.abs(R.T @ R - np.eye(3)).max() > TOL.rotation_atol or np.linalg.det(R) < 0:
             raise ValueError("R must be a rotation: orthonormal (RᵀR = I) with det +1")
         return self
 

@@ -430,7 +430,11 @@ FACE = np.array([[0, 1, 2]])
         ),
         (TRIANGLE, FACE + 1, r"face indices must lie in \[0, 3\) for 3 vertices, got \[1, 3\]"),
         (TRIANGLE, FACE - 1, r"face indices must lie in \[0, 3\).*got \[-1, 1\]"),
-        (np.where(np.eye(3) == 1, np.nan, TRIANGLE), FACE, r"vertices must be finite, got nan"),
+        (
+            np.where(np.eye(3) == 1, np.nan, TRIANGLE),
+            FACE,
+            r"vertices must be finite: vertices\[0, 0\]=nan",
+        ),
     ],
 )
 def test_bad_mesh_is_refused(write, vertices, faces, match):
@@ -465,7 +469,7 @@ FRAMES = np.stack([TRIANGLE, TRIANGLE + 1.0])
         ),
         (FRAMES, [1000.0, 1000.00001], {}, r"strictly increasing \(also as float32\)"),
         (FRAMES, [-0.5, 1.0], {}, r"times_s must be >= 0.*got -0.5"),
-        (FRAMES, [0.0, np.inf], {}, r"times_s must be finite, got inf at \(1,\)"),
+        (FRAMES, [0.0, np.inf], {}, r"times_s must be finite: times_s\[1\]=inf"),
         (FRAMES * np.nan, [0.0, 1.0], {}, r"frame_vertices must be finite"),
         (
             FRAMES,
