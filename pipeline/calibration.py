@@ -146,7 +146,7 @@ class StereoCalibration:
         NaN (images not used) is written as ``None``.
         """
 
-        def finite(values: list[float]) -> list[float | None]:
+        def finite(values: list[float]) -> list[float]:
             return [v if math.isfinite(v) else None for v in values]
 
         return {
@@ -312,21 +312,7 @@ def calibrate_stereo(
         ``TOL.calibration_max_focal_uncertainty`` of itself, as it is when the board poses are
         too alike.
     """
-    try:
-        cols, rows = (operator.index(n) for n in board_inner_corners)
-    except (TypeError, ValueError):
-        raise CalibrationError(
-            f"board_inner_corners must be two whole numbers (cols, rows), got "
-            f"{board_inner_corners!r}"
-        ) from None
-    if cols < 2 or rows < 2:
-        raise CalibrationError(f"board_inner_corners must be at least 2 × 2, got {cols} × {rows}")
-    if (cols - rows) % 2 == 0:
-        raise CalibrationError(
-            f"a board of {cols} × {rows} inner corners looks the same turned half round, so the "
-            "two cameras could number its corners from opposite ends; use one whose counts "
-            f"differ in parity (e.g. {cols} × {rows + 1})"
-        )
+    cols, rows = _inner_corners(board_inner_corners)
     square = float(square_mm)
     if not (math.isfinite(square) and square > 0):
         raise CalibrationError(f"square_mm must be positive and finite, got {square_mm!r}")
@@ -345,6 +331,99 @@ def calibrate_stereo(
     if not 0 <= base_pair < n:
         raise CalibrationError(f"base_pair {base_pair} is not an image pair (0–{n - 1})")
 
+    boards = _find_boards(side_images, iso_images, (cols, rows), base_pair)
+    r, c = np.mgrid[0:rows, 0:cols]
+    board_points = np.column_stack(
+        [c.ravel() * square, r.ravel() * square, np.zeros(rows * cols)]
+    ).astype(np.float32)
+
+    intrinsics, rms, per_image = {}, {}, {}
+    for name in CAMERA_NAMES:
+        intrinsics[name], rms[name], per_image[name] = _calibrate_camera(
+            name, board_points, boards, n
+        )
+    stereo = _calibrate_pose(board_points, boards, intrinsics)
+    rms["stereo"] = float(stereo[0])
+    R_rel, T_rel, rvecs, tvecs, per_pair = stereo[5], stereo[6], stereo[9], stereo[10], stereo[11]
+    # per pair, OpenCV gives the RMS of each view; a pair's figure is the RMS of both
+    per_image["stereo"] = _per_image(np.sqrt(np.mean(np.square(per_pair), axis=1)), boards.pairs, n)
+    _check_rms(rms, per_image, max_rms_px)
+
+    k = boards.pairs.index(base_pair)
+    R_board = cv2.Rodrigues(np.asarray(rvecs[k], dtype=np.float64))[0]
+    t_board = np.asarray(tvecs[k], dtype=np.float64).ravel()
+    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+    sizes = boards.sizes
+    # both cameras with the base pair's board as their world, then moved to the base frame
+    in_board = {
+        "side": Camera(K=K1, dist=d1, R=R_board, t=t_board, image_size=sizes["side"], name="side"),
+        "iso": Camera(
+            K=K2,
+            dist=d2,
+            R=R_rel @ R_board,
+            t=R_rel @ t_board + np.asarray(T_rel, dtype=np.float64).ravel(),
+            image_size=sizes["iso"],
+            name="iso",
+        ),
+    }
+    axes = BOARD_PLANES[board_plane]
+    # X_board = axesᵀ (X_base − origin)
+    cameras = rebase_cameras(in_board, axes.T, -axes.T @ origin)
+    return StereoCalibration(
+        cameras=cameras,
+        rms_px=rms,
+        per_image_rms_px=per_image,
+        pairs_used=boards.pairs,
+        not_found=boards.not_found,
+        base_pair=base_pair,
+        inner_corners=(cols, rows),
+        square_mm=square,
+        board_plane=board_plane,
+        board_origin_mm=origin,
+    )
+
+
+def _inner_corners(board_inner_corners: tuple[int, int]) -> tuple[int, int]:
+    """``(cols, rows)`` of a board the two cameras cannot number from opposite ends."""
+    try:
+        cols, rows = (operator.index(n) for n in board_inner_corners)
+    except (TypeError, ValueError):
+        raise CalibrationError(
+            f"board_inner_corners must be two whole numbers (cols, rows), got "
+            f"{board_inner_corners!r}"
+        ) from None
+    if cols < 2 or rows < 2:
+        raise CalibrationError(f"board_inner_corners must be at least 2 × 2, got {cols} × {rows}")
+    if (cols - rows) % 2 == 0:
+        raise CalibrationError(
+            f"a board of {cols} × {rows} inner corners looks the same turned half round, so the "
+            "two cameras could number its corners from opposite ends; use one whose counts "
+            f"differ in parity (e.g. {cols} × {rows + 1})"
+        )
+    return cols, rows
+
+
+@dataclass(frozen=True)
+class _Boards:
+    """Where the board was found: per camera, its image size and each image's corners (None
+    where not found), the images it was not found in, and the pairs found in both views."""
+
+    sizes: dict[str, tuple[int, int]]
+    found: dict[str, list[np.ndarray | None]]
+    not_found: dict[str, tuple[int, ...]]
+    pairs: tuple[int, ...]
+
+
+def _find_boards(
+    side_images: Sequence[np.ndarray],
+    iso_images: Sequence[np.ndarray],
+    inner_corners: tuple[int, int],
+    base_pair: int,
+) -> _Boards:
+    """The board's corners in every image; enough pairs found in both views, the base pair
+    among them, or CalibrationError naming the images it was not found in."""
+    cols, rows = inner_corners
+    n = len(side_images)
     greys = {
         "side": [_grey(image, f"side_images[{i}]") for i, image in enumerate(side_images)],
         "iso": [_grey(image, f"iso_images[{i}]") for i, image in enumerate(iso_images)],
@@ -373,62 +452,67 @@ def calibrate_stereo(
             f"{board} was not found in both views of image pair {base_pair}, which defines the "
             f"base frame: {missing}"
         )
+    return _Boards(sizes, found, not_found, pairs)
 
-    r, c = np.mgrid[0:rows, 0:cols]
-    board_points = np.column_stack(
-        [c.ravel() * square, r.ravel() * square, np.zeros(rows * cols)]
-    ).astype(np.float32)
 
-    intrinsics = {}
-    rms = {}
-    per_image = {}
-    for name in CAMERA_NAMES:
-        used = [i for i, corners in enumerate(found[name]) if corners is not None]
-        image_points = [found[name][i].astype(np.float32) for i in used]
-        # OpenCV's default engine sums the views in parallel, in an order that changes the
-        # last bits from run to run; the Bouguet engine gives the same bytes every time, which
-        # a cached, digested stage needs
-        try:
-            result = cv2.calibrateCameraExtended(
-                [board_points] * len(used),
-                image_points,
-                sizes[name],
-                None,
-                None,
-                flags=cv2.CALIB_DISABLE_SCHUR_COMPLEMENT,
-            )
-        except cv2.error as error:
-            raise CalibrationError(
-                f"the {name} camera cannot be calibrated from {name}_images[{_indices(used)}] "
-                f"(board poses too alike?): {error.err}"
-            ) from None
-        error, K, dist, spread = result[0], result[1], result[2], result[5].ravel()
-        # views of the board too alike fit any focal length about as well: a small RMS with
-        # an uncertain focal length is no calibration
-        uncertainty = max(spread[0] / K[0, 0], spread[1] / K[1, 1])
-        if uncertainty > TOL.calibration_max_focal_uncertainty:
-            raise CalibrationError(
-                f"the {name} camera's focal length is uncertain to ±{100 * uncertainty:.2g} % "
-                f"(fx = {K[0, 0]:.0f} ± {spread[0]:.2g} px), more than "
-                f"±{100 * TOL.calibration_max_focal_uncertainty:g} %: the board poses in "
-                f"{name}_images[{_indices(used)}] are too alike; tilt the board more between "
-                "images"
-            )
-        intrinsics[name] = (K, dist.ravel()[:5])
-        rms[name] = float(error)
-        per_image[name] = _per_image(result[7], used, n)
-
-    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+def _calibrate_camera(
+    name: str, board_points: np.ndarray, boards: _Boards, n: int
+) -> tuple[tuple[np.ndarray, np.ndarray], float, list[float]]:
+    """One camera's intrinsics ``(K, dist (5,))``, RMS px and per-image RMS, from every image
+    it found the board in; CalibrationError when its focal length is uncertain."""
+    used = [i for i, corners in enumerate(boards.found[name]) if corners is not None]
+    image_points = [boards.found[name][i].astype(np.float32) for i in used]
+    # OpenCV's default engine sums the views in parallel, in an order that changes the
+    # last bits from run to run; the Bouguet engine gives the same bytes every time, which
+    # a cached, digested stage needs
     try:
-        stereo = cv2.stereoCalibrateExtended(
+        result = cv2.calibrateCameraExtended(
+            [board_points] * len(used),
+            image_points,
+            boards.sizes[name],
+            None,
+            None,
+            flags=cv2.CALIB_DISABLE_SCHUR_COMPLEMENT,
+        )
+    except cv2.error as error:
+        raise CalibrationError(
+            f"the {name} camera cannot be calibrated from {name}_images[{_indices(used)}] "
+            f"(board poses too alike?): {error.err}"
+        ) from None
+    error, K, dist, spread = result[0], result[1], result[2], result[5].ravel()
+    # views of the board too alike fit any focal length about as well: a small RMS with
+    # an uncertain focal length is no calibration
+    uncertainty = max(spread[0] / K[0, 0], spread[1] / K[1, 1])
+    if uncertainty > TOL.calibration_max_focal_uncertainty:
+        raise CalibrationError(
+            f"the {name} camera's focal length is uncertain to ±{100 * uncertainty:.2g} % "
+            f"(fx = {K[0, 0]:.0f} ± {spread[0]:.2g} px), more than "
+            f"±{100 * TOL.calibration_max_focal_uncertainty:g} %: the board poses in "
+            f"{name}_images[{_indices(used)}] are too alike; tilt the board more between "
+            "images"
+        )
+    return (K, dist.ravel()[:5]), float(error), _per_image(result[7], used, n)
+
+
+def _calibrate_pose(
+    board_points: np.ndarray,
+    boards: _Boards,
+    intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
+) -> tuple:
+    """``cv2.stereoCalibrateExtended``'s result: the iso camera's pose relative to the side
+    camera's, with the intrinsics fixed, over the pairs found in both views."""
+    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+    pairs = boards.pairs
+    try:
+        return cv2.stereoCalibrateExtended(
             [board_points] * len(pairs),
-            [found["side"][i].astype(np.float32) for i in pairs],
-            [found["iso"][i].astype(np.float32) for i in pairs],
+            [boards.found["side"][i].astype(np.float32) for i in pairs],
+            [boards.found["iso"][i].astype(np.float32) for i in pairs],
             K1,
             d1,
             K2,
             d2,
-            sizes["side"],
+            boards.sizes["side"],
             None,
             None,
             flags=cv2.CALIB_FIX_INTRINSIC,
@@ -437,11 +521,11 @@ def calibrate_stereo(
         raise CalibrationError(
             f"the stereo pose cannot be fitted to image pairs {_indices(pairs)}: {error.err}"
         ) from None
-    rms["stereo"] = float(stereo[0])
-    R_rel, T_rel, rvecs, tvecs, per_pair = stereo[5], stereo[6], stereo[9], stereo[10], stereo[11]
-    # per pair, OpenCV gives the RMS of each view; a pair's figure is the RMS of both
-    per_image["stereo"] = _per_image(np.sqrt(np.mean(np.square(per_pair), axis=1)), pairs, n)
 
+
+def _check_rms(rms: dict[str, float], per_image: dict[str, list[float]], max_rms_px: float) -> None:
+    """CalibrationError when a camera's or the stereo fit's RMS is over ``max_rms_px``,
+    naming the worst image."""
     for name in (*CAMERA_NAMES, "stereo"):
         if rms[name] > max_rms_px:
             errors = np.array(per_image[name])
@@ -452,37 +536,6 @@ def calibrate_stereo(
                 f"{what}'s RMS reprojection error {rms[name]:.3g} px is over {max_rms_px:g} px "
                 f"(worst: {image}, {errors[worst]:.3g} px)"
             )
-
-    k = pairs.index(base_pair)
-    R_board = cv2.Rodrigues(np.asarray(rvecs[k], dtype=np.float64))[0]
-    t_board = np.asarray(tvecs[k], dtype=np.float64).ravel()
-    # both cameras with the base pair's board as their world, then moved to the base frame
-    in_board = {
-        "side": Camera(K=K1, dist=d1, R=R_board, t=t_board, image_size=sizes["side"], name="side"),
-        "iso": Camera(
-            K=K2,
-            dist=d2,
-            R=R_rel @ R_board,
-            t=R_rel @ t_board + np.asarray(T_rel, dtype=np.float64).ravel(),
-            image_size=sizes["iso"],
-            name="iso",
-        ),
-    }
-    axes = BOARD_PLANES[board_plane]
-    # X_board = axesᵀ (X_base − origin)
-    cameras = rebase_cameras(in_board, axes.T, -axes.T @ origin)
-    return StereoCalibration(
-        cameras=cameras,
-        rms_px=rms,
-        per_image_rms_px=per_image,
-        pairs_used=pairs,
-        not_found=not_found,
-        base_pair=base_pair,
-        inner_corners=(cols, rows),
-        square_mm=square,
-        board_plane=board_plane,
-        board_origin_mm=origin,
-    )
 
 
 # -- anipose ------------------------------------------------------------------------------
