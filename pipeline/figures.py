@@ -715,15 +715,37 @@ def _draw_comparison(
     footnote: Sequence[str],
     groups: Mapping[tuple[float, float], GroupInterval],
 ) -> None:
-    # the footnote's lines, wrapped to the figure's width, take room from the plots below the
-    # x axis' label
-    width_pt, height_pt = _size_pt(figure)
-    columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
-    lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
-    note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
     styles = _voltage_styles(runs)
-    # the key, under the title and over the plots, where it hides no data: the diameters'
-    # colours, then the voltages' line styles and markers (in grey: they mean no diameter)
+    grid = _comparison_frame(figure, _comparison_key(runs, styles), footnote, len(runs))
+    top = grid[0, :].subgridspec(1, 2, wspace=0.3, width_ratios=(1.5, 1.0))
+    trend = figure.add_subplot(top[0, 0])
+    response = figure.add_subplot(top[0, 1])
+    views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
+    for k, (diameter, diameter_runs) in enumerate(runs):
+        colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
+        _draw_diameter_runs(trend, views[k], diameter, diameter_runs, colour, styles)
+        _draw_voltage_response(response, diameter, groups, colour, styles)
+    trend.set_xlabel("time since onset τ (s)")
+    trend.set_ylabel("tip displacement |Δp| (mm)")
+    measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
+    trend.set_title("Fitted per run" + (", measured as dots" if measured else ""))
+    response.set_xlabel("voltage (V)")
+    response.set_ylabel("final |Δp| (mm)")
+    response.set_title("Mean, 95 % CI")
+    if groups:
+        volts = sorted({v for _, v in groups})
+        pad = 0.15 * (volts[-1] - volts[0]) if len(volts) > 1 else 0.25
+        # room on the right for the last voltage's n
+        response.set_xlim(volts[0] - pad, volts[-1] + (3 if _single(figure) else 2) * pad)
+    _one_scale(figure, views, runs)
+    _title(figure, "Runs across diameters (rest shapes in black)")
+
+
+def _comparison_key(
+    runs: list[tuple[float, Sequence[ComparisonRun]]], styles: Mapping[Any, int]
+) -> list[Line2D]:
+    """The key: the diameters' colours, then the voltages' line styles and markers (in grey:
+    they mean no diameter)."""
     keys = [
         Line2D([], [], color=DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)], label=f"{d:g} mm")
         for k, (d, _) in enumerate(runs)
@@ -741,12 +763,26 @@ def _draw_comparison(
         for v, i in sorted(styles.items(), key=lambda item: item[1])
         if v is not None or any(r.voltage_v is None for _, rs in runs for r in rs)
     ]
+    return keys
+
+
+def _comparison_frame(
+    figure: Figure, keys: list[Line2D], footnote: Sequence[str], diameters: int
+) -> GridSpec:
+    """The plots' grid with the key under the title and over the plots, where it hides no
+    data, and the footnote at the bottom."""
+    # the footnote's lines, wrapped to the figure's width, take room from the plots below the
+    # x axis' label
+    width_pt, height_pt = _size_pt(figure)
+    columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
+    lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
+    note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
     per_row = 4 if _single(figure) else 8
     key_rows = math.ceil(len(keys) / per_row)
     grid = _grid(
         figure,
         2,
-        len(runs),
+        diameters,
         margins_pt=(40, 8, 36 + 13 * key_rows, 28 + note_pt),
         gaps_pt=(34 if _single(figure) else 44, 44),
         height_ratios=(1.2, 1.0),
@@ -770,85 +806,93 @@ def _draw_comparison(
             color=NEUTRAL_COLOUR,
             verticalalignment="bottom",
         )
-    top = grid[0, :].subgridspec(1, 2, wspace=0.3, width_ratios=(1.5, 1.0))
-    trend = figure.add_subplot(top[0, 0])
-    response = figure.add_subplot(top[0, 1])
-    views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
-    for k, (diameter, diameter_runs) in enumerate(runs):
-        colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
-        for run in diameter_runs:
-            style = VOLTAGE_LINESTYLES[styles[run.voltage_v] % len(VOLTAGE_LINESTYLES)]
-            trend.plot(run.tau_s, run.displacement_mm, color=colour, linestyle=style, linewidth=1.0)
-            keep = _thin(len(run.measured_tau_s))
-            trend.plot(
-                run.measured_tau_s[keep],
-                run.measured_displacement_mm[keep],
-                linestyle="none",
-                marker=".",
-                markersize=2,
-                color=colour,
-                alpha=0.5,
-                label="_nolegend_",
-            )
-            views[k].plot(
-                run.final_backbone_mm[:, 0],
-                run.final_backbone_mm[:, 2],
-                color=colour,
-                linestyle=style,
-                linewidth=1.0,
-            )
-        rest = diameter_runs[0].rest_backbone_mm
-        views[k].plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=0.7)
-        views[k].set_title(f"{diameter:g} mm")
-        views[k].set_xlabel("x (mm)")
-        views[k].set_ylabel("z (mm)")
-        # the voltage response: each group's mean final displacement with its 95 % interval
-        mine = sorted((v, g) for (d, v), g in groups.items() if d == diameter)
-        if mine:
-            response.plot(
-                [v for v, _ in mine],
-                [g.mean for _, g in mine],
-                color=colour,
-                linewidth=0.8,
-                label=f"{diameter:g} mm",
-            )
-        for v, g in mine:
-            marker = VOLTAGE_MARKERS[styles.get(v, len(styles)) % len(VOLTAGE_MARKERS)]
-            low, high = g.ci95 if g.ci95 is not None else (g.mean, g.mean)
-            response.errorbar(
-                [v],
-                [g.mean],
-                yerr=[[g.mean - low], [high - g.mean]],
-                color=colour,
-                marker=marker,
-                markersize=4,
-                capsize=2.5,
-                linewidth=0.8,
-            )
-            response.annotate(
-                f"n={g.runs}",
-                (v, g.mean),
-                xytext=(4, -3),
-                textcoords="offset points",
-                fontsize=MIN_FONT_PT,
-                color=colour,
-                verticalalignment="top",
-            )
-    trend.set_xlabel("time since onset τ (s)")
-    trend.set_ylabel("tip displacement |Δp| (mm)")
-    measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
-    trend.set_title("Fitted per run" + (", measured as dots" if measured else ""))
-    response.set_xlabel("voltage (V)")
-    response.set_ylabel("final |Δp| (mm)")
-    response.set_title("Mean, 95 % CI")
-    if groups:
-        volts = sorted({v for _, v in groups})
-        pad = 0.15 * (volts[-1] - volts[0]) if len(volts) > 1 else 0.25
-        # room on the right for the last voltage's n
-        response.set_xlim(volts[0] - pad, volts[-1] + (3 if _single(figure) else 2) * pad)
+    return grid
 
-    # one scale for every diameter's view, so that their sizes compare: limits that span
-    # every shape, widened to the boxes' proportions so that x and z are at equal scale
+
+def _draw_diameter_runs(
+    trend: Axes,
+    view: Axes,
+    diameter: float,
+    diameter_runs: Sequence[ComparisonRun],
+    colour: str,
+    styles: Mapping[Any, int],
+) -> None:
+    """One diameter's runs: fitted and measured displacements on the trend, final shapes
+    over the rest shape in its view."""
+    for run in diameter_runs:
+        style = VOLTAGE_LINESTYLES[styles[run.voltage_v] % len(VOLTAGE_LINESTYLES)]
+        trend.plot(run.tau_s, run.displacement_mm, color=colour, linestyle=style, linewidth=1.0)
+        keep = _thin(len(run.measured_tau_s))
+        trend.plot(
+            run.measured_tau_s[keep],
+            run.measured_displacement_mm[keep],
+            linestyle="none",
+            marker=".",
+            markersize=2,
+            color=colour,
+            alpha=0.5,
+            label="_nolegend_",
+        )
+        view.plot(
+            run.final_backbone_mm[:, 0],
+            run.final_backbone_mm[:, 2],
+            color=colour,
+            linestyle=style,
+            linewidth=1.0,
+        )
+    rest = diameter_runs[0].rest_backbone_mm
+    view.plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=0.7)
+    view.set_title(f"{diameter:g} mm")
+    view.set_xlabel("x (mm)")
+    view.set_ylabel("z (mm)")
+
+
+def _draw_voltage_response(
+    response: Axes,
+    diameter: float,
+    groups: Mapping[tuple[float, float], GroupInterval],
+    colour: str,
+    styles: Mapping[Any, int],
+) -> None:
+    """The voltage response: each group's mean final displacement with its 95 % interval."""
+    mine = sorted((v, g) for (d, v), g in groups.items() if d == diameter)
+    if mine:
+        response.plot(
+            [v for v, _ in mine],
+            [g.mean for _, g in mine],
+            color=colour,
+            linewidth=0.8,
+            label=f"{diameter:g} mm",
+        )
+    for v, g in mine:
+        marker = VOLTAGE_MARKERS[styles.get(v, len(styles)) % len(VOLTAGE_MARKERS)]
+        low, high = g.ci95 if g.ci95 is not None else (g.mean, g.mean)
+        response.errorbar(
+            [v],
+            [g.mean],
+            yerr=[[g.mean - low], [high - g.mean]],
+            color=colour,
+            marker=marker,
+            markersize=4,
+            capsize=2.5,
+            linewidth=0.8,
+        )
+        response.annotate(
+            f"n={g.runs}",
+            (v, g.mean),
+            xytext=(4, -3),
+            textcoords="offset points",
+            fontsize=MIN_FONT_PT,
+            color=colour,
+            verticalalignment="top",
+        )
+
+
+def _one_scale(
+    figure: Figure, views: list[Axes], runs: list[tuple[float, Sequence[ComparisonRun]]]
+) -> None:
+    """One scale for every diameter's view, so that their sizes compare: limits that span
+    every shape, widened to the boxes' proportions so that x and z are at equal scale."""
     points = np.concatenate(
         [np.concatenate([r.final_backbone_mm, r.rest_backbone_mm]) for _, rs in runs for r in rs]
     )
@@ -860,7 +904,6 @@ def _draw_comparison(
         axes.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
         axes.set_ylim(centre[1] - span[1] / 2, centre[1] + span[1] / 2)
         axes.set_aspect("equal", adjustable="box")
-    _title(figure, "Runs across diameters (rest shapes in black)")
 
 
 class GroupInterval(NamedTuple):
