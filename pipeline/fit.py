@@ -29,7 +29,7 @@ import math
 import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy import optimize, stats
@@ -401,27 +401,13 @@ def fit_trajectory(
     w = 1/√(1 + (r/f)²) the soft-L1 weights and s² = Σwr²/(n − P).
     """
     t, p = check_track(t_s, tip_mm)
-    degree = operator.index(degree)
-    if degree < 1:
-        raise ValueError(f"degree must be at least 1, got {degree}")
-    if onset_s is not None and not math.isfinite(onset_s):
-        raise ValueError(f"onset_s must be finite, got {onset_s}")
-    if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
-        raise ValueError(f"window_s must be positive and finite, got {window_s}")
-    if voltage_v is not None and not math.isfinite(voltage_v):
-        raise ValueError(f"voltage_v must be finite, got {voltage_v}")
-
+    degree = _check_fit_arguments(degree, onset_s, window_s, voltage_v)
     onset_detected = onset_s is None
-    if onset_s is None:
-        try:
-            onset_s = detect_onset(t, p)
-        except OnsetNotFoundError as error:
-            return FailedFit(f"no onset: {error}")
-    onset = float(onset_s)
+    found = _onset_and_window(t, p, onset_s, window_s)
+    if isinstance(found, FailedFit):
+        return found
+    onset, window = found
     tau = t - onset
-    window = float(window_s) if window_s is not None else float(tau[-1])
-    if window <= 0:
-        return FailedFit(f"the onset {onset:g} s is at or after the last sample {t[-1]:g} s")
 
     before = tau <= 0
     rest = np.median(p[before], axis=0) if before.any() else p[0].copy()
@@ -429,31 +415,12 @@ def fit_trajectory(
     inside = (tau >= 0) & (tau <= window)
     tau, y = tau[inside], p[inside] - rest
     powers = np.arange(1 if anchored else 0, degree + 1)
-    n, n_coef = len(tau), len(powers)
     kind = f"an anchored degree-{degree}" if anchored else f"a degree-{degree}"
-    if n < n_coef + 1:
-        return FailedFit(
-            f"{n} samples in the window [0, {window:g}] s, {kind} fit needs at least {n_coef + 1}"
-        )
-    basis = (tau / window)[:, None] ** powers
-    u_svd, singular, vt = np.linalg.svd(basis, full_matrices=False)
-    if singular[-1] < TOL.fit_rcond * singular[0]:
-        return FailedFit(
-            f"{kind} basis is rank-deficient on the {n} samples in the window "
-            f"[0, {window:g}] s: condition number {singular[0] / singular[-1]:.3g} "
-            f"exceeds {1 / TOL.fit_rcond:.3g}"
-        )
-    fitted = vt.T @ ((u_svd.T @ y) / singular[:, None])
-    residuals = y - basis @ fitted
-    dof = n - n_coef
-    if robust:
-        axes = [_soft_l1(basis, y[:, a], fitted[:, a]) for a in range(3)]
-        fitted = np.stack([c for c, _, _ in axes], axis=1)
-        residuals = np.stack([r for _, r, _ in axes], axis=1)
-        variance = np.stack([v for _, _, v in axes], axis=1)
-    else:
-        inverse_gram_diag = np.sum((vt.T / singular) ** 2, axis=1)
-        variance = inverse_gram_diag[:, None] * (np.sum(residuals**2, axis=0) / dof)
+    basis = _basis(tau, window, powers, kind)
+    if isinstance(basis, FailedFit):
+        return basis
+    fitted, residuals, variance = _least_squares(basis, y, robust)
+    dof = len(tau) - len(powers)
     half = stats.t.ppf(0.5 + TOL.ci_level / 2, dof) * np.sqrt(variance)
 
     coefficients = np.zeros((3, degree + 1))
@@ -461,15 +428,7 @@ def fit_trajectory(
     ci = np.zeros((3, degree + 1, 2))
     ci[:, powers, 0] = (fitted - half).T
     ci[:, powers, 1] = (fitted + half).T
-
-    rmse = np.sqrt(np.mean(residuals**2, axis=0))
-    spread = np.sqrt(np.mean((y - y.mean(axis=0)) ** 2, axis=0))
-    flat = spread < TOL.flat_axis_mm
-    r2 = np.where(
-        flat,
-        (rmse < TOL.flat_axis_mm).astype(float),
-        1.0 - (rmse / np.where(flat, 1.0, spread)) ** 2,
-    )
+    rmse, r2 = _goodness(y, residuals)
 
     return TrajectoryFit(
         degree=degree,
@@ -487,6 +446,100 @@ def fit_trajectory(
         tau_s=_readonly(tau),
         residuals_mm=_readonly(residuals),
     )
+
+
+def _check_fit_arguments(
+    degree: int, onset_s: float | None, window_s: float | None, voltage_v: float | None
+) -> int:
+    """The degree as an int; ValueError for a degree below 1, a non-finite onset or voltage,
+    a window that is not positive."""
+    degree = operator.index(degree)
+    if degree < 1:
+        raise ValueError(f"degree must be at least 1, got {degree}")
+    if onset_s is not None and not math.isfinite(onset_s):
+        raise ValueError(f"onset_s must be finite, got {onset_s}")
+    if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window_s must be positive and finite, got {window_s}")
+    if voltage_v is not None and not math.isfinite(voltage_v):
+        raise ValueError(f"voltage_v must be finite, got {voltage_v}")
+    return degree
+
+
+def _onset_and_window(
+    t: np.ndarray, p: np.ndarray, onset_s: float | None, window_s: float | None
+) -> tuple[float, float] | FailedFit:
+    """The onset (given, or :func:`detect_onset` of the motion) and the window T, s: by
+    default up to the last sample."""
+    if onset_s is None:
+        try:
+            onset_s = detect_onset(t, p)
+        except OnsetNotFoundError as error:
+            return FailedFit(f"no onset: {error}")
+    onset = float(onset_s)
+    window = float(window_s) if window_s is not None else float(t[-1] - onset)
+    if window <= 0:
+        return FailedFit(f"the onset {onset:g} s is at or after the last sample {t[-1]:g} s")
+    return onset, window
+
+
+def _basis(tau: np.ndarray, window: float, powers: np.ndarray, kind: str) -> _SvdBasis | FailedFit:
+    """The basis (τ/T)^k of the window's samples with its SVD; a FailedFit when too few
+    samples leave no degree of freedom or the basis is rank-deficient on them."""
+    n, n_coef = len(tau), len(powers)
+    if n < n_coef + 1:
+        return FailedFit(
+            f"{n} samples in the window [0, {window:g}] s, {kind} fit needs at least {n_coef + 1}"
+        )
+    basis = (tau / window)[:, None] ** powers
+    u_svd, singular, vt = np.linalg.svd(basis, full_matrices=False)
+    if singular[-1] < TOL.fit_rcond * singular[0]:
+        return FailedFit(
+            f"{kind} basis is rank-deficient on the {n} samples in the window "
+            f"[0, {window:g}] s: condition number {singular[0] / singular[-1]:.3g} "
+            f"exceeds {1 / TOL.fit_rcond:.3g}"
+        )
+    return _SvdBasis(basis, u_svd, singular, vt)
+
+
+class _SvdBasis(NamedTuple):
+    basis: np.ndarray
+    u: np.ndarray
+    singular: np.ndarray
+    vt: np.ndarray
+
+
+def _least_squares(
+    svd: _SvdBasis, y: np.ndarray, robust: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients ``(P, 3)``, residuals ``(n, 3)`` and the coefficients' variances
+    ``(P, 3)``: ordinary least squares, or soft-L1 from it (Notes of :func:`fit_trajectory`)."""
+    basis, u_svd, singular, vt = svd
+    fitted = vt.T @ ((u_svd.T @ y) / singular[:, None])
+    residuals = y - basis @ fitted
+    if robust:
+        axes = [_soft_l1(basis, y[:, a], fitted[:, a]) for a in range(3)]
+        fitted = np.stack([c for c, _, _ in axes], axis=1)
+        residuals = np.stack([r for _, r, _ in axes], axis=1)
+        variance = np.stack([v for _, _, v in axes], axis=1)
+    else:
+        dof = len(y) - basis.shape[1]
+        inverse_gram_diag = np.sum((vt.T / singular) ** 2, axis=1)
+        variance = inverse_gram_diag[:, None] * (np.sum(residuals**2, axis=0) / dof)
+    return fitted, residuals, variance
+
+
+def _goodness(y: np.ndarray, residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis RMSE, mm, and R²; a flat axis's R² is 1 when the fit matches it as closely,
+    else 0 (``TOL.flat_axis_mm``)."""
+    rmse = np.sqrt(np.mean(residuals**2, axis=0))
+    spread = np.sqrt(np.mean((y - y.mean(axis=0)) ** 2, axis=0))
+    flat = spread < TOL.flat_axis_mm
+    r2 = np.where(
+        flat,
+        (rmse < TOL.flat_axis_mm).astype(float),
+        1.0 - (rmse / np.where(flat, 1.0, spread)) ** 2,
+    )
+    return rmse, r2
 
 
 # -- the onset ------------------------------------------------------------------------------
