@@ -245,7 +245,30 @@ def base_frame_from_points(
         raise ValueError(f"rest_tip must be three finite numbers, mm; got {rest}")
     rest_distance = float(np.hypot(rest[0], rest[1]))
     names = ("clamp", "tip", "plane") if up == "plane" else ("clamp", "tip")
-    clicks = _clicks(cameras, points, names, where)
+    found = _triangulate_clicks(cameras, _clicks(cameras, points, names, where), names, where)
+    clamp, tip = found[0], found[1]
+    span = tip - clamp
+    distance = _check_span(span, rest_distance, where)
+    toward = span / distance
+    image_up = -cameras["side"].R[1]
+    if up == "side":
+        z = _up_from_side(toward, image_up, where)
+    else:
+        z = _up_from_plane(span, found[2] - clamp, distance, image_up, where)
+    z = z / np.linalg.norm(z)
+    across = np.cross(z, toward)
+    # the tip rests at azimuth φ in the base frame: toward = cos φ·x + sin φ·y
+    phi = math.atan2(rest[1], rest[0])
+    x = math.cos(phi) * toward - math.sin(phi) * across
+    y = np.cross(z, x)
+    return BaseFrame(R=np.column_stack([x, y, z]), t_mm=clamp)
+
+
+def _triangulate_clicks(
+    cameras: Mapping[str, Camera], clicks: Mapping[str, np.ndarray], names, where: str
+) -> np.ndarray:
+    """The clicked points ``(len(names), 3)`` mm in the cameras' world; ValueError naming a
+    point whose rays meet behind a camera or miss each other."""
     found = triangulate(cameras["side"], cameras["iso"], clicks["side"], clicks["iso"])
     for i, name in enumerate(names):
         both = f"{where}.side.{name} and {where}.iso.{name}"
@@ -261,8 +284,12 @@ def base_frame_from_points(
                 f"{error[0]:.3g} px (side) and {error[1]:.3g} px (iso) from them, more than "
                 f"{TOL.base_points_max_reprojection_px:g} px"
             )
-    clamp, tip = found.tip_mm[0], found.tip_mm[1]
-    span = tip - clamp
+    return found.tip_mm
+
+
+def _check_span(span: np.ndarray, rest_distance: float, where: str) -> float:
+    """The clamp–tip distance, mm, when it is the actuator's rest distance, within
+    ``TOL.base_points_max_radius_error``, and not zero."""
     distance = float(np.linalg.norm(span))
     pair = f"{where}: the clamp and the tip"
     if distance <= TOL.base_points_min_span * rest_distance:
@@ -277,46 +304,46 @@ def base_frame_from_points(
             f"{100 * TOL.base_points_max_radius_error:g} % off): other points clicked, or "
             "cameras calibrated in another unit than mm?"
         )
-    toward = span / distance
-    image_up = -cameras["side"].R[1]
-    min_sine = math.sin(TOL.base_points_min_up_angle_rad)
-    limit = f"{math.degrees(TOL.base_points_min_up_angle_rad):g}°"
-    if up == "side":
-        along = float(toward @ image_up)
-        if math.sqrt(max(0.0, 1.0 - along**2)) < min_sine:
-            angle = math.degrees(math.acos(min(1.0, abs(along))))
-            raise ValueError(
-                f"{pair} lie along the side camera's image-up ({angle:.3g}° from it, less "
-                f"than {limit}): the spiral's plane cannot be told from it; click a plane "
-                "point and give up = plane"
-            )
-        z = image_up - along * toward
-    else:
-        normal = np.cross(span, found.tip_mm[2] - clamp)
-        offset = float(np.linalg.norm(normal)) / distance
-        if offset < TOL.base_points_min_plane_offset * distance:
-            raise ValueError(
-                f"{where}.side.plane and {where}.iso.plane: the plane point is {offset:.3g} mm "
-                f"from the line through the clamp and the tip, less than "
-                f"{100 * TOL.base_points_min_plane_offset:g} % of their distance: click a "
-                "point of the spiral away from that line"
-            )
-        z = normal
-        along = float(z @ image_up) / float(np.linalg.norm(z))
-        if abs(along) < min_sine:
-            raise ValueError(
-                f"{where}.side.plane and {where}.iso.plane: the plane of the clamp, the tip "
-                f"and the plane point contains the side camera's image-up (its normal is "
-                f"within {limit} of perpendicular to it), so which side is up cannot be told"
-            )
-        z = z if along > 0 else -z
-    z = z / np.linalg.norm(z)
-    across = np.cross(z, toward)
-    # the tip rests at azimuth φ in the base frame: toward = cos φ·x + sin φ·y
-    phi = math.atan2(rest[1], rest[0])
-    x = math.cos(phi) * toward - math.sin(phi) * across
-    y = np.cross(z, x)
-    return BaseFrame(R=np.column_stack([x, y, z]), t_mm=clamp)
+    return distance
+
+
+def _up_from_side(toward: np.ndarray, image_up: np.ndarray, where: str) -> np.ndarray:
+    """z (not normalised): the side camera's image-up made orthogonal to the clamp–tip
+    direction ``toward``."""
+    along = float(toward @ image_up)
+    if math.sqrt(max(0.0, 1.0 - along**2)) < math.sin(TOL.base_points_min_up_angle_rad):
+        angle = math.degrees(math.acos(min(1.0, abs(along))))
+        raise ValueError(
+            f"{where}: the clamp and the tip lie along the side camera's image-up ({angle:.3g}° "
+            f"from it, less than {math.degrees(TOL.base_points_min_up_angle_rad):g}°): the "
+            "spiral's plane cannot be told from it; click a plane point and give up = plane"
+        )
+    return image_up - along * toward
+
+
+def _up_from_plane(
+    span: np.ndarray, to_plane: np.ndarray, distance: float, image_up: np.ndarray, where: str
+) -> np.ndarray:
+    """z (not normalised): the normal of the plane of the clamp, the tip (``span`` from the
+    clamp) and the plane point (``to_plane`` from it), turned to agree with the image-up."""
+    normal = np.cross(span, to_plane)
+    offset = float(np.linalg.norm(normal)) / distance
+    if offset < TOL.base_points_min_plane_offset * distance:
+        raise ValueError(
+            f"{where}.side.plane and {where}.iso.plane: the plane point is {offset:.3g} mm "
+            f"from the line through the clamp and the tip, less than "
+            f"{100 * TOL.base_points_min_plane_offset:g} % of their distance: click a "
+            "point of the spiral away from that line"
+        )
+    along = float(normal @ image_up) / float(np.linalg.norm(normal))
+    if abs(along) < math.sin(TOL.base_points_min_up_angle_rad):
+        raise ValueError(
+            f"{where}.side.plane and {where}.iso.plane: the plane of the clamp, the tip "
+            f"and the plane point contains the side camera's image-up (its normal is "
+            f"within {math.degrees(TOL.base_points_min_up_angle_rad):g}° of perpendicular to "
+            "it), so which side is up cannot be told"
+        )
+    return normal if along > 0 else -normal
 
 
 def rest_scale_px_per_mm(actuator: Actuator, cameras: Mapping[str, Camera]) -> dict[str, float]:
