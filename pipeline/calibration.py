@@ -313,15 +313,7 @@ def calibrate_stereo(
         too alike.
     """
     cols, rows = _inner_corners(board_inner_corners)
-    square = float(square_mm)
-    if not (math.isfinite(square) and square > 0):
-        raise CalibrationError(f"square_mm must be positive and finite, got {square_mm!r}")
-    if board_plane not in BOARD_PLANES:
-        raise CalibrationError(f"board_plane must be 'xz' or 'xy', got {board_plane!r}")
-    origin = np.array(board_origin_mm, dtype=np.float64)
-    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-        raise CalibrationError(f"board_origin_mm must be three finite numbers, got {origin}")
-    origin.setflags(write=False)
+    square, origin = _board_placement(square_mm, board_plane, board_origin_mm)
     n = len(side_images)
     if len(iso_images) != n:
         raise CalibrationError(
@@ -401,6 +393,23 @@ def _inner_corners(board_inner_corners: tuple[int, int]) -> tuple[int, int]:
             f"differ in parity (e.g. {cols} × {rows + 1})"
         )
     return cols, rows
+
+
+def _board_placement(
+    square_mm: float, board_plane: str, board_origin_mm: Sequence[float]
+) -> tuple[float, np.ndarray]:
+    """The square's side, mm, and the board's origin in the base frame ``(3,)`` mm (read
+    only), with the board's plane checked."""
+    square = float(square_mm)
+    if not (math.isfinite(square) and square > 0):
+        raise CalibrationError(f"square_mm must be positive and finite, got {square_mm!r}")
+    if board_plane not in BOARD_PLANES:
+        raise CalibrationError(f"board_plane must be 'xz' or 'xy', got {board_plane!r}")
+    origin = np.array(board_origin_mm, dtype=np.float64)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        raise CalibrationError(f"board_origin_mm must be three finite numbers, got {origin}")
+    origin.setflags(write=False)
+    return square, origin
 
 
 @dataclass(frozen=True)
