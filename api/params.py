@@ -9,9 +9,9 @@ from fastapi import Path, Query, Request
 from fastapi.responses import Response
 from pydantic import Field
 
+# the prefix's one home is api.schemas (its links carry it); the routes take it from here
+from api.schemas import V1 as V1
 from services.experiments import MAX_PAGE
-
-V1 = "/api/v1"
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 ExperimentId = Annotated[str, Path(description="the experiment's id (from POST /experiments)")]

@@ -38,14 +38,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pipeline.camera import CalibrationError, Camera
+from pipeline.camera import CAMERA_NAMES, CalibrationError, Camera, CameraPair
+from pipeline.checks import as_array
 from pipeline.lazy import lazy
 from pipeline.nesting import check_nesting
 from pipeline.tolerances import TOL
 
 cv2 = lazy("cv2")
-
-CAMERA_NAMES = ("side", "iso")
 
 #: base-frame axes of the board's x, y, z (columns): X_base = BOARD_PLANES[plane] · X_board
 BOARD_PLANES = {
@@ -57,57 +56,9 @@ BOARD_PLANES = {
 ANIPOSE_FIELDS = ("size", "matrix", "distortions", "rotation", "translation")
 
 
-def cameras_from_metadata(cameras: Mapping[str, Any]) -> dict[str, Camera]:
-    """The two cameras of the ``cameras`` object (docs/rig-and-metadata.md).
-
-    Parameters
-    ----------
-    cameras : mapping
-        ``{"side": {...}, "iso": {...}}``, each with ``K`` (3, 3), ``dist`` (5,), ``R`` (3, 3),
-        ``t`` (3,) mm and ``image_size`` [w, h] px; ``offset_s`` (s) on the iso camera only,
-        since the side camera's clock is the reference.
-
-    Returns
-    -------
-    dict
-        ``{"side": Camera, "iso": Camera}``.
-
-    Raises
-    ------
-    CalibrationError
-        Naming the field (``cameras.iso.R`` …): missing or unknown cameras or fields, numbers
-        that are not finite, focal lengths that are not positive, R not orthonormal with
-        det +1, sizes that are not positive whole numbers, a side camera with an offset.
-
-    Examples
-    --------
-    >>> camera = {"K": [[900, 0, 320], [0, 900, 240], [0, 0, 1]], "dist": [0, 0, 0, 0, 0],
-    ...           "R": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "t": [0, 0, 150],
-    ...           "image_size": [640, 480]}
-    >>> cameras_from_metadata({"side": camera, "iso": camera | {"offset_s": 0.2}})["iso"].offset_s
-    0.2
-    >>> cameras_from_metadata({"side": camera})
-    Traceback (most recent call last):
-    ...
-    pipeline.camera.CalibrationError: cameras.iso is missing
-    """
-    if not isinstance(cameras, Mapping):
-        raise CalibrationError("cameras must be an object with side and iso")
-    unknown = sorted(set(cameras) - set(CAMERA_NAMES))
-    if unknown:
-        raise CalibrationError(
-            f"cameras: unknown camera(s) {', '.join(map(str, unknown))}; expected side and iso"
-        )
-    for name in CAMERA_NAMES:
-        if name not in cameras:
-            raise CalibrationError(f"cameras.{name} is missing")
-    result = {name: Camera.from_dict(cameras[name], name) for name in CAMERA_NAMES}
-    if result["side"].offset_s != 0.0:
-        raise CalibrationError(
-            f"cameras.side.offset_s must be 0, got {result['side'].offset_s:g}: the side "
-            "camera's clock is the reference; give the iso camera's offset instead"
-        )
-    return result
+#: the metadata's ``cameras`` object parsed (:meth:`pipeline.camera.CameraPair.from_dict`),
+#: by the name the metadata's validation and the tests call it
+cameras_from_metadata = CameraPair.from_dict
 
 
 def rebase_cameras(
@@ -130,13 +81,8 @@ def rebase_cameras(
         Each camera with R' = R·rotation and t' = R·t + t_cam, so that it maps new-frame points
         to the pixels the old camera gave the same physical points.
     """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    translation = np.asarray(translation_mm, dtype=np.float64)
-    if rotation.shape != (3, 3) or translation.shape != (3,):
-        raise ValueError(
-            f"rotation must have shape (3, 3) and translation_mm (3,), got {rotation.shape} "
-            f"and {translation.shape}"
-        )
+    rotation = as_array(rotation, (3, 3), "rotation")
+    translation = as_array(translation_mm, (3,), "translation_mm")
     return {
         name: Camera(
             K=camera.K,
@@ -202,7 +148,7 @@ class StereoCalibration:
         NaN (images not used) is written as ``None``.
         """
 
-        def finite(values: list[float]) -> list[float | None]:
+        def finite(values: list[float]) -> list[float]:
             return [v if math.isfinite(v) else None for v in values]
 
         return {
@@ -368,6 +314,71 @@ def calibrate_stereo(
         ``TOL.calibration_max_focal_uncertainty`` of itself, as it is when the board poses are
         too alike.
     """
+    cols, rows = _inner_corners(board_inner_corners)
+    square, origin = _board_placement(square_mm, board_plane, board_origin_mm)
+    n = len(side_images)
+    if len(iso_images) != n:
+        raise CalibrationError(
+            f"side_images and iso_images must be pairs: {n} side and {len(iso_images)} iso images"
+        )
+    base_pair = operator.index(base_pair)
+    if not 0 <= base_pair < n:
+        raise CalibrationError(f"base_pair {base_pair} is not an image pair (0–{n - 1})")
+
+    boards = _find_boards(side_images, iso_images, (cols, rows), base_pair)
+    r, c = np.mgrid[0:rows, 0:cols]
+    board_points = np.column_stack(
+        [c.ravel() * square, r.ravel() * square, np.zeros(rows * cols)]
+    ).astype(np.float32)
+
+    intrinsics, rms, per_image = {}, {}, {}
+    for name in CAMERA_NAMES:
+        intrinsics[name], rms[name], per_image[name] = _calibrate_camera(
+            name, board_points, boards, n
+        )
+    stereo = _calibrate_pose(board_points, boards, intrinsics)
+    rms["stereo"] = float(stereo[0])
+    R_rel, T_rel, rvecs, tvecs, per_pair = stereo[5], stereo[6], stereo[9], stereo[10], stereo[11]
+    # per pair, OpenCV gives the RMS of each view; a pair's figure is the RMS of both
+    per_image["stereo"] = _per_image(np.sqrt(np.mean(np.square(per_pair), axis=1)), boards.pairs, n)
+    _check_rms(rms, per_image, max_rms_px)
+
+    k = boards.pairs.index(base_pair)
+    R_board = cv2.Rodrigues(np.asarray(rvecs[k], dtype=np.float64))[0]
+    t_board = np.asarray(tvecs[k], dtype=np.float64).ravel()
+    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+    sizes = boards.sizes
+    # both cameras with the base pair's board as their world, then moved to the base frame
+    in_board = {
+        "side": Camera(K=K1, dist=d1, R=R_board, t=t_board, image_size=sizes["side"], name="side"),
+        "iso": Camera(
+            K=K2,
+            dist=d2,
+            R=R_rel @ R_board,
+            t=R_rel @ t_board + np.asarray(T_rel, dtype=np.float64).ravel(),
+            image_size=sizes["iso"],
+            name="iso",
+        ),
+    }
+    axes = BOARD_PLANES[board_plane]
+    # X_board = axesᵀ (X_base − origin)
+    cameras = rebase_cameras(in_board, axes.T, -axes.T @ origin)
+    return StereoCalibration(
+        cameras=cameras,
+        rms_px=rms,
+        per_image_rms_px=per_image,
+        pairs_used=boards.pairs,
+        not_found=boards.not_found,
+        base_pair=base_pair,
+        inner_corners=(cols, rows),
+        square_mm=square,
+        board_plane=board_plane,
+        board_origin_mm=origin,
+    )
+
+
+def _inner_corners(board_inner_corners: tuple[int, int]) -> tuple[int, int]:
+    """``(cols, rows)`` of a board the two cameras cannot number from opposite ends."""
     try:
         cols, rows = (operator.index(n) for n in board_inner_corners)
     except (TypeError, ValueError):
@@ -383,6 +394,14 @@ def calibrate_stereo(
             "two cameras could number its corners from opposite ends; use one whose counts "
             f"differ in parity (e.g. {cols} × {rows + 1})"
         )
+    return cols, rows
+
+
+def _board_placement(
+    square_mm: float, board_plane: str, board_origin_mm: Sequence[float]
+) -> tuple[float, np.ndarray]:
+    """The square's side, mm, and the board's origin in the base frame ``(3,)`` mm (read
+    only), with the board's plane checked."""
     square = float(square_mm)
     if not (math.isfinite(square) and square > 0):
         raise CalibrationError(f"square_mm must be positive and finite, got {square_mm!r}")
@@ -392,15 +411,30 @@ def calibrate_stereo(
     if origin.shape != (3,) or not np.all(np.isfinite(origin)):
         raise CalibrationError(f"board_origin_mm must be three finite numbers, got {origin}")
     origin.setflags(write=False)
-    n = len(side_images)
-    if len(iso_images) != n:
-        raise CalibrationError(
-            f"side_images and iso_images must be pairs: {n} side and {len(iso_images)} iso images"
-        )
-    base_pair = operator.index(base_pair)
-    if not 0 <= base_pair < n:
-        raise CalibrationError(f"base_pair {base_pair} is not an image pair (0–{n - 1})")
+    return square, origin
 
+
+@dataclass(frozen=True)
+class _Boards:
+    """Where the board was found: per camera, its image size and each image's corners (None
+    where not found), the images it was not found in, and the pairs found in both views."""
+
+    sizes: dict[str, tuple[int, int]]
+    found: dict[str, list[np.ndarray | None]]
+    not_found: dict[str, tuple[int, ...]]
+    pairs: tuple[int, ...]
+
+
+def _find_boards(
+    side_images: Sequence[np.ndarray],
+    iso_images: Sequence[np.ndarray],
+    inner_corners: tuple[int, int],
+    base_pair: int,
+) -> _Boards:
+    """The board's corners in every image; enough pairs found in both views, the base pair
+    among them, or CalibrationError naming the images it was not found in."""
+    cols, rows = inner_corners
+    n = len(side_images)
     greys = {
         "side": [_grey(image, f"side_images[{i}]") for i, image in enumerate(side_images)],
         "iso": [_grey(image, f"iso_images[{i}]") for i, image in enumerate(iso_images)],
@@ -429,62 +463,67 @@ def calibrate_stereo(
             f"{board} was not found in both views of image pair {base_pair}, which defines the "
             f"base frame: {missing}"
         )
+    return _Boards(sizes, found, not_found, pairs)
 
-    r, c = np.mgrid[0:rows, 0:cols]
-    board_points = np.column_stack(
-        [c.ravel() * square, r.ravel() * square, np.zeros(rows * cols)]
-    ).astype(np.float32)
 
-    intrinsics = {}
-    rms = {}
-    per_image = {}
-    for name in CAMERA_NAMES:
-        used = [i for i, corners in enumerate(found[name]) if corners is not None]
-        image_points = [found[name][i].astype(np.float32) for i in used]
-        # OpenCV's default engine sums the views in parallel, in an order that changes the
-        # last bits from run to run; the Bouguet engine gives the same bytes every time, which
-        # a cached, digested stage needs
-        try:
-            result = cv2.calibrateCameraExtended(
-                [board_points] * len(used),
-                image_points,
-                sizes[name],
-                None,
-                None,
-                flags=cv2.CALIB_DISABLE_SCHUR_COMPLEMENT,
-            )
-        except cv2.error as error:
-            raise CalibrationError(
-                f"the {name} camera cannot be calibrated from {name}_images[{_indices(used)}] "
-                f"(board poses too alike?): {error.err}"
-            ) from None
-        error, K, dist, spread = result[0], result[1], result[2], result[5].ravel()
-        # views of the board too alike fit any focal length about as well: a small RMS with
-        # an uncertain focal length is no calibration
-        uncertainty = max(spread[0] / K[0, 0], spread[1] / K[1, 1])
-        if uncertainty > TOL.calibration_max_focal_uncertainty:
-            raise CalibrationError(
-                f"the {name} camera's focal length is uncertain to ±{100 * uncertainty:.2g} % "
-                f"(fx = {K[0, 0]:.0f} ± {spread[0]:.2g} px), more than "
-                f"±{100 * TOL.calibration_max_focal_uncertainty:g} %: the board poses in "
-                f"{name}_images[{_indices(used)}] are too alike; tilt the board more between "
-                "images"
-            )
-        intrinsics[name] = (K, dist.ravel()[:5])
-        rms[name] = float(error)
-        per_image[name] = _per_image(result[7], used, n)
-
-    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+def _calibrate_camera(
+    name: str, board_points: np.ndarray, boards: _Boards, n: int
+) -> tuple[tuple[np.ndarray, np.ndarray], float, list[float]]:
+    """One camera's intrinsics ``(K, dist (5,))``, RMS px and per-image RMS, from every image
+    it found the board in; CalibrationError when its focal length is uncertain."""
+    used = [i for i, corners in enumerate(boards.found[name]) if corners is not None]
+    image_points = [boards.found[name][i].astype(np.float32) for i in used]
+    # OpenCV's default engine sums the views in parallel, in an order that changes the
+    # last bits from run to run; the Bouguet engine gives the same bytes every time, which
+    # a cached, digested stage needs
     try:
-        stereo = cv2.stereoCalibrateExtended(
+        result = cv2.calibrateCameraExtended(
+            [board_points] * len(used),
+            image_points,
+            boards.sizes[name],
+            None,
+            None,
+            flags=cv2.CALIB_DISABLE_SCHUR_COMPLEMENT,
+        )
+    except cv2.error as error:
+        raise CalibrationError(
+            f"the {name} camera cannot be calibrated from {name}_images[{_indices(used)}] "
+            f"(board poses too alike?): {error.err}"
+        ) from None
+    error, K, dist, spread = result[0], result[1], result[2], result[5].ravel()
+    # views of the board too alike fit any focal length about as well: a small RMS with
+    # an uncertain focal length is no calibration
+    uncertainty = max(spread[0] / K[0, 0], spread[1] / K[1, 1])
+    if uncertainty > TOL.calibration_max_focal_uncertainty:
+        raise CalibrationError(
+            f"the {name} camera's focal length is uncertain to ±{100 * uncertainty:.2g} % "
+            f"(fx = {K[0, 0]:.0f} ± {spread[0]:.2g} px), more than "
+            f"±{100 * TOL.calibration_max_focal_uncertainty:g} %: the board poses in "
+            f"{name}_images[{_indices(used)}] are too alike; tilt the board more between "
+            "images"
+        )
+    return (K, dist.ravel()[:5]), float(error), _per_image(result[7], used, n)
+
+
+def _calibrate_pose(
+    board_points: np.ndarray,
+    boards: _Boards,
+    intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
+) -> tuple:
+    """``cv2.stereoCalibrateExtended``'s result: the iso camera's pose relative to the side
+    camera's, with the intrinsics fixed, over the pairs found in both views."""
+    (K1, d1), (K2, d2) = intrinsics["side"], intrinsics["iso"]
+    pairs = boards.pairs
+    try:
+        return cv2.stereoCalibrateExtended(
             [board_points] * len(pairs),
-            [found["side"][i].astype(np.float32) for i in pairs],
-            [found["iso"][i].astype(np.float32) for i in pairs],
+            [boards.found["side"][i].astype(np.float32) for i in pairs],
+            [boards.found["iso"][i].astype(np.float32) for i in pairs],
             K1,
             d1,
             K2,
             d2,
-            sizes["side"],
+            boards.sizes["side"],
             None,
             None,
             flags=cv2.CALIB_FIX_INTRINSIC,
@@ -493,11 +532,11 @@ def calibrate_stereo(
         raise CalibrationError(
             f"the stereo pose cannot be fitted to image pairs {_indices(pairs)}: {error.err}"
         ) from None
-    rms["stereo"] = float(stereo[0])
-    R_rel, T_rel, rvecs, tvecs, per_pair = stereo[5], stereo[6], stereo[9], stereo[10], stereo[11]
-    # per pair, OpenCV gives the RMS of each view; a pair's figure is the RMS of both
-    per_image["stereo"] = _per_image(np.sqrt(np.mean(np.square(per_pair), axis=1)), pairs, n)
 
+
+def _check_rms(rms: dict[str, float], per_image: dict[str, list[float]], max_rms_px: float) -> None:
+    """CalibrationError when a camera's or the stereo fit's RMS is over ``max_rms_px``,
+    naming the worst image."""
     for name in (*CAMERA_NAMES, "stereo"):
         if rms[name] > max_rms_px:
             errors = np.array(per_image[name])
@@ -509,56 +548,13 @@ def calibrate_stereo(
                 f"(worst: {image}, {errors[worst]:.3g} px)"
             )
 
-    k = pairs.index(base_pair)
-    R_board = cv2.Rodrigues(np.asarray(rvecs[k], dtype=np.float64))[0]
-    t_board = np.asarray(tvecs[k], dtype=np.float64).ravel()
-    # both cameras with the base pair's board as their world, then moved to the base frame
-    in_board = {
-        "side": Camera(K=K1, dist=d1, R=R_board, t=t_board, image_size=sizes["side"], name="side"),
-        "iso": Camera(
-            K=K2,
-            dist=d2,
-            R=R_rel @ R_board,
-            t=R_rel @ t_board + np.asarray(T_rel, dtype=np.float64).ravel(),
-            image_size=sizes["iso"],
-            name="iso",
-        ),
-    }
-    axes = BOARD_PLANES[board_plane]
-    # X_board = axesᵀ (X_base − origin)
-    cameras = rebase_cameras(in_board, axes.T, -axes.T @ origin)
-    return StereoCalibration(
-        cameras=cameras,
-        rms_px=rms,
-        per_image_rms_px=per_image,
-        pairs_used=pairs,
-        not_found=not_found,
-        base_pair=base_pair,
-        inner_corners=(cols, rows),
-        square_mm=square,
-        board_plane=board_plane,
-        board_origin_mm=origin,
-    )
-
 
 # -- anipose ------------------------------------------------------------------------------
 
 
 def _anipose_array(table: Mapping[str, Any], key: str, field: str, shape: tuple[int, ...]):
-    value = table[field]
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(
-            f"calibration.toml [{key}].{field} must be numbers of shape {shape}"
-        ) from None
-    if a.shape != shape:
-        raise CalibrationError(
-            f"calibration.toml [{key}].{field} must have shape {shape}, got {a.shape}"
-        )
-    if not np.all(np.isfinite(a)):
-        raise CalibrationError(f"calibration.toml [{key}].{field} must be finite")
-    return a
+    where = f"calibration.toml [{key}].{field}"
+    return as_array(table[field], shape, where, error=CalibrationError)
 
 
 def _anipose_camera(tables: Mapping[str, Any], key: str, role: str) -> Camera:

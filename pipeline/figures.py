@@ -55,16 +55,18 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from pipeline.actuator import Actuator
-from pipeline.compare import fit_from_document
+from pipeline.checks import as_points, check_finite
 from pipeline.fit import AXES, TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.lazy import lazy
-from pipeline.model import reconstruction_from_document, rest_helix
+from pipeline.model import ReconstructionDocument, rest_helix
+from pipeline.stereo import TrackDocument
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from matplotlib.gridspec import GridSpec
+    from matplotlib.lines import Line2D
 
 cv2 = lazy("cv2")
 
@@ -220,80 +222,10 @@ def _number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def measured_tips(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Times and tips of the frames of a track document that have a tip.
-
-    Parameters
-    ----------
-    track : mapping
-        The docs/rest.md track document: ``frames``, each with ``t_s`` and ``tip_mm`` (``[x, y, z]``
-        or null; y is null in a side-only frame), and ``lost``.
-
-    Returns
-    -------
-    t_s : (K,) float, s
-        Times of the frames that are not lost and have a tip.
-    tip_mm : (K, 3) float, mm
-        Their tips; NaN where a coordinate is null.
-
-    Raises
-    ------
-    ValueError
-        If the document has no list of frames, or a frame with a tip has no finite ``t_s`` or
-        a ``tip_mm`` that is not three numbers or nulls; the message names the frame.
-
-    Examples
-    --------
-    >>> t, tip = measured_tips({"frames": [
-    ...     {"t_s": 0.0, "tip_mm": [8.0, 0.0, 0.0], "lost": False},
-    ...     {"t_s": 0.1, "tip_mm": None, "lost": True},
-    ...     {"t_s": 0.2, "tip_mm": [7.9, None, -0.1], "lost": False}]})
-    >>> t, tip
-    (array([0. , 0.2]), array([[ 8. ,  0. ,  0. ],
-           [ 7.9,  nan, -0.1]]))
-    """
-    frames = track.get("frames") if isinstance(track, Mapping) else None
-    if not isinstance(frames, Sequence) or isinstance(frames, str):
-        raise ValueError("track document: frames must be a list")
-    times, tips = [], []
-    for i, frame in enumerate(frames):
-        if not isinstance(frame, Mapping):
-            raise ValueError(f"track document: frames[{i}] must be an object")
-        tip = frame.get("tip_mm")
-        if frame.get("lost") or tip is None:
-            continue
-        t = frame.get("t_s")
-        if not _number(t):
-            raise ValueError(f"track document: frames[{i}].t_s must be a finite number, got {t!r}")
-        if not isinstance(tip, Sequence) or isinstance(tip, str) or len(tip) != 3:
-            raise ValueError(f"track document: frames[{i}].tip_mm must be [x, y, z], got {tip!r}")
-        if not all(c is None or _number(c) for c in tip):
-            raise ValueError(
-                f"track document: frames[{i}].tip_mm must hold finite numbers or nulls, got {tip!r}"
-            )
-        times.append(float(t))
-        tips.append([math.nan if c is None else float(c) for c in tip])
-    return np.array(times, dtype=np.float64), np.array(tips, dtype=np.float64).reshape(-1, 3)
-
-
 def _reconstruction(document: Mapping[str, Any]) -> tuple[Reconstruction, np.ndarray, Actuator]:
     """The reconstruction, frame times ``(F,)`` s and actuator of a reconstruction document."""
-    if not isinstance(document, Mapping):
-        raise ValueError(
-            f"reconstruction document must be an object, got {type(document).__name__}"
-        )
-    frames = document.get("frames")
-    if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
-        raise ValueError("reconstruction document: frames must be a non-empty list")
-    if not isinstance(document.get("actuator"), Mapping):
-        raise ValueError("reconstruction document: actuator must be an object")
-    try:
-        reconstruction, t_s = reconstruction_from_document(document)
-    except (KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"reconstruction document: malformed frames ({e!r})") from None
-    if not np.all(np.isfinite(t_s)):
-        raise ValueError("reconstruction document: frames[].t_s must be finite numbers")
-    return reconstruction, t_s, Actuator.from_dict(document["actuator"])
+    read = ReconstructionDocument.from_dict(document)
+    return read.reconstruction, read.t_s, read.actuator
 
 
 def _curve(reconstruction: Reconstruction, index: int | np.ndarray) -> np.ndarray:
@@ -632,8 +564,8 @@ def experiment_figures(
     unknown = [n for n in names if n not in FIGURE_NAMES]
     if unknown or not names:
         raise ValueError(f"names must be out of {', '.join(FIGURE_NAMES)}, got {list(names)}")
-    trajectory = fit_from_document(fit)
-    t_measured, tip_measured = measured_tips(track)
+    trajectory = TrajectoryFit.from_dict(fit)
+    t_measured, tip_measured = TrackDocument.from_dict(track).tips()
     rec, t_s, actuator = _reconstruction(reconstruction)
     rest = _rest_curve(actuator)
     final = _curve(rec, -1)[0]
@@ -666,12 +598,13 @@ _NO_POINTS.setflags(write=False)
 
 def _array(value: object, name: str, columns: int | None) -> np.ndarray:
     """``value`` as a read-only float array of shape ``(M,)``, or ``(M, columns)``."""
-    a = np.array(value, dtype=np.float64)
-    expected = "(M,)" if columns is None else f"(M, {columns})"
-    if a.ndim != (1 if columns is None else 2) or (columns is not None and a.shape[1] != columns):
-        raise ValueError(f"{name} must have shape {expected}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
+    if columns is None:
+        a = np.array(value, dtype=np.float64)
+        if a.ndim != 1:
+            raise ValueError(f"{name} must have shape (M,), got {a.shape}")
+        a = check_finite(a, name)
+    else:
+        a = np.array(as_points(value, columns, name, rows="M"))
     a.setflags(write=False)
     return a
 
@@ -751,13 +684,13 @@ class ComparisonRun:
         ValueError
             If a document is malformed; the message names the document and the key.
         """
-        trajectory = fit_from_document(fit)
+        trajectory = TrajectoryFit.from_dict(fit)
         rec, _, actuator = _reconstruction(reconstruction)
         tau = np.linspace(0.0, trajectory.window_s, FIT_SAMPLES)
         displacement = trajectory.displacement_u(tau / trajectory.window_s)
         measured_tau, measured = np.empty(0), np.empty(0)
         if track is not None:
-            t_s, tip_mm = measured_tips(track)
+            t_s, tip_mm = TrackDocument.from_dict(track).tips()
             tau_k = t_s - trajectory.onset_s
             inside = np.isfinite(tip_mm).all(axis=1) & (tau_k >= 0) & (tau_k <= trajectory.window_s)
             measured_tau = tau_k[inside]
@@ -792,17 +725,39 @@ def _draw_comparison(
     footnote: Sequence[str],
     groups: Mapping[tuple[float, float], GroupInterval],
 ) -> None:
+    styles = _voltage_styles(runs)
+    grid = _comparison_frame(figure, _comparison_key(runs, styles), footnote, len(runs))
+    top = grid[0, :].subgridspec(1, 2, wspace=0.3, width_ratios=(1.5, 1.0))
+    trend = figure.add_subplot(top[0, 0])
+    response = figure.add_subplot(top[0, 1])
+    views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
+    for k, (diameter, diameter_runs) in enumerate(runs):
+        colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
+        _draw_diameter_runs(trend, views[k], diameter, diameter_runs, colour, styles)
+        _draw_voltage_response(response, diameter, groups, colour, styles)
+    trend.set_xlabel("time since onset τ (s)")
+    trend.set_ylabel("tip displacement |Δp| (mm)")
+    measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
+    trend.set_title("Fitted per run" + (", measured as dots" if measured else ""))
+    response.set_xlabel("voltage (V)")
+    response.set_ylabel("final |Δp| (mm)")
+    response.set_title("Mean, 95 % CI")
+    if groups:
+        volts = sorted({v for _, v in groups})
+        pad = 0.15 * (volts[-1] - volts[0]) if len(volts) > 1 else 0.25
+        # room on the right for the last voltage's n
+        response.set_xlim(volts[0] - pad, volts[-1] + (3 if _single(figure) else 2) * pad)
+    _one_scale(figure, views, runs)
+    _title(figure, "Runs across diameters (rest shapes in black)")
+
+
+def _comparison_key(
+    runs: list[tuple[float, Sequence[ComparisonRun]]], styles: Mapping[Any, int]
+) -> list[Line2D]:
+    """The key: the diameters' colours, then the voltages' line styles and markers (in grey:
+    they mean no diameter)."""
     from matplotlib.lines import Line2D
 
-    # the footnote's lines, wrapped to the figure's width, take room from the plots below the
-    # x axis' label
-    width_pt, height_pt = _size_pt(figure)
-    columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
-    lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
-    note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
-    styles = _voltage_styles(runs)
-    # the key, under the title and over the plots, where it hides no data: the diameters'
-    # colours, then the voltages' line styles and markers (in grey: they mean no diameter)
     keys = [
         Line2D([], [], color=DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)], label=f"{d:g} mm")
         for k, (d, _) in enumerate(runs)
@@ -820,12 +775,26 @@ def _draw_comparison(
         for v, i in sorted(styles.items(), key=lambda item: item[1])
         if v is not None or any(r.voltage_v is None for _, rs in runs for r in rs)
     ]
+    return keys
+
+
+def _comparison_frame(
+    figure: Figure, keys: list[Line2D], footnote: Sequence[str], diameters: int
+) -> GridSpec:
+    """The plots' grid with the key under the title and over the plots, where it hides no
+    data, and the footnote at the bottom."""
+    # the footnote's lines, wrapped to the figure's width, take room from the plots below the
+    # x axis' label
+    width_pt, height_pt = _size_pt(figure)
+    columns = int((width_pt - 16) / (FOOTNOTE_CHAR_EM * FOOTNOTE_FONT_SIZE))
+    lines = [part for line in footnote for part in textwrap.wrap(line, columns) or [""]]
+    note_pt = FOOTNOTE_LINE_PT * len(lines) + (6 if lines else 0)
     per_row = 4 if _single(figure) else 8
     key_rows = math.ceil(len(keys) / per_row)
     grid = _grid(
         figure,
         2,
-        len(runs),
+        diameters,
         margins_pt=(40, 8, 36 + 13 * key_rows, 28 + note_pt),
         gaps_pt=(34 if _single(figure) else 44, 44),
         height_ratios=(1.2, 1.0),
@@ -849,85 +818,93 @@ def _draw_comparison(
             color=NEUTRAL_COLOUR,
             verticalalignment="bottom",
         )
-    top = grid[0, :].subgridspec(1, 2, wspace=0.3, width_ratios=(1.5, 1.0))
-    trend = figure.add_subplot(top[0, 0])
-    response = figure.add_subplot(top[0, 1])
-    views = [figure.add_subplot(grid[1, k]) for k in range(len(runs))]
-    for k, (diameter, diameter_runs) in enumerate(runs):
-        colour = DIAMETER_COLOURS[k % len(DIAMETER_COLOURS)]
-        for run in diameter_runs:
-            style = VOLTAGE_LINESTYLES[styles[run.voltage_v] % len(VOLTAGE_LINESTYLES)]
-            trend.plot(run.tau_s, run.displacement_mm, color=colour, linestyle=style, linewidth=1.0)
-            keep = _thin(len(run.measured_tau_s))
-            trend.plot(
-                run.measured_tau_s[keep],
-                run.measured_displacement_mm[keep],
-                linestyle="none",
-                marker=".",
-                markersize=2,
-                color=colour,
-                alpha=0.5,
-                label="_nolegend_",
-            )
-            views[k].plot(
-                run.final_backbone_mm[:, 0],
-                run.final_backbone_mm[:, 2],
-                color=colour,
-                linestyle=style,
-                linewidth=1.0,
-            )
-        rest = diameter_runs[0].rest_backbone_mm
-        views[k].plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=0.7)
-        views[k].set_title(f"{diameter:g} mm")
-        views[k].set_xlabel("x (mm)")
-        views[k].set_ylabel("z (mm)")
-        # the voltage response: each group's mean final displacement with its 95 % interval
-        mine = sorted((v, g) for (d, v), g in groups.items() if d == diameter)
-        if mine:
-            response.plot(
-                [v for v, _ in mine],
-                [g.mean for _, g in mine],
-                color=colour,
-                linewidth=0.8,
-                label=f"{diameter:g} mm",
-            )
-        for v, g in mine:
-            marker = VOLTAGE_MARKERS[styles.get(v, len(styles)) % len(VOLTAGE_MARKERS)]
-            low, high = g.ci95 if g.ci95 is not None else (g.mean, g.mean)
-            response.errorbar(
-                [v],
-                [g.mean],
-                yerr=[[g.mean - low], [high - g.mean]],
-                color=colour,
-                marker=marker,
-                markersize=4,
-                capsize=2.5,
-                linewidth=0.8,
-            )
-            response.annotate(
-                f"n={g.runs}",
-                (v, g.mean),
-                xytext=(4, -3),
-                textcoords="offset points",
-                fontsize=MIN_FONT_PT,
-                color=colour,
-                verticalalignment="top",
-            )
-    trend.set_xlabel("time since onset τ (s)")
-    trend.set_ylabel("tip displacement |Δp| (mm)")
-    measured = any(len(r.measured_tau_s) for _, rs in runs for r in rs)
-    trend.set_title("Fitted per run" + (", measured as dots" if measured else ""))
-    response.set_xlabel("voltage (V)")
-    response.set_ylabel("final |Δp| (mm)")
-    response.set_title("Mean, 95 % CI")
-    if groups:
-        volts = sorted({v for _, v in groups})
-        pad = 0.15 * (volts[-1] - volts[0]) if len(volts) > 1 else 0.25
-        # room on the right for the last voltage's n
-        response.set_xlim(volts[0] - pad, volts[-1] + (3 if _single(figure) else 2) * pad)
+    return grid
 
-    # one scale for every diameter's view, so that their sizes compare: limits that span
-    # every shape, widened to the boxes' proportions so that x and z are at equal scale
+
+def _draw_diameter_runs(
+    trend: Axes,
+    view: Axes,
+    diameter: float,
+    diameter_runs: Sequence[ComparisonRun],
+    colour: str,
+    styles: Mapping[Any, int],
+) -> None:
+    """One diameter's runs: fitted and measured displacements on the trend, final shapes
+    over the rest shape in its view."""
+    for run in diameter_runs:
+        style = VOLTAGE_LINESTYLES[styles[run.voltage_v] % len(VOLTAGE_LINESTYLES)]
+        trend.plot(run.tau_s, run.displacement_mm, color=colour, linestyle=style, linewidth=1.0)
+        keep = _thin(len(run.measured_tau_s))
+        trend.plot(
+            run.measured_tau_s[keep],
+            run.measured_displacement_mm[keep],
+            linestyle="none",
+            marker=".",
+            markersize=2,
+            color=colour,
+            alpha=0.5,
+            label="_nolegend_",
+        )
+        view.plot(
+            run.final_backbone_mm[:, 0],
+            run.final_backbone_mm[:, 2],
+            color=colour,
+            linestyle=style,
+            linewidth=1.0,
+        )
+    rest = diameter_runs[0].rest_backbone_mm
+    view.plot(rest[:, 0], rest[:, 2], color=REST_COLOUR, linewidth=0.7)
+    view.set_title(f"{diameter:g} mm")
+    view.set_xlabel("x (mm)")
+    view.set_ylabel("z (mm)")
+
+
+def _draw_voltage_response(
+    response: Axes,
+    diameter: float,
+    groups: Mapping[tuple[float, float], GroupInterval],
+    colour: str,
+    styles: Mapping[Any, int],
+) -> None:
+    """The voltage response: each group's mean final displacement with its 95 % interval."""
+    mine = sorted((v, g) for (d, v), g in groups.items() if d == diameter)
+    if mine:
+        response.plot(
+            [v for v, _ in mine],
+            [g.mean for _, g in mine],
+            color=colour,
+            linewidth=0.8,
+            label=f"{diameter:g} mm",
+        )
+    for v, g in mine:
+        marker = VOLTAGE_MARKERS[styles.get(v, len(styles)) % len(VOLTAGE_MARKERS)]
+        low, high = g.ci95 if g.ci95 is not None else (g.mean, g.mean)
+        response.errorbar(
+            [v],
+            [g.mean],
+            yerr=[[g.mean - low], [high - g.mean]],
+            color=colour,
+            marker=marker,
+            markersize=4,
+            capsize=2.5,
+            linewidth=0.8,
+        )
+        response.annotate(
+            f"n={g.runs}",
+            (v, g.mean),
+            xytext=(4, -3),
+            textcoords="offset points",
+            fontsize=MIN_FONT_PT,
+            color=colour,
+            verticalalignment="top",
+        )
+
+
+def _one_scale(
+    figure: Figure, views: list[Axes], runs: list[tuple[float, Sequence[ComparisonRun]]]
+) -> None:
+    """One scale for every diameter's view, so that their sizes compare: limits that span
+    every shape, widened to the boxes' proportions so that x and z are at equal scale."""
     points = np.concatenate(
         [np.concatenate([r.final_backbone_mm, r.rest_backbone_mm]) for _, rs in runs for r in rs]
     )
@@ -939,7 +916,6 @@ def _draw_comparison(
         axes.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
         axes.set_ylim(centre[1] - span[1] / 2, centre[1] + span[1] / 2)
         axes.set_aspect("equal", adjustable="box")
-    _title(figure, "Runs across diameters (rest shapes in black)")
 
 
 class GroupInterval(NamedTuple):

@@ -27,12 +27,13 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from pipeline.checks import as_array, as_points, as_vector, check_finite
 from pipeline.lazy import lazy
 from pipeline.tolerances import TOL
 
@@ -73,13 +74,6 @@ def _per_axis(a: np.ndarray) -> dict[str, Any]:
     return {axis: a[i].tolist() for i, axis in enumerate(AXES)}
 
 
-def _as_1d(x: object, name: str) -> np.ndarray:
-    a = np.atleast_1d(np.asarray(x, dtype=np.float64))
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be a scalar or have shape (M,), got {a.shape}")
-    return a
-
-
 def _polynomial(coefficients: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``(3, P)`` coefficients, constant first, evaluated at ``(M,)`` points: ``(M, 3)``."""
     return (x[:, None] ** np.arange(coefficients.shape[1])) @ coefficients.T
@@ -96,21 +90,14 @@ def check_track(
     t = np.asarray(t_s, dtype=np.float64)
     if t.ndim != 1:
         raise ValueError(f"t_s must have shape (N,), got {t.shape}")
-    p = np.asarray(tip_mm, dtype=np.float64)
-    shape = f"(N, {columns if columns is not None else 'D'})"
-    if p.ndim != 2 or (columns is not None and p.shape[1] != columns) or p.shape[1] < 1:
-        raise ValueError(f"{name} must have shape {shape}, got {p.shape}")
+    p = as_points(tip_mm, columns, name, finite=False)
     if len(p) != len(t):
+        shape = f"(N, {columns if columns is not None else 'D'})"
         raise ValueError(
             f"{name} must have shape {shape} with N = len(t_s) = {len(t)}, got {p.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(t))
-    if bad.size:
-        raise ValueError(f"t_s must be finite: t_s[{bad[0]}]={t[bad[0]]}")
-    bad = np.argwhere(~np.isfinite(p))
-    if bad.size:
-        i, j = bad[0]
-        raise ValueError(f"{name} must be finite: {name}[{i}, {j}]={p[i, j]}")
+    check_finite(t, "t_s")
+    check_finite(p, name)
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         i = back[0] + 1
@@ -121,6 +108,39 @@ def check_track(
 
 
 # -- the fitted trajectory ------------------------------------------------------------------
+
+#: keys of a fit document that :meth:`TrajectoryFit.from_dict` reads
+FIT_KEYS = (
+    "degree",
+    "onset_s",
+    "onset_detected",
+    "window_s",
+    "voltage_v",
+    "anchored",
+    "robust",
+    "rest_mm",
+    "coefficients_u",
+    "ci95_u",
+    "rmse_mm",
+    "r2",
+    "n_samples",
+    "residuals_mm",
+)
+
+
+def _read_array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
+    # JSON has no NaN: canonical JSON writes it as null, which numpy reads back as NaN, so
+    # a null where a number belongs is refused as not finite
+    a = as_array(value, shape, f"fit document: {name}").copy()
+    a.setflags(write=False)
+    return a
+
+
+def _read_per_axis(doc: Mapping[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:
+    value = doc[key]
+    if not isinstance(value, Mapping) or set(value) != set(AXES):
+        raise ValueError(f"fit document: {key} must be an object with keys x, y, z")
+    return np.stack([_read_array(value[axis], shape, f"{key}.{axis}") for axis in AXES])
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,7 +221,7 @@ class TrajectoryFit:
 
         The polynomial is extrapolated outside [0, 1], where it was not fitted.
         """
-        return _polynomial(self.coefficients_u, _as_1d(u, "u"))
+        return _polynomial(self.coefficients_u, as_vector(u, "u"))
 
     def evaluate(self, t_s: object) -> np.ndarray:
         """Fitted tip position ``p_rest + Δp``, ``(M, 3)`` mm, at times ``t_s`` ``(M,)`` s.
@@ -209,7 +229,7 @@ class TrajectoryFit:
         Times are on the input's clock; outside [onset_s, onset_s + T] the polynomial is
         extrapolated, where it was not fitted.
         """
-        tau = _as_1d(t_s, "t_s") - self.onset_s
+        tau = as_vector(t_s, "t_s") - self.onset_s
         return self.rest_mm + self.displacement_u(tau / self.window_s)
 
     def to_dict(self) -> dict[str, Any]:
@@ -233,6 +253,68 @@ class TrajectoryFit:
             "residuals_mm": _per_axis(self.residuals_mm.T),
             "onset_detected": self.onset_detected,
         }
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> TrajectoryFit:
+        """Rebuild a fit from its fit document (``fit.json``, :meth:`to_dict`).
+
+        Parameters
+        ----------
+        doc : mapping
+            What :meth:`to_dict` made, as made or after a JSON round trip.
+
+        Returns
+        -------
+        TrajectoryFit
+            Equal to the original in every field but ``tau_s``: the document does not carry the
+            sample times, so they are NaN, ``(n_samples,)``. Evaluating the curve does not need
+            them; neither does :func:`~pipeline.fit.fit_voltage_model`.
+
+        Raises
+        ------
+        ValueError
+            If ``doc`` is not a mapping, misses a key of :data:`FIT_KEYS`, or a value has the
+            wrong type or shape; the message names the key.
+        """
+        if not isinstance(doc, Mapping):
+            raise ValueError(f"fit document must be an object, got {type(doc).__name__}")
+        missing = [key for key in FIT_KEYS if key not in doc]
+        if missing:
+            raise ValueError(f"fit document: missing {', '.join(missing)}")
+        degree = doc["degree"]
+        if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
+            raise ValueError(f"fit document: degree must be a whole number ≥ 1, got {degree!r}")
+        n_samples = doc["n_samples"]
+        if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 0:
+            raise ValueError(f"fit document: n_samples must be a whole number, got {n_samples!r}")
+        window = _read_array(doc["window_s"], (2,), "window_s")
+        if window[0] != 0 or not window[1] > 0:
+            raise ValueError(f"fit document: window_s must be [0, T] with T > 0, got {window}")
+        onset = _read_array(doc["onset_s"], (), "onset_s")
+        voltage = doc["voltage_v"]
+        if voltage is not None:
+            voltage = float(_read_array(voltage, (), "voltage_v"))
+        for key in ("anchored", "robust", "onset_detected"):
+            if not isinstance(doc[key], bool):
+                raise ValueError(f"fit document: {key} must be true or false, got {doc[key]!r}")
+        tau = np.full(n_samples, np.nan)
+        tau.setflags(write=False)
+        return cls(
+            degree=degree,
+            onset_s=float(onset),
+            onset_detected=doc["onset_detected"],
+            window_s=float(window[1]),
+            voltage_v=voltage,
+            anchored=doc["anchored"],
+            robust=doc["robust"],
+            rest_mm=_read_array(doc["rest_mm"], (3,), "rest_mm"),
+            coefficients_u=_read_per_axis(doc, "coefficients_u", (degree + 1,)),
+            ci95_u=_read_per_axis(doc, "ci95_u", (degree + 1, 2)),
+            rmse_mm=_read_per_axis(doc, "rmse_mm", ()),
+            r2=_read_per_axis(doc, "r2", ()),
+            tau_s=tau,
+            residuals_mm=_read_per_axis(doc, "residuals_mm", (n_samples,)).T.copy(),
+        )
 
 
 def _soft_l1(
@@ -322,27 +404,13 @@ def fit_trajectory(
     w = 1/√(1 + (r/f)²) the soft-L1 weights and s² = Σwr²/(n − P).
     """
     t, p = check_track(t_s, tip_mm)
-    degree = operator.index(degree)
-    if degree < 1:
-        raise ValueError(f"degree must be at least 1, got {degree}")
-    if onset_s is not None and not math.isfinite(onset_s):
-        raise ValueError(f"onset_s must be finite, got {onset_s}")
-    if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
-        raise ValueError(f"window_s must be positive and finite, got {window_s}")
-    if voltage_v is not None and not math.isfinite(voltage_v):
-        raise ValueError(f"voltage_v must be finite, got {voltage_v}")
-
+    degree = _check_fit_arguments(degree, onset_s, window_s, voltage_v)
     onset_detected = onset_s is None
-    if onset_s is None:
-        try:
-            onset_s = detect_onset(t, p)
-        except OnsetNotFoundError as error:
-            return FailedFit(f"no onset: {error}")
-    onset = float(onset_s)
+    found = _onset_and_window(t, p, onset_s, window_s)
+    if isinstance(found, FailedFit):
+        return found
+    onset, window = found
     tau = t - onset
-    window = float(window_s) if window_s is not None else float(tau[-1])
-    if window <= 0:
-        return FailedFit(f"the onset {onset:g} s is at or after the last sample {t[-1]:g} s")
 
     before = tau <= 0
     rest = np.median(p[before], axis=0) if before.any() else p[0].copy()
@@ -350,31 +418,12 @@ def fit_trajectory(
     inside = (tau >= 0) & (tau <= window)
     tau, y = tau[inside], p[inside] - rest
     powers = np.arange(1 if anchored else 0, degree + 1)
-    n, n_coef = len(tau), len(powers)
     kind = f"an anchored degree-{degree}" if anchored else f"a degree-{degree}"
-    if n < n_coef + 1:
-        return FailedFit(
-            f"{n} samples in the window [0, {window:g}] s, {kind} fit needs at least {n_coef + 1}"
-        )
-    basis = (tau / window)[:, None] ** powers
-    u_svd, singular, vt = np.linalg.svd(basis, full_matrices=False)
-    if singular[-1] < TOL.fit_rcond * singular[0]:
-        return FailedFit(
-            f"{kind} basis is rank-deficient on the {n} samples in the window "
-            f"[0, {window:g}] s: condition number {singular[0] / singular[-1]:.3g} "
-            f"exceeds {1 / TOL.fit_rcond:.3g}"
-        )
-    fitted = vt.T @ ((u_svd.T @ y) / singular[:, None])
-    residuals = y - basis @ fitted
-    dof = n - n_coef
-    if robust:
-        axes = [_soft_l1(basis, y[:, a], fitted[:, a]) for a in range(3)]
-        fitted = np.stack([c for c, _, _ in axes], axis=1)
-        residuals = np.stack([r for _, r, _ in axes], axis=1)
-        variance = np.stack([v for _, _, v in axes], axis=1)
-    else:
-        inverse_gram_diag = np.sum((vt.T / singular) ** 2, axis=1)
-        variance = inverse_gram_diag[:, None] * (np.sum(residuals**2, axis=0) / dof)
+    basis = _basis(tau, window, powers, kind)
+    if isinstance(basis, FailedFit):
+        return basis
+    fitted, residuals, variance = _least_squares(basis, y, robust)
+    dof = len(tau) - len(powers)
     half = stats.t.ppf(0.5 + TOL.ci_level / 2, dof) * np.sqrt(variance)
 
     coefficients = np.zeros((3, degree + 1))
@@ -382,15 +431,7 @@ def fit_trajectory(
     ci = np.zeros((3, degree + 1, 2))
     ci[:, powers, 0] = (fitted - half).T
     ci[:, powers, 1] = (fitted + half).T
-
-    rmse = np.sqrt(np.mean(residuals**2, axis=0))
-    spread = np.sqrt(np.mean((y - y.mean(axis=0)) ** 2, axis=0))
-    flat = spread < TOL.flat_axis_mm
-    r2 = np.where(
-        flat,
-        (rmse < TOL.flat_axis_mm).astype(float),
-        1.0 - (rmse / np.where(flat, 1.0, spread)) ** 2,
-    )
+    rmse, r2 = _goodness(y, residuals)
 
     return TrajectoryFit(
         degree=degree,
@@ -408,6 +449,100 @@ def fit_trajectory(
         tau_s=_readonly(tau),
         residuals_mm=_readonly(residuals),
     )
+
+
+def _check_fit_arguments(
+    degree: int, onset_s: float | None, window_s: float | None, voltage_v: float | None
+) -> int:
+    """The degree as an int; ValueError for a degree below 1, a non-finite onset or voltage,
+    a window that is not positive."""
+    degree = operator.index(degree)
+    if degree < 1:
+        raise ValueError(f"degree must be at least 1, got {degree}")
+    if onset_s is not None and not math.isfinite(onset_s):
+        raise ValueError(f"onset_s must be finite, got {onset_s}")
+    if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window_s must be positive and finite, got {window_s}")
+    if voltage_v is not None and not math.isfinite(voltage_v):
+        raise ValueError(f"voltage_v must be finite, got {voltage_v}")
+    return degree
+
+
+def _onset_and_window(
+    t: np.ndarray, p: np.ndarray, onset_s: float | None, window_s: float | None
+) -> tuple[float, float] | FailedFit:
+    """The onset (given, or :func:`detect_onset` of the motion) and the window T, s: by
+    default up to the last sample."""
+    if onset_s is None:
+        try:
+            onset_s = detect_onset(t, p)
+        except OnsetNotFoundError as error:
+            return FailedFit(f"no onset: {error}")
+    onset = float(onset_s)
+    window = float(window_s) if window_s is not None else float(t[-1] - onset)
+    if window <= 0:
+        return FailedFit(f"the onset {onset:g} s is at or after the last sample {t[-1]:g} s")
+    return onset, window
+
+
+def _basis(tau: np.ndarray, window: float, powers: np.ndarray, kind: str) -> _SvdBasis | FailedFit:
+    """The basis (τ/T)^k of the window's samples with its SVD; a FailedFit when too few
+    samples leave no degree of freedom or the basis is rank-deficient on them."""
+    n, n_coef = len(tau), len(powers)
+    if n < n_coef + 1:
+        return FailedFit(
+            f"{n} samples in the window [0, {window:g}] s, {kind} fit needs at least {n_coef + 1}"
+        )
+    basis = (tau / window)[:, None] ** powers
+    u_svd, singular, vt = np.linalg.svd(basis, full_matrices=False)
+    if singular[-1] < TOL.fit_rcond * singular[0]:
+        return FailedFit(
+            f"{kind} basis is rank-deficient on the {n} samples in the window "
+            f"[0, {window:g}] s: condition number {singular[0] / singular[-1]:.3g} "
+            f"exceeds {1 / TOL.fit_rcond:.3g}"
+        )
+    return _SvdBasis(basis, u_svd, singular, vt)
+
+
+class _SvdBasis(NamedTuple):
+    basis: np.ndarray
+    u: np.ndarray
+    singular: np.ndarray
+    vt: np.ndarray
+
+
+def _least_squares(
+    svd: _SvdBasis, y: np.ndarray, robust: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients ``(P, 3)``, residuals ``(n, 3)`` and the coefficients' variances
+    ``(P, 3)``: ordinary least squares, or soft-L1 from it (Notes of :func:`fit_trajectory`)."""
+    basis, u_svd, singular, vt = svd
+    fitted = vt.T @ ((u_svd.T @ y) / singular[:, None])
+    residuals = y - basis @ fitted
+    if robust:
+        axes = [_soft_l1(basis, y[:, a], fitted[:, a]) for a in range(3)]
+        fitted = np.stack([c for c, _, _ in axes], axis=1)
+        residuals = np.stack([r for _, r, _ in axes], axis=1)
+        variance = np.stack([v for _, _, v in axes], axis=1)
+    else:
+        dof = len(y) - basis.shape[1]
+        inverse_gram_diag = np.sum((vt.T / singular) ** 2, axis=1)
+        variance = inverse_gram_diag[:, None] * (np.sum(residuals**2, axis=0) / dof)
+    return fitted, residuals, variance
+
+
+def _goodness(y: np.ndarray, residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis RMSE, mm, and R²; a flat axis's R² is 1 when the fit matches it as closely,
+    else 0 (``TOL.flat_axis_mm``)."""
+    rmse = np.sqrt(np.mean(residuals**2, axis=0))
+    spread = np.sqrt(np.mean((y - y.mean(axis=0)) ** 2, axis=0))
+    flat = spread < TOL.flat_axis_mm
+    r2 = np.where(
+        flat,
+        (rmse < TOL.flat_axis_mm).astype(float),
+        1.0 - (rmse / np.where(flat, 1.0, spread)) ** 2,
+    )
+    return rmse, r2
 
 
 # -- the onset ------------------------------------------------------------------------------
@@ -568,7 +703,7 @@ class PredictedTrajectory:
     def evaluate_displacement(self, tau_s: object) -> np.ndarray:
         """Predicted displacement Δp, ``(M, 3)`` mm, at times ``tau_s`` ``(M,)`` s since the
         onset (extrapolated outside [0, T])."""
-        return _polynomial(self.coefficients_u, _as_1d(tau_s, "tau_s") / self.window_s)
+        return _polynomial(self.coefficients_u, as_vector(tau_s, "tau_s") / self.window_s)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form."""
@@ -694,9 +829,7 @@ def fit_voltage_model(fits: Sequence[TrajectoryFit], voltages_v: Sequence[float]
         )
     if not fits:
         raise ValueError("fit_voltage_model needs at least one fit")
-    bad = np.flatnonzero(~np.isfinite(volts))
-    if bad.size:
-        raise ValueError(f"voltages_v must be finite: voltages_v[{bad[0]}]={volts[bad[0]]}")
+    check_finite(volts, "voltages_v")
     for i, fit in enumerate(fits):
         if isinstance(fit, FailedFit):
             raise ValueError(f"fits[{i}] is a failed fit: {fit.reason}")

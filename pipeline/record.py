@@ -85,14 +85,15 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from scipy.spatial.transform import Rotation
 
 from pipeline.actuator import Actuator
-from pipeline.calibration import CAMERA_NAMES, cameras_from_metadata
-from pipeline.camera import Camera
-from pipeline.compare import fit_from_document
+from pipeline.camera import CAMERA_NAMES, Camera, CameraPair
+from pipeline.fit import TrajectoryFit
 from pipeline.kinematics import Reconstruction, backbone, stations
 from pipeline.lazy import lazy
 from pipeline.mesh import strip_faces, strip_vertices
-from pipeline.model import reconstruction_from_document
+from pipeline.model import ReconstructionDocument
 from pipeline.serialize import canonical_json
+from pipeline.stereo import TrackDocument
+from pipeline.tolerances import TOL
 
 cv2 = lazy("cv2")
 
@@ -121,8 +122,6 @@ STATIC_REPEAT_NS = NS_PER_S
 #: a model tip is interpolated between reconstructed frames at most this many (median) frame
 #: intervals apart; a wider gap is lost frames, across which there is no model to show
 MAX_GAP_INTERVALS = 1.5
-#: times closer than this are one frame's, s (a nanosecond: MCAP's resolution)
-SAME_TIME_S = 1e-9
 #: the annotations' colours (RGBA in [0, 1]) and sizes, px
 TRACKED_RGBA = (0.1, 0.9, 0.2, 1.0)
 MODEL_RGBA = (1.0, 0.2, 0.9, 1.0)
@@ -156,7 +155,7 @@ def record_bytes(
     iso_track: Mapping,
     fit: Mapping,
     reconstruction: Mapping,
-    cameras: Mapping | None,
+    cameras: CameraPair | Mapping | None,
     images: Mapping[str, Iterable[tuple[float, np.ndarray]]] | None = None,
     jpeg_quality: int = 80,
 ) -> bytes:
@@ -174,9 +173,9 @@ def record_bytes(
         The ``fit.json`` document (:meth:`pipeline.fit.TrajectoryFit.to_dict`).
     reconstruction : mapping
         The ``reconstruction.json`` document (:func:`pipeline.model.reconstruction_document`).
-    cameras : mapping or None
-        The metadata's ``cameras``; None leaves out the cameras' transforms and calibrations and
-        the projected model tips.
+    cameras : CameraPair, mapping or None
+        The run's cameras, or the metadata's ``cameras`` to parse; None leaves out the
+        cameras' transforms and calibrations and the projected model tips.
     images : mapping of str to iterable of (float, (H, W, 3) uint8), optional
         Per camera (``side``, ``iso``), its frames in order: the time on that camera's own
         clock, s, and the BGR image. Consumed one frame at a time; a camera left out has no
@@ -203,11 +202,14 @@ def record_bytes(
     unknown = sorted(set(images) - set(CAMERA_NAMES))
     if unknown:
         raise ValueError(f"images: unknown camera(s) {', '.join(unknown)}; expected side, iso")
-    cams = None if cameras is None else cameras_from_metadata(cameras)
+    cams = cameras
+    if cameras is not None and not isinstance(cameras, CameraPair):
+        cams = CameraPair.from_dict(cameras)
     offsets = {"side": 0.0, "iso": _number(track.get("iso_offset_s", 0.0), "iso_offset_s")}
     small: list[_Message] = []
     try:
-        rec, t_rec = reconstruction_from_document(reconstruction)
+        read = ReconstructionDocument.from_dict(reconstruction)
+        rec, t_rec = read.reconstruction, read.t_s
         model_tip_mm = backbone(rec.helix, np.array([1.0]))[:, 0]
         actuator = Actuator.from_dict(reconstruction["actuator"])
         small += _tip_messages(track, fit)
@@ -350,18 +352,18 @@ def _resample(t_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarr
     if len(t_s) == 0:
         return out
     if len(t_s) == 1:
-        out[np.abs(at_s - t_s[0]) <= SAME_TIME_S] = values[0]
+        out[np.abs(at_s - t_s[0]) <= TOL.same_time_s] = values[0]
         return out
     interval = float(np.median(np.diff(t_s)))
     after = np.clip(np.searchsorted(t_s, at_s), 1, len(t_s) - 1)
     span = t_s[after] - t_s[after - 1]
     weight = np.clip((at_s - t_s[after - 1]) / span, 0.0, 1.0)[:, None]
-    inside = (at_s >= t_s[0] - SAME_TIME_S) & (at_s <= t_s[-1] + SAME_TIME_S)
-    near = np.minimum(np.abs(at_s - t_s[after - 1]), np.abs(at_s - t_s[after])) <= SAME_TIME_S
+    inside = (at_s >= t_s[0] - TOL.same_time_s) & (at_s <= t_s[-1] + TOL.same_time_s)
+    near = np.minimum(np.abs(at_s - t_s[after - 1]), np.abs(at_s - t_s[after])) <= TOL.same_time_s
     keep = inside & ((span <= MAX_GAP_INTERVALS * interval) | near)
     mixed = (1.0 - weight) * values[after - 1] + weight * values[after]
     # at a frame itself, its own value, not a blend that float rounding made of it
-    own = np.where(np.abs(at_s - t_s[after - 1]) <= SAME_TIME_S, after - 1, after)
+    own = np.where(np.abs(at_s - t_s[after - 1]) <= TOL.same_time_s, after - 1, after)
     mixed[near] = values[own[near]]
     out[keep] = mixed[keep]
     return out
@@ -370,25 +372,10 @@ def _resample(t_s: np.ndarray, values: np.ndarray, at_s: np.ndarray) -> np.ndarr
 # -- messages -------------------------------------------------------------------------------
 
 
-def _tracked_frames(track: Mapping) -> tuple[np.ndarray, np.ndarray]:
-    """Times (F,) s and tips (F, 3) mm of the track's frames with a whole 3D tip."""
-    frames = track.get("frames")
-    if not isinstance(frames, list):
-        raise ValueError("track: frames must be a list")
-    rows = [
-        (f["t_s"], f["tip_mm"])
-        for f in frames
-        if f.get("tip_mm") is not None and None not in f["tip_mm"]
-    ]
-    t = np.array([r[0] for r in rows], dtype=np.float64)
-    tip = np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3)
-    return t, tip
-
-
 def _tip_messages(track: Mapping, fit: Mapping) -> list[_Message]:
     """``/tip`` and ``/fit``: one each per frame with a 3D tip."""
-    t, measured = _tracked_frames(track)
-    model = fit_from_document(fit)
+    t, measured = TrackDocument.from_dict(track).tips(whole=True)
+    model = TrajectoryFit.from_dict(fit)
     fitted = model.evaluate(t) if len(t) else np.zeros((0, 3))
     tau = t - model.onset_s
     fitted[tau < 0] = model.rest_mm

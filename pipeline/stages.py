@@ -10,6 +10,7 @@ tests in ``tests/pipeline/test_stages.py`` fail loudly when that is forgotten).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -21,22 +22,23 @@ from typing import Any
 
 import numpy as np
 
+# the meshes' names are the client's too; helixlab.names is standard library only
+from helixlab.names import MESH_NAMES
 from pipeline.actuator import Actuator
-from pipeline.calibration import cameras_from_metadata
+from pipeline.camera import CameraPair
 from pipeline.figures import FIGURE_NAMES, experiment_figures
 from pipeline.fit import FailedFit, fit_trajectory
 from pipeline.kinematics import MODELS
 from pipeline.mesh import MAX_MESH_VERTICES, MeshOptions
 from pipeline.meshio import never_stopped
 from pipeline.model import (
-    MESH_NAMES,
+    ReconstructionDocument,
     export_meshes,
     reconstruct,
     reconstruction_document,
-    reconstruction_from_document,
 )
 from pipeline.serialize import canonical_json
-from pipeline.stereo import track_csv, track_document
+from pipeline.stereo import TrackDocument, track_csv, track_document
 from pipeline.tolerances import TOL
 
 Progress = Callable[[float], None]
@@ -296,7 +298,7 @@ class TriangulateParams:
     max_rest_fraction: float = TOL.quality_rest_max_fraction_of_diameter
 
     def __post_init__(self) -> None:
-        cameras_from_metadata(self.cameras)
+        self.camera_pair  # noqa: B018 (parsed here, so that bad cameras are refused at once)
         Actuator.from_dict(self.actuator)
         if self.base_points_px is not None:
             for view in ("side", "iso"):
@@ -316,6 +318,11 @@ class TriangulateParams:
         if not 0 < self.max_rest_fraction <= 100:
             raise ValueError("params.triangulate.max_rest_fraction must be in (0, 100]")
 
+    @functools.cached_property
+    def camera_pair(self) -> CameraPair:
+        """``cameras`` parsed, once (the params stay the plain dict the cache key hashes)."""
+        return CameraPair.from_dict(self.cameras)
+
 
 def _clamp_points(base_points_px: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
     """The clicked clamp of both views, or None when either is missing."""
@@ -334,7 +341,7 @@ def triangulate_document(
     return track_document(
         side_track,
         iso_track,
-        cameras_from_metadata(params.cameras),
+        params.camera_pair,
         iso_offset_s=params.iso_offset_s,
         actuator=Actuator.from_dict(params.actuator),
         method=params.method,
@@ -392,15 +399,13 @@ class FitParams:
 
 def _tracked(track: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Times and tips of the frames of a track document that have a 3D tip."""
-    # a side-only frame has no y: it counts as lost for the 3D model
-    rows = [
-        (f["t_s"], f["tip_mm"])
-        for f in track["frames"]
-        if f.get("tip_mm") is not None and None not in f["tip_mm"]
-    ]
-    if len(rows) < 2:
-        raise StageFailed(f"{len(rows)} frame(s) with a 3D tip; at least 2 are needed")
-    return np.array([t for t, _ in rows]), np.array([p for _, p in rows], dtype=np.float64)
+    try:
+        t_s, tip = TrackDocument.from_dict(track).tips(whole=True)
+    except ValueError as e:
+        raise StageFailed(str(e)) from None
+    if len(t_s) < 2:
+        raise StageFailed(f"{len(t_s)} frame(s) with a 3D tip; at least 2 are needed")
+    return t_s, tip
 
 
 def run_fit(inputs: Mapping[str, Any], params: FitParams, progress: Progress) -> dict[str, bytes]:
@@ -507,8 +512,7 @@ class ExportParams:
     def __post_init__(self) -> None:
         Actuator.from_dict(self.actuator)
         self.mesh_options()
-        if self.cameras is not None:
-            cameras_from_metadata(self.cameras)
+        self.camera_pair  # noqa: B018 (parsed here, so that bad cameras are refused at once)
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(
                 f"params.export.jpeg_quality must be 1 to 100, got {self.jpeg_quality}"
@@ -516,6 +520,11 @@ class ExportParams:
 
     def mesh_options(self) -> MeshOptions:
         return MeshOptions(self.links, self.thickness_scale, self.min_thickness_mm)
+
+    @functools.cached_property
+    def camera_pair(self) -> CameraPair | None:
+        """``cameras`` parsed, once; None without them."""
+        return None if self.cameras is None else CameraPair.from_dict(self.cameras)
 
 
 def mesh_files(
@@ -530,7 +539,8 @@ def mesh_files(
     (``pipeline.mesh.MeshBudgetError``); ``checkpoint`` as
     :func:`pipeline.model.export_meshes` calls it."""
     actuator = Actuator.from_dict(params.actuator)
-    rec, t_s = reconstruction_from_document(json.loads(reconstruction_json))
+    read = ReconstructionDocument.from_dict(json.loads(reconstruction_json))
+    rec, t_s = read.reconstruction, read.t_s
     export = export_meshes(
         rec,
         t_s,
@@ -595,7 +605,7 @@ def deferred_export_files(
                 iso_track=documents["iso_track.json"],
                 fit=documents["fit.json"],
                 reconstruction=reconstruction,
-                cameras=params.cameras,
+                cameras=params.camera_pair,
                 images=None if images is None else images(),
                 jpeg_quality=params.jpeg_quality,
             )

@@ -20,10 +20,10 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from helixlab.names import run_prefix
+from helixlab.names import MESH_NAMES, run_prefix
 from pipeline import compare
 from pipeline.actuator import Actuator as ActuatorGeometry
-from pipeline.fit import fit_voltage_model
+from pipeline.fit import TrajectoryFit, fit_voltage_model
 from pipeline.mesh import MeshBudgetError
 from pipeline.meshio import never_stopped
 from pipeline.serialize import canonical_json
@@ -73,7 +73,6 @@ from services.uploads import MultipartUpload, UploadedFile
 from services.variants import VariantCache
 from services.video import VideoError, check_start
 
-MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 #: vertices a mesh request may build, its four meshes together: it is built while the request
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
 #: paper run's default meshes have under a million
@@ -1208,9 +1207,9 @@ _FITS: LruCache[Any] = LruCache(5_000)
 
 
 def _fit(session: Session, digest: str) -> Any:
-    """The fit of a fit document (:func:`pipeline.compare.fit_from_document`), shared: the
+    """The fit of a fit document (:meth:`pipeline.fit.TrajectoryFit.from_dict`), shared: the
     voltage model only reads it."""
-    return _FITS.get(digest, lambda: compare.fit_from_document(_document(session, digest)))
+    return _FITS.get(digest, lambda: TrajectoryFit.from_dict(_document(session, digest)))
 
 
 def _fit_kind(session: Session, row: ParameterSet) -> tuple[int, bool]:

@@ -23,7 +23,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
-from pipeline.model import MESH_NAMES
+from helixlab.names import MESH_NAMES
 from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, params_from_dict
 from services import lists
 from services.artifacts import artifact_bytes, store_artifact

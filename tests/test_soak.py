@@ -25,8 +25,8 @@ import redis
 import sqlalchemy
 from sqlalchemy.pool import NullPool
 
-from services import synth as synth_command
 from pipeline.stages import JOB_MESH_NAMES
+from services import synth as synth_command
 from services.stages import PIPELINE
 from tests.service import API, Server, postgres_database, serve, start_worker
 

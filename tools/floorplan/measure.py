@@ -1,4 +1,4 @@
-"""Figures of the code's floor plan: the longest functions and the deepest import chain in services/.
+"""Figures of the code's floor plan: the longest functions, the deepest import chain in services/.
 
 Run from the repository's root: ``python tools/floorplan/measure.py``. The repeated blocks come
 from the project's ``duplicates`` tool, which is not part of the repository.
