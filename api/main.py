@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from api.app import create_app
 from services.context import build
 from services.db import migrate
-from services.queue import Worker
+from services.jobs.queue import Worker
 from services.settings import Settings
 
 

@@ -7,7 +7,7 @@ and all of them through H.264 (crf 28, B-frames) at 1280×720 and 1920×1080, 60
 the 17 mm actuator at 1.5 V (noise 2) is rendered for each method (marker, markerless) and
 tracked twice: by the trackers of this checkout and by the trackers as they were before
 issue 10 (``pipeline/tracking.py`` at ``BASELINE``, read with ``git show``, run through the
-same ``services.stages.track_camera``). Each track is triangulated as ``helixlab track``
+same ``services.jobs.catalogue.track_camera``). Each track is triangulated as ``helixlab track``
 does, and compared with the renderer's truth (``truth.json``'s ``tip_mm``).
 
 Printed, one row per clip and tracker: the condition, the method, the 3D tip RMS as a share
@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-import services.stages
 from pipeline.stages import triangulate_document
+from services.jobs import catalogue
+from services.jobs.catalogue import stage_params, track_camera
 from services.metadata import parse_metadata, stage_defaults
-from services.stages import stage_params, track_camera
 
 HELIXLAB = Path(sys.executable).with_name("helixlab")
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,11 +79,11 @@ def baseline_tracking():
 
 
 class Trackers:
-    """Switch ``services.stages.track_camera`` between this checkout's trackers and the
+    """Switch ``services.jobs.catalogue.track_camera`` between this checkout's trackers and the
     baseline's (which take none of ``rest_px``, ``roi_px``, ``body_px``)."""
 
     def __init__(self) -> None:
-        self.current = (services.stages.track_marker, services.stages.track_markerless)
+        self.current = (catalogue.track_marker, catalogue.track_markerless)
         old = baseline_tracking()
 
         def marker(frames, low, high, *, rest_px=None, roi_px=None, **kwargs):
@@ -95,7 +95,7 @@ class Trackers:
         self.baseline = (marker, markerless)
 
     def use(self, which: str) -> None:
-        services.stages.track_marker, services.stages.track_markerless = getattr(self, which)
+        catalogue.track_marker, catalogue.track_markerless = getattr(self, which)
 
 
 def synth(folder: Path, method: str, extra: tuple[str, ...], duration_s: float) -> Path:

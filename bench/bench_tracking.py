@@ -6,7 +6,7 @@
    synthetic run of the 17 mm actuator at 1.5 V (``helixlab synth … --noise 2``), clean and
    on a cluttered bench (``--conditions clutter,shadow``, and the red lead for the marker).
    Timed: what ``helixlab track`` does between reading the metadata and writing its files —
-   ``services.stages.track_camera`` for the side and then the iso video, then
+   ``services.jobs.catalogue.track_camera`` for the side and then the iso video, then
    ``pipeline.stages.triangulate_document`` — against the baseline of ``services.video.read_frames``
    over the same two files, consumed and nothing else, in the same run; best of 3 each,
    interleaved. The figure is baseline time / tracking time, so 1 would mean tracking costs

@@ -225,7 +225,7 @@ def record_bytes(
     small += _static_messages(cams, end_ns)
     small.sort(key=lambda m: m[:3])
 
-    # a thread per camera: its frames are read (decoded, in services.stages) and JPEG-encoded
+    # a thread per camera: its frames are read (decoded, in services.jobs) and JPEG-encoded
     # there, both of which let go of the GIL; the encoded messages wait in memory, a few
     # percent of the frames' size
     cameras_with_images = [c for c in CAMERA_NAMES if images.get(c) is not None]

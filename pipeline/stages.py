@@ -81,7 +81,7 @@ class Stage:
         It makes every output but the deferred ones.
     deferred :
         Outputs made on first request instead of by the job, then stored by digest like the
-        others (``services.runner.deferred_output``): what only some users read and costs
+        others (``services.jobs.run.deferred_output``): what only some users read and costs
         more than the rest of the job (the figures, the record). A reproduction makes them
         all, so that it compares every output.
     make :
@@ -203,7 +203,7 @@ def params_from_dict(cls: type[Any], data: Mapping[str, Any], where: str = "para
     return cls(**values)
 
 
-# -- ingest and track (their runs read videos: services.stages) ------------------------------
+# -- ingest and track (their runs read videos: services.jobs.catalogue) ---------------------
 
 VIDEO_INPUTS = ("side.video", "iso.video")
 
@@ -557,7 +557,7 @@ def deferred_export_files(
     """The figures and record.mcap of ``names`` (``EXPORT_DEFERRED``), from the run's documents.
 
     Each figure file is drawn alone (one figure in one format); ``images()`` gives the frames
-    for the record's image channels (``services.stages`` decodes them from the videos) and is
+    for the record's image channels (``services.jobs`` decodes them from the videos) and is
     called only when the record is asked for; without it the record has none.
     """
     names = tuple(names)

@@ -50,10 +50,10 @@ from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
+from services.db import utcnow
 from services.experiments import Invalid, NotFound, ServiceError
 from services.metadata import BaseFrameModel, another_world, check_in_front
 from services.models import Calibration
-from services.runner import utcnow
 from services.uploads import UploadedFile
 from services.video import jpeg_size
 

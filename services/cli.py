@@ -131,9 +131,9 @@ def run_track(args: argparse.Namespace) -> int:
     from pipeline.stages import triangulate_document
     from pipeline.stereo import track_csv
     from services.files import InputError, write_folder
+    from services.jobs.catalogue import stage_params, track_camera
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
     from services.progress import Bar
-    from services.stages import stage_params, track_camera
 
     try:
         text = Path(args.metadata).read_bytes()

@@ -12,8 +12,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.blobs import BlobStore
 from services.db import make_engine, session_factory
-from services.queue import Queue, make_huey
-from services.runner import RunnerContext
+from services.jobs.lease import Lease
+from services.jobs.queue import Queue, make_huey
+from services.jobs.run import RunnerContext
 from services.settings import Settings
 from services.tokens import KnownTokens
 from services.variants import VariantCache
@@ -38,15 +39,13 @@ def build(settings: Settings) -> Services:
     engine = make_engine(settings.resolved_database_url)
     blobs = BlobStore(settings.resolved_blob_dir)
     sessions = session_factory(engine, blobs)
-    runner = RunnerContext(
-        sessions=sessions,
-        blobs=blobs,
+    lease = Lease(
+        worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
         lease_s=settings.lease_s,
         heartbeat_s=settings.heartbeat_s,
         max_attempts=settings.max_attempts,
-        worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
-        max_stage_s=settings.max_stage_s,
     )
+    runner = RunnerContext(sessions, blobs, lease, max_stage_s=settings.max_stage_s)
     queue = Queue(make_huey(settings), runner)
     variants = VariantCache(blobs.root / "variants", settings.variant_cache_bytes)
     return Services(settings, engine, sessions, blobs, queue, runner, variants)

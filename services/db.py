@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.blobs import BlobStore
 
 MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
+#: the key of a session's ``info`` that holds its blob store (``services.jobs.cache``)
+BLOBS = "blobs"
 
 
 def make_engine(url: str) -> Engine:
@@ -39,9 +45,9 @@ def make_engine(url: str) -> Engine:
 
 
 def session_factory(engine: Engine, blobs: BlobStore | None = None) -> sessionmaker[Session]:
-    """Sessions on ``engine`` whose artifacts' bytes are in ``blobs`` (``services.artifacts``)."""
+    """Sessions on ``engine`` whose artifacts' bytes are in ``blobs`` (``services.jobs.cache``)."""
     return sessionmaker(
-        engine, expire_on_commit=False, info={"blobs": blobs} if blobs is not None else None
+        engine, expire_on_commit=False, info={BLOBS: blobs} if blobs is not None else None
     )
 
 
@@ -58,6 +64,26 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def utcnow() -> datetime:
+    """Now, in UTC: every timestamp a row holds."""
+    return datetime.now(UTC)
+
+
+def insert_unless_present(
+    session: Session, model: type, index_elements: Sequence[str] | None = None, **values: Any
+) -> None:
+    """Insert a ``model`` row of ``values`` unless a row with the same unique key exists.
+
+    Race-free (``ON CONFLICT DO NOTHING``), so that two requests or two workers making the
+    same row both succeed and one row is left; ``index_elements`` names the unique key when
+    the conflict must be on that one alone. Both dialects spell it alike but each builds it
+    with its own ``insert``.
+    """
+    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+    statement = insert(model).values(**values)
+    session.execute(statement.on_conflict_do_nothing(index_elements=index_elements))
 
 
 def alembic_config(url: str, blob_dir: Path | None = None):  # -> alembic.config.Config

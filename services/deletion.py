@@ -3,7 +3,7 @@
 An experiment goes with its jobs, stage runs, parameter sets and meshes. Its outputs are
 content-addressed artifacts that other experiments' runs may share (a cache hit reuses them),
 and its videos are blobs another upload may share: both are removed only when no row refers
-to them. An artifact's bytes are a blob too (``services.artifacts``). A blob no upload and no
+to them. An artifact's bytes are a blob too (``services.jobs.cache``). A blob no upload and no
 artifact refers to — a deleted experiment's video or result, one a refused upload left, one a
 crash left between writing an artifact's blob and committing its row — is removed once it
 has not been written for a grace period, so that a request or a job still between writing a
@@ -20,9 +20,9 @@ from sqlalchemy.orm import Session
 
 from services import lists
 from services.blobs import BlobStore
+from services.db import utcnow
 from services.experiments import get_experiment
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
-from services.runner import utcnow
 
 #: what a job of a deleted experiment that was still queued or running says, while it lasts
 CANCELLED = "cancelled: its experiment was deleted"

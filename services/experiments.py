@@ -16,8 +16,6 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from pipeline import compare
@@ -35,8 +33,20 @@ from pipeline.stages import (
     params_from_dict,
 )
 from services import lists
-from services.artifacts import artifact_bytes, artifact_path, store_artifact
 from services.blobs import BlobStore
+from services.db import insert_unless_present, utcnow
+from services.jobs.cache import artifact_bytes, artifact_path, store_artifact
+from services.jobs.catalogue import (
+    IMPORT,
+    IMPORTED_PIPELINE,
+    IMPORTED_TRACK,
+    PIPELINE,
+    STAGES,
+    Stage,
+    pipeline_of,
+    stage_params,
+)
+from services.jobs.run import RunnerContext, deferred_output
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
@@ -55,17 +65,6 @@ from services.models import (
     Upload,
 )
 from services.recording import RecordingError, split_recording
-from services.runner import RunnerContext, deferred_output, utcnow
-from services.stages import (
-    IMPORT,
-    IMPORTED_PIPELINE,
-    IMPORTED_TRACK,
-    PIPELINE,
-    STAGES,
-    Stage,
-    pipeline_of,
-    stage_params,
-)
 from services.tracks import TrackError, import_track
 from services.uploads import UploadedFile
 from services.variants import VariantCache
@@ -102,13 +101,9 @@ class Invalid(ServiceError):
     status = 422
 
 
-def _insert(session: Session):
-    return pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-
-
 def _get_or_create(session: Session, model: type, keys: Mapping[str, Any], values: Mapping):
     """The row with ``keys``, inserted with ``values`` unless it exists (race-free)."""
-    session.execute(_insert(session)(model).values(**keys, **values).on_conflict_do_nothing())
+    insert_unless_present(session, model, **keys, **values)
     return session.scalar(select(model).filter_by(**keys))
 
 
@@ -258,24 +253,22 @@ def create_experiment(
     # insert-or-return: a request with the same key may have passed the check above at the
     # same time; the key's unique constraint decides which one made the experiment (the
     # other waits for its commit, then finds it)
-    session.execute(
-        _insert(session)(Experiment)
-        .values(
-            id=experiment_id,
-            label=metadata.label,
-            actuator_id=actuator.id,
-            voltage_v=metadata.voltage_v,
-            metadata_doc=document,
-            stage_defaults=defaults,
-            side_upload_id=uploads[0].id,
-            iso_upload_id=uploads[1].id,
-            calibration_id=metadata.calibration_id,
-            base_frame=placement,
-            idempotency_key=idempotency_key,
-            request_digest=request_digest,
-            created_at=utcnow(),
-        )
-        .on_conflict_do_nothing()
+    insert_unless_present(
+        session,
+        Experiment,
+        id=experiment_id,
+        label=metadata.label,
+        actuator_id=actuator.id,
+        voltage_v=metadata.voltage_v,
+        metadata_doc=document,
+        stage_defaults=defaults,
+        side_upload_id=uploads[0].id,
+        iso_upload_id=uploads[1].id,
+        calibration_id=metadata.calibration_id,
+        base_frame=placement,
+        idempotency_key=idempotency_key,
+        request_digest=request_digest,
+        created_at=utcnow(),
     )
     experiment = session.get(Experiment, experiment_id)
     if experiment is None:
@@ -583,7 +576,7 @@ def run_result(
     """The output ``name`` of the run :func:`run_of` chooses.
 
     A stage's deferred output (the figures, the record) is made on this first request and
-    stored, with ``ctx``'s sessions and blob store (``services.runner.deferred_output``).
+    stored, with ``ctx``'s sessions and blob store (``services.jobs.run.deferred_output``).
     """
     job = run_of(session, experiment_id, run)
     for stage_run in stage_runs(session, job.id):

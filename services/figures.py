@@ -22,7 +22,7 @@ from services.experiments import (
     run_result,
     variant_key,
 )
-from services.runner import RunnerContext
+from services.jobs.run import RunnerContext
 from services.variants import VariantCache
 
 #: runs the figure's footnote names one by one; the rest are counted
@@ -64,7 +64,7 @@ def experiment_figure(
     column ``width``.
 
     The default width is the export stage's deferred output, drawn on its first request and
-    stored (``ctx``, ``services.runner.deferred_output``); another is drawn from the run's
+    stored (``ctx``, ``services.jobs.run.deferred_output``); another is drawn from the run's
     documents and kept in ``variants`` by their digests and the width.
     """
     job_id = run_of(session, experiment_id, run).id

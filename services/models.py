@@ -193,7 +193,7 @@ class StageRun(Base):
 
 class Artifact(Base):
     """A stage output by content (sha256 of its bytes): parameter sets, tracks, meshes. The
-    bytes are the blob of that digest in the blob store (``services.artifacts``)."""
+    bytes are the blob of that digest in the blob store (``services.jobs.cache``)."""
 
     __tablename__ = "artifacts"
 

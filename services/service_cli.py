@@ -76,12 +76,12 @@ def run_serve(args: argparse.Namespace) -> None:
 
 def run_worker(args: argparse.Namespace) -> None:
     from services.context import build
-    from services.queue import Worker
+    from services.jobs.queue import Worker
 
     settings = _settings(args)
     migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
-    print(f"helixlab worker {services.runner.worker_id} taking jobs", flush=True)
+    print(f"helixlab worker {services.runner.lease.worker_id} taking jobs", flush=True)
     Worker(
         services.queue,
         settings.requeue_s,

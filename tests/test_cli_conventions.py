@@ -92,7 +92,7 @@ def test_version_is_the_package_and_the_commit():
 
 
 def test_the_provenance_records_the_same_commit():
-    from services.runner import library_versions
+    from services.jobs.run import library_versions
     from services.version import commit
 
     assert library_versions()["helixlab commit"] == commit()

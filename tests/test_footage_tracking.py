@@ -16,8 +16,8 @@ import json
 import numpy as np
 import pytest
 
+from services.jobs.catalogue import stage_params
 from services.metadata import parse_metadata, stage_defaults
-from services.stages import stage_params
 from tests.test_track import helixlab
 
 TARGET = {"marker": 0.005, "markerless": 0.02}  # of the outer diameter

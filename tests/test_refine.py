@@ -25,8 +25,8 @@ from pipeline.stages import TRIANGULATE, params_from_dict, run_triangulate
 from pipeline.tolerances import TOL
 from pipeline.triangulate import triangulate
 from services import cli
+from services.jobs.catalogue import stage_params, track_camera
 from services.metadata import parse_metadata, stage_defaults
-from services.stages import stage_params, track_camera
 
 SEEDS = range(4)
 

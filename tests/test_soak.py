@@ -27,7 +27,7 @@ from sqlalchemy.pool import NullPool
 
 from services import synth as synth_command
 from services.experiments import MESH_NAMES
-from services.stages import PIPELINE
+from services.jobs.catalogue import PIPELINE
 from tests.service import API, Server, postgres_database, serve, start_worker
 
 DATABASE_URL = os.environ.get("DATABASE_URL")

@@ -55,8 +55,8 @@ def stage_outputs(folder: Path, stages=None) -> dict[str, dict[str, str]]:
     ``stages`` replaces the job's stage list (a test hands in a changed stage).
     """
     from pipeline.stages import VIDEO_INPUTS
+    from services.jobs.catalogue import PIPELINE, stage_params
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
-    from services.stages import PIPELINE, stage_params
 
     metadata = parse_metadata((folder / "metadata.json").read_bytes())
     cameras, _ = cameras_in_base_frame(metadata, metadata.cameras.model_dump())
@@ -145,7 +145,7 @@ def test_every_stage_writes_the_recorded_bytes_under_its_recorded_version(golden
 
 def test_a_changed_output_without_a_version_bump_fails_and_a_bump_asks_for_the_table(run, golden):
     from pipeline.stages import FIT
-    from services.stages import PIPELINE
+    from services.jobs.catalogue import PIPELINE
 
     def louder_fit(inputs, params, progress):
         outputs = FIT.run(inputs, params, progress)

@@ -1,11 +1,10 @@
 """The job queue: Huey on SQLite (the embedded default) or Redis (many hosts).
 
 The queue only carries job ids; the job rows are the truth. A worker runs Huey's consumer for
-the ``run_job`` task and, beside it, a sweeper that hands the queue again every job whose
-lease lapsed (its worker died) or that waited too long queued (the queue lost it, say when
-Redis restarted); duplicates are harmless, since a worker claims a job by an atomic update.
-The sweeper also removes the blob store's temporary files that a killed upload left behind,
-and now and then the stored blobs no upload refers to (a refused upload's videos).
+the ``run_job`` task and, beside it, a sweeper that hands the queue again the jobs it may have
+lost (``services.jobs.lease.sweep``: a lapsed lease, or queued too long). The sweeper also
+removes the blob store's temporary files that a killed upload left behind, and now and then
+the stored blobs no upload refers to (a refused upload's videos).
 """
 
 from __future__ import annotations
@@ -13,15 +12,12 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-from datetime import timedelta
 
 from huey import Huey, RedisHuey, SqliteHuey
-from sqlalchemy import select, update
 
-from services import lists
 from services.db import session_scope
-from services.models import Job
-from services.runner import RunnerContext, execute, utcnow
+from services.jobs.lease import sweep
+from services.jobs.run import RunnerContext, execute
 from services.settings import Settings
 
 log = logging.getLogger("helixlab.queue")
@@ -76,39 +72,6 @@ class Queue:
         return len(self.huey)
 
 
-def requeue_stale(context: RunnerContext, queue: Queue, requeue_s: float) -> int:
-    """Hand the queue again the jobs it may have lost; fail those out of attempts."""
-    now = utcnow()
-    handed = 0
-    with session_scope(context.sessions) as session:
-        lapsed = session.scalars(
-            select(Job).where(Job.status == "running", Job.lease_expires_at < now)
-        ).all()
-        if any(job.attempts >= context.max_attempts for job in lapsed):
-            lists.changed(session, lists.EXPERIMENTS)  # before the jobs' rows: services.lists
-        for job in lapsed:
-            if job.attempts >= context.max_attempts:
-                job.status, job.finished_at = "failed", now
-                job.error = (
-                    f"failed after {job.attempts} attempts: the worker running it stopped "
-                    "answering (its lease lapsed)"
-                )
-                job.lease_expires_at = None
-        waiting = session.scalars(
-            select(Job).where(
-                Job.status == "queued", Job.queued_at < now - timedelta(seconds=requeue_s)
-            )
-        ).all()
-        stale = [job.id for job in lapsed if job.status == "running"] + [j.id for j in waiting]
-        if waiting:
-            session.execute(
-                update(Job).where(Job.id.in_([j.id for j in waiting])).values(queued_at=now)
-            )
-    for job_id in stale:
-        handed += queue.enqueue(job_id)
-    return handed
-
-
 class Worker:
     """Huey's consumer for ``run_job`` plus the sweeper, in threads of this process."""
 
@@ -156,7 +119,8 @@ class Worker:
                 except Exception:  # the database or the store is away: the next one retries
                     log.exception("collecting unreferenced blobs failed")
             try:
-                requeue_stale(self.queue.context, self.queue, self.requeue_s)
+                context = self.queue.context
+                sweep(context.sessions, context.lease, self.queue.enqueue, self.requeue_s)
             except Exception:  # the database or the queue is away: the next sweep retries
                 log.exception("sweep failed")
             try:

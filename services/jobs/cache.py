@@ -1,5 +1,9 @@
-"""Artifacts' bytes: files in the blob store, named by their sha256; a row holds only the
-digest, the size and the media type.
+"""The stages' cache: a stage run's outputs found by its cache key, and the outputs' bytes.
+
+A stage's cache key (``pipeline.stages.Stage.cache_key``) hashes its name, version, params and
+input digests; a succeeded run of the same key lends its outputs to every later run of it.
+The outputs are artifacts: files in the blob store, named by their sha256, whose row holds only
+the digest, the size and the media type.
 
 A session finds the store in its ``info`` (``services.db.session_factory`` puts it there), so
 that whatever reads a row can read its bytes without being handed the store through every
@@ -12,16 +16,36 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.stages import media_type
 from services.blobs import BlobStore
-from services.models import Artifact
+from services.db import BLOBS, insert_unless_present
+from services.models import Artifact, StageRun
 
-#: the key of a session's ``info`` that holds its blob store
-BLOBS = "blobs"
+
+def cached_run(session: Session, key: str) -> StageRun | None:
+    """The first succeeded stage run of cache key ``key``, whose outputs a new run reuses."""
+    return session.scalar(
+        select(StageRun)
+        .where(StageRun.cache_key == key, StageRun.status == "succeeded")
+        .order_by(StageRun.id)
+        .limit(1)
+    )
+
+
+def made_by_another(session: Session, run: StageRun, name: str) -> str | None:
+    """The digest of the deferred output ``name`` that another succeeded run of ``run``'s
+    cache key made; None when none has."""
+    others = session.scalars(
+        select(StageRun.outputs).where(
+            StageRun.cache_key == run.cache_key,
+            StageRun.status == "succeeded",
+            StageRun.id != run.id,
+        )
+    )
+    return next((outputs[name] for outputs in others if name in outputs), None)
 
 
 def blob_store(session: Session) -> BlobStore:
@@ -44,9 +68,9 @@ def store_artifact(session: Session, name: str, data: bytes) -> str:
     """Store ``data`` as the artifact ``name`` (its media type follows the name) unless its
     digest is stored already; its digest. The file is durable before the row is inserted."""
     info = blob_store(session).put_bytes(data)
-    values = {"digest": info.digest, "media_type": media_type(name), "size": info.size}
-    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-    session.execute(insert(Artifact).values(**values).on_conflict_do_nothing())
+    insert_unless_present(
+        session, Artifact, digest=info.digest, media_type=media_type(name), size=info.size
+    )
     return info.digest
 
 
