@@ -306,6 +306,7 @@ async def post_experiment(
                     idempotency_key,
                     recording=upload.files.get("recording"),
                     token_id=slot.token_id,
+                    limits=services.limits,
                 )
             slot.bind(job.id)  # before the commit: the job counts once against the token
             return experiment.id, job.id, created, duplicate_of
@@ -342,7 +343,7 @@ async def post_experiment(
 )
 async def post_preview(request: Request, services: ServicesDep, _token: WriteToken) -> Response:
     """A video's first frame (multipart ``video``) as PNG, as the pipeline decodes it."""
-    data = await first_frame_png(request, services.settings.max_upload_bytes)
+    data = await first_frame_png(request, services.settings.max_upload_bytes, services.limits)
     return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 

@@ -1,4 +1,4 @@
-"""The ASGI application as ``helixlab serve`` runs it: settings from the environment."""
+"""The ASGI application as ``helixlab serve`` runs it, from the settings the command built."""
 
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ from services.context import build
 from services.db import migrate
 from services.jobs.queue import Worker
 from services.settings import Settings
+from services.video import quiet_decoders
 
 
-def create_from_env() -> FastAPI:
-    """Migrate, connect, and (``HELIXLAB_EMBEDDED_WORKER``) run a worker in this process."""
-    settings = Settings()
+def create(settings: Settings) -> FastAPI:
+    """Migrate, connect, and (``settings.embedded_worker``) run a worker in this process."""
+    quiet_decoders()  # before the first upload's video opens
     migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     app = create_app(services)

@@ -107,7 +107,7 @@ def synth(folder: Path, method: str, extra: tuple[str, ...], duration_s: float) 
 
 
 def track(folder: Path) -> dict:
-    """What ``helixlab track`` does with the files (``services.cli.run_track``)."""
+    """What ``helixlab track`` does with the files (``services.cli.local.run_track``)."""
     metadata = parse_metadata((folder / "metadata.json").read_bytes())
     cameras = metadata.cameras.model_dump()
     params = stage_params(stage_defaults(metadata, cameras))

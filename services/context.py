@@ -18,6 +18,7 @@ from services.jobs.run import RunnerContext
 from services.settings import Settings
 from services.tokens import KnownTokens
 from services.variants import VariantCache
+from services.video import VideoLimits
 
 
 @dataclass
@@ -30,6 +31,8 @@ class Services:
     runner: RunnerContext
     #: mesh variants and figures at another width, made on request (``services.variants``)
     variants: VariantCache
+    #: what a video may cost to decode: an upload's, a preview's and a job's
+    limits: VideoLimits
     #: the tokens found lately, so that a request need not look its token up again
     tokens: KnownTokens = field(default_factory=KnownTokens)
 
@@ -45,7 +48,8 @@ def build(settings: Settings) -> Services:
         heartbeat_s=settings.heartbeat_s,
         max_attempts=settings.max_attempts,
     )
-    runner = RunnerContext(sessions, blobs, lease, max_stage_s=settings.max_stage_s)
+    limits = VideoLimits.of(settings)
+    runner = RunnerContext(sessions, blobs, lease, limits, max_stage_s=settings.max_stage_s)
     queue = Queue(make_huey(settings), runner)
     variants = VariantCache(blobs.root / "variants", settings.variant_cache_bytes)
-    return Services(settings, engine, sessions, blobs, queue, runner, variants)
+    return Services(settings, engine, sessions, blobs, queue, runner, variants, limits)

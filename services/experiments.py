@@ -68,7 +68,7 @@ from services.recording import RecordingError, split_recording
 from services.tracks import TrackError, import_track
 from services.uploads import UploadedFile
 from services.variants import VariantCache
-from services.video import VideoError, check_start
+from services.video import VideoError, VideoLimits, check_start
 
 MESH_NAMES = ("final.stl", "final.glb", "animated.glb", "rest.stl")
 #: vertices a mesh request may build, its four meshes together: it is built while the request
@@ -132,9 +132,11 @@ def _cameras(
         raise Invalid(f"metadata: {message}") from None
 
 
-def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int]) -> None:
+def _probe(
+    blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int], limits: VideoLimits
+) -> None:
     try:
-        check_start(blobs.path(upload.blob.digest), expected_size=size)
+        check_start(blobs.path(upload.blob.digest), expected_size=size, limits=limits)
     except VideoError as e:
         status = 415 if e.reason.startswith("not a video") else 422
         # the reason alone: the path is the store's, not the client's
@@ -163,6 +165,8 @@ def create_experiment(
     idempotency_key: str | None,
     recording: UploadedFile | None = None,
     token_id: int | None = None,
+    *,
+    limits: VideoLimits,
 ) -> tuple[Experiment, Job, bool, str | None]:
     """The experiment and its first job (queued), whether they are new, and the experiment
     this upload duplicates (then returned instead of a new one), if it does.
@@ -173,7 +177,8 @@ def create_experiment(
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
     is a conflict (409) if it is not. Videos and metadata equal to an existing experiment's
-    return that experiment, unless the metadata asks for a ``replicate``.
+    return that experiment, unless the metadata asks for a ``replicate``. The videos' start
+    is checked under ``limits`` (the settings') before the job is queued.
     """
     if recording is not None and (side is not None or iso is not None):
         raise Invalid("give either side and iso videos or one recording, not both")
@@ -210,8 +215,8 @@ def create_experiment(
     cameras, placement = _cameras(session, metadata)
     if recording is not None:
         side, iso = _split(blobs, recording, metadata)
-    _probe(blobs, side, "side", cameras["side"]["image_size"])
-    _probe(blobs, iso, "iso", cameras["iso"]["image_size"])
+    _probe(blobs, side, "side", cameras["side"]["image_size"], limits)
+    _probe(blobs, iso, "iso", cameras["iso"]["image_size"], limits)
     try:
         defaults = stage_defaults(metadata, cameras)
         stage_params(defaults)

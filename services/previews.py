@@ -26,7 +26,7 @@ from starlette.requests import Request
 from services.blobs import BlobStore, BlobStoreError
 from services.experiments import ServiceError
 from services.uploads import read_multipart
-from services.video import VideoError, read_frames
+from services.video import VideoError, VideoLimits, read_frames
 
 #: the multipart field that carries the video
 FIELD = "video"
@@ -35,13 +35,15 @@ FIELD = "video"
 _FRAMES_CHECKED = 2
 
 
-def first_frame(path: Path) -> np.ndarray:
+def first_frame(path: Path, limits: VideoLimits | None = None) -> np.ndarray:
     """The first frame of a video, once a second one has decoded too.
 
     Parameters
     ----------
     path : Path
         A video file (any container and codec OpenCV's FFmpeg reads, or one camera's MCAP).
+    limits : VideoLimits, optional
+        What the video may cost (the settings'); their defaults when left out.
 
     Returns
     -------
@@ -53,7 +55,7 @@ def first_frame(path: Path) -> np.ndarray:
     VideoError
         Not a video, fewer than 2 frames decode, or over the video limits (``VideoLimits``).
     """
-    frames = read_frames(path)
+    frames = read_frames(path, limits=limits)
     try:
         # the reader raises, with its reason, for a file that yields fewer than 2 frames
         decoded = list(islice(frames, _FRAMES_CHECKED))
@@ -70,7 +72,7 @@ def png(image: np.ndarray) -> bytes:
     return encoded.tobytes()
 
 
-async def first_frame_png(request: Request, max_file_bytes: int) -> bytes:
+async def first_frame_png(request: Request, max_file_bytes: int, limits: VideoLimits) -> bytes:
     """Stream the request's multipart ``video`` to a scratch file, and answer its first frame.
 
     Parameters
@@ -79,6 +81,8 @@ async def first_frame_png(request: Request, max_file_bytes: int) -> bytes:
         A multipart/form-data request with one file field, ``video``, whose body is unread.
     max_file_bytes : int
         The upload limit (``HELIXLAB_MAX_UPLOAD_BYTES``).
+    limits : VideoLimits
+        What the video may cost to decode (``HELIXLAB_MAX_VIDEO_FRAMES``, ``…_FRAME_PIXELS``).
 
     Returns
     -------
@@ -110,7 +114,7 @@ async def first_frame_png(request: Request, max_file_bytes: int) -> bytes:
         )
         path = store.path(upload.files[FIELD].blob.digest)
         try:
-            image = await anyio.to_thread.run_sync(first_frame, path)
+            image = await anyio.to_thread.run_sync(first_frame, path, limits)
         except VideoError as e:
             status = 415 if e.reason.startswith("not a video") else 422
             # the reason alone: the scratch path means nothing to the client

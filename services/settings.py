@@ -9,6 +9,9 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 GIB = 1024**3
+#: what one video may cost by default (``services.video.VideoLimits``)
+MAX_VIDEO_FRAMES = 100_000
+MAX_FRAME_PIXELS = 4096 * 4096
 
 
 class Settings(BaseSettings):
@@ -77,8 +80,8 @@ class Settings(BaseSettings):
     # helixlab serve: the API process runs a worker too (the embedded default)
     embedded_worker: bool = False
     # what one client may ask of the service (a mistake or an attack costs this much at most)
-    max_video_frames: int = Field(default=100_000, ge=2)
-    max_frame_pixels: int = Field(default=4096 * 4096, ge=1)
+    max_video_frames: int = Field(default=MAX_VIDEO_FRAMES, ge=2)
+    max_frame_pixels: int = Field(default=MAX_FRAME_PIXELS, ge=1)
     max_active_jobs_per_token: int = Field(default=200, ge=1)
     max_stage_s: float = Field(default=3600.0, gt=0, allow_inf_nan=False)
     rate_limit_per_s: float = Field(default=50.0, gt=0, allow_inf_nan=False)
@@ -104,3 +107,20 @@ class Settings(BaseSettings):
     @cached_property
     def queue_file(self) -> Path:
         return (self.data_dir / "queue.db").resolve()
+
+
+class ClientSettings(BaseSettings):
+    """What ``helixlab submit`` and ``helixlab get`` fall back on when not given them.
+
+    Attributes
+    ----------
+    url : str or None
+        ``HELIXLAB_URL``: the service's URL.
+    token : str or None
+        ``HELIXLAB_TOKEN``: an API token.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="HELIXLAB_", extra="ignore")
+
+    url: str | None = None
+    token: str | None = None

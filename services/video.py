@@ -33,7 +33,8 @@ A file that starts with MCAP's magic bytes is one camera's topic of a recording
 (``services.recording``): its frames are its JPEG (or PNG) images, their times the recording's
 log times, and the same checks hold (the size, at least 2 frames, times that increase).
 
-A video may cost only so much (:class:`VideoLimits`, from the settings): a frame of more pixels
+A video may cost only so much (:class:`VideoLimits`, which whoever holds the settings passes
+down; the settings' defaults otherwise): a frame of more pixels
 than ``HELIXLAB_MAX_FRAME_PIXELS`` is refused from what the headers declare (Y4M, MJPEG, AVI,
 MP4/MOV: :func:`declared_frame_size`) before FFmpeg opens the file, and from FFmpeg's figure
 before the first frame is decoded; a video of more frames than ``HELIXLAB_MAX_VIDEO_FRAMES``
@@ -49,18 +50,16 @@ import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 
 from services import recording
-from services.settings import Settings
+from services.settings import MAX_FRAME_PIXELS, MAX_VIDEO_FRAMES
 
-# FFmpeg's and OpenCV's own log lines would reach the terminal beside helixlab's one-line
-# refusals, which give their reasons; set before the first capture opens the backend
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+if TYPE_CHECKING:
+    from services.settings import Settings
 
 TimestampsSource = Literal["container", "frame-rate"]
 
@@ -141,7 +140,71 @@ class VideoFrame:
     image: np.ndarray
 
 
-def probe_video(path: Path, expected_size: Sequence[int] | None = None) -> VideoInfo:
+def quiet_decoders() -> None:
+    """Keep FFmpeg's and OpenCV's own log lines off the terminal, beside helixlab's one-line
+    refusals that give their reasons.
+
+    For the process's entry (the API's, a worker's, a command's) to call before its first
+    video opens: FFmpeg's level is read when the first capture opens the backend.
+    """
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+
+@dataclass(frozen=True)
+class VideoLimits:
+    """What one video may cost to decode; the settings' defaults unless given.
+
+    Parameters
+    ----------
+    max_frames : int
+        Frames a video may have (``HELIXLAB_MAX_VIDEO_FRAMES``).
+    max_frame_pixels : int
+        Width × height of a frame (``HELIXLAB_MAX_FRAME_PIXELS``).
+    """
+
+    max_frames: int = MAX_VIDEO_FRAMES
+    max_frame_pixels: int = MAX_FRAME_PIXELS
+
+    @classmethod
+    def of(cls, settings: Settings) -> VideoLimits:
+        """The limits ``settings`` name."""
+        return cls(settings.max_video_frames, settings.max_frame_pixels)
+
+    def check_pixels(self, path: Path, width: int, height: int, source: str) -> None:
+        """VideoError unless a ``width`` × ``height`` px frame is allowed; ``source`` says who
+        claims that size."""
+        if width * height > self.max_frame_pixels:
+            raise VideoError(
+                path,
+                f"frames of {width}×{height} px ({source}) are more than the "
+                f"{self.max_frame_pixels} pixels a frame may have (HELIXLAB_MAX_FRAME_PIXELS)",
+            )
+
+    def check_frames(self, path: Path, count: int, what: str) -> None:
+        """VideoError if ``count`` frames are more than allowed; ``what`` says how many came."""
+        if count > self.max_frames:
+            raise VideoError(
+                path,
+                f"{what}, more than the {self.max_frames} frames a video may have "
+                "(HELIXLAB_MAX_VIDEO_FRAMES)",
+            )
+
+
+@dataclass(frozen=True)
+class VideoFile:
+    """A video a stage reads: its file, and the limits it is decoded under."""
+
+    path: Path
+    limits: VideoLimits = VideoLimits()
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+
+def probe_video(
+    path: Path, expected_size: Sequence[int] | None = None, *, limits: VideoLimits | None = None
+) -> VideoInfo:
     """Decode a whole video once, check it, and describe it.
 
     Every frame is decoded (converted to BGR only for the first): neither truncation nor the
@@ -153,6 +216,8 @@ def probe_video(path: Path, expected_size: Sequence[int] | None = None) -> Video
         The video file.
     expected_size : (2,) int, optional
         The camera's ``image_size``, [width, height] px, that the frames must have.
+    limits : VideoLimits, optional
+        What the video may cost; the settings' defaults when left out.
 
     Returns
     -------
@@ -163,7 +228,7 @@ def probe_video(path: Path, expected_size: Sequence[int] | None = None) -> Video
     VideoError
         Not a video, fewer than 2 decodable frames, truncated, or the wrong frame size.
     """
-    decoder = _Decoder(Path(path), expected_size, images=False)
+    decoder = _Decoder(Path(path), expected_size, images=False, limits=limits)
     for _ in decoder:
         pass
     return _info(decoder)
@@ -183,7 +248,9 @@ def _info(decoder: _Decoder) -> VideoInfo:
     )
 
 
-def check_start(path: Path, expected_size: Sequence[int] | None = None) -> None:
+def check_start(
+    path: Path, expected_size: Sequence[int] | None = None, *, limits: VideoLimits | None = None
+) -> None:
     """Check the start of a video only: it opens, two frames decode, the size is the camera's.
 
     What an upload's probe needs before its job is queued, at the cost of two frames whatever
@@ -194,7 +261,7 @@ def check_start(path: Path, expected_size: Sequence[int] | None = None) -> None:
     VideoError
         Not a video, fewer than 2 decodable frames, or the wrong frame size.
     """
-    frames = iter(_Decoder(Path(path), expected_size, images=False))
+    frames = iter(_Decoder(Path(path), expected_size, images=False, limits=limits))
     try:
         for _ in range(2):
             next(frames)
@@ -217,7 +284,11 @@ def frame_count_hint(path: Path) -> int | None:
 
 
 def read_frames(
-    path: Path, expected_size: Sequence[int] | None = None, *, described: list | None = None
+    path: Path,
+    expected_size: Sequence[int] | None = None,
+    *,
+    described: list | None = None,
+    limits: VideoLimits | None = None,
 ) -> Iterator[VideoFrame]:
     """Yield a video's frames with their times, one at a time.
 
@@ -234,6 +305,8 @@ def read_frames(
         The video file.
     expected_size : (2,) int, optional
         The camera's ``image_size``, [width, height] px.
+    limits : VideoLimits, optional
+        What the video may cost; the settings' defaults when left out.
 
     Yields
     ------
@@ -244,7 +317,7 @@ def read_frames(
     VideoError
         As :func:`probe_video`.
     """
-    decoder = _Decoder(Path(path), expected_size, images=True)
+    decoder = _Decoder(Path(path), expected_size, images=True, limits=limits)
     for index, t_s, image in decoder:
         yield VideoFrame(index, t_s, image)
     if described is not None:
@@ -270,7 +343,7 @@ class _Decoder:
         self.path = path
         self.expected_size = None if expected_size is None else tuple(int(v) for v in expected_size)
         self.images = images
-        self.limits = limits if limits is not None else VideoLimits.from_settings()
+        self.limits = limits if limits is not None else VideoLimits()
         self.count = 0
         self.size = (0, 0)
         self.fps = math.nan
@@ -708,47 +781,6 @@ _MAX_BOXES = 4096
 _JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 # ISO-BMFF boxes on the way from a track's media box to its sample descriptions
 _ISO_PATH = (b"minf", b"stbl", b"stsd")
-
-
-@dataclass(frozen=True)
-class VideoLimits:
-    """What one video may cost to decode (``services.settings``).
-
-    Parameters
-    ----------
-    max_frames : int
-        Frames a video may have (``HELIXLAB_MAX_VIDEO_FRAMES``).
-    max_frame_pixels : int
-        Width × height of a frame (``HELIXLAB_MAX_FRAME_PIXELS``).
-    """
-
-    max_frames: int
-    max_frame_pixels: int
-
-    @classmethod
-    def from_settings(cls) -> VideoLimits:
-        """This process's limits, from its settings (the environment)."""
-        settings = Settings()
-        return cls(settings.max_video_frames, settings.max_frame_pixels)
-
-    def check_pixels(self, path: Path, width: int, height: int, source: str) -> None:
-        """VideoError unless a ``width`` × ``height`` px frame is allowed; ``source`` says who
-        claims that size."""
-        if width * height > self.max_frame_pixels:
-            raise VideoError(
-                path,
-                f"frames of {width}×{height} px ({source}) are more than the "
-                f"{self.max_frame_pixels} pixels a frame may have (HELIXLAB_MAX_FRAME_PIXELS)",
-            )
-
-    def check_frames(self, path: Path, count: int, what: str) -> None:
-        """VideoError if ``count`` frames are more than allowed; ``what`` says how many came."""
-        if count > self.max_frames:
-            raise VideoError(
-                path,
-                f"{what}, more than the {self.max_frames} frames a video may have "
-                "(HELIXLAB_MAX_VIDEO_FRAMES)",
-            )
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:

@@ -146,8 +146,8 @@ def test_help_answers_without_the_science_or_the_database():
     OpenCV, SQLAlchemy behind them) only when one of theirs runs (issue 14)."""
     code = (
         "import sys; from services import cli; code = cli.main(['--help']); "
-        "heavy = [m for m in ('numpy', 'cv2', 'sqlalchemy', 'pydantic', 'services.synth', "
-        "'services.service_cli') if m in sys.modules]; print(code, heavy)"
+        "heavy = [m for m in ('numpy', 'cv2', 'sqlalchemy', 'pydantic', 'services.cli.synth', "
+        "'services.cli.service') if m in sys.modules]; print(code, heavy)"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.stdout.strip().splitlines()[-1] == "0 []", result.stdout + result.stderr

@@ -30,7 +30,7 @@ import pytest
 import redis
 from huey import RedisHuey
 
-from services import synth as synth_command
+from services.cli import synth as synth_command
 from services.experiments import MESH_NAMES
 from services.video import read_frames, write_video
 from tests.service import API, Server, serve, start_worker

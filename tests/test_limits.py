@@ -23,7 +23,7 @@ from pydantic import ValidationError
 
 from api.limits import RateLimiter
 from services.settings import Settings
-from services.video import VideoError, probe_video, read_frames
+from services.video import VideoError, VideoLimits, probe_video, read_frames
 from tests.service import API, helixlab, serve, start_worker, synth
 
 LIMIT_VARIABLES = (
@@ -178,30 +178,34 @@ def test_a_bucket_needs_a_rate_and_a_size():
 # -- videos, in-process ---------------------------------------------------------------------
 
 
-def test_frames_past_the_limit_are_refused_from_the_count_or_as_they_decode(
-    run, tmp_path, monkeypatch
-):
-    monkeypatch.setenv("HELIXLAB_MAX_VIDEO_FRAMES", "30")
+def test_frames_past_the_limit_are_refused_from_the_count_or_as_they_decode(run, tmp_path):
+    thirty = VideoLimits(max_frames=30)
     with pytest.raises(VideoError, match="the container lists 60 frames, more than the 30"):
-        probe_video(run / "side.mp4")
+        probe_video(run / "side.mp4", limits=thirty)
     stream = tmp_path / "side.y4m"
     stream.write_bytes(raw_y4m(run / "side.mp4"))
     read = []
     with pytest.raises(VideoError, match="frame 31 decodes, more than the 30 frames"):
-        for frame in read_frames(stream):
+        for frame in read_frames(stream, limits=thirty):
             read.append(frame.index)
     assert read == list(range(30))
-    monkeypatch.setenv("HELIXLAB_MAX_VIDEO_FRAMES", "60")
-    assert probe_video(stream).frame_count == 60
+    assert probe_video(stream, limits=VideoLimits(max_frames=60)).frame_count == 60
 
 
-def test_pixels_past_the_limit_are_refused_before_a_frame_decodes(run, monkeypatch):
-    monkeypatch.setenv("HELIXLAB_MAX_FRAME_PIXELS", str(640 * 480 - 1))
-    frames = read_frames(run / "side.mp4")
+def test_pixels_past_the_limit_are_refused_before_a_frame_decodes(run):
+    frames = read_frames(run / "side.mp4", limits=VideoLimits(max_frame_pixels=640 * 480 - 1))
     with pytest.raises(VideoError, match=r"640×480 px \(as the container's headers declare\)"):
         next(frames)
-    monkeypatch.setenv("HELIXLAB_MAX_FRAME_PIXELS", str(640 * 480))
-    assert probe_video(run / "side.mp4").frame_count == 60
+    limits = VideoLimits(max_frame_pixels=640 * 480)
+    assert probe_video(run / "side.mp4", limits=limits).frame_count == 60
+
+
+def test_the_limits_are_the_settings_and_their_defaults_the_settings_defaults(no_limit_variables):
+    from services.settings import Settings
+
+    assert VideoLimits() == VideoLimits.of(Settings())
+    settings = Settings(max_video_frames=30, max_frame_pixels=100)
+    assert VideoLimits.of(settings) == VideoLimits(30, 100)
 
 
 # -- through the service --------------------------------------------------------------------

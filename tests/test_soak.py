@@ -25,7 +25,7 @@ import redis
 import sqlalchemy
 from sqlalchemy.pool import NullPool
 
-from services import synth as synth_command
+from services.cli import synth as synth_command
 from services.experiments import MESH_NAMES
 from services.jobs.catalogue import PIPELINE
 from tests.service import API, Server, postgres_database, serve, start_worker

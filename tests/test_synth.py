@@ -15,7 +15,8 @@ from pipeline.actuator import Actuator
 from pipeline.camera import Camera
 from pipeline.footage import NAMES
 from pipeline.synthetic import PAPER_ACTUATORS
-from services import cli, synth
+from services import cli
+from services.cli import synth
 from services.video import read_frames
 from tests.pipeline.test_render import marker_centroid
 
@@ -284,9 +285,9 @@ def test_rerun_into_an_existing_folder_replaces_the_outputs(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
-def test_add_parser_registers_the_command():
+def test_add_parsers_registers_the_command():
     parser = argparse.ArgumentParser(prog="helixlab")
-    synth.add_parser(parser.add_subparsers(dest="command"))
+    synth.add_parsers(parser.add_subparsers(dest="command"))
     args = parser.parse_args(
         ["synth", "--outer-diameter-mm", "17", "--voltage-v", "1.5", "--out", "x"]
     )

@@ -1,8 +1,9 @@
 """The whole job, stage by stage: the two that read videos, then ``pipeline.stages``'s.
 
-``ingest`` and ``track`` open the video files they are handed (the blob store's paths); the
-rest are pure. ``stage_params`` turns an experiment's metadata and a run's overrides into
-every stage's validated params.
+``ingest`` and ``track`` open the video files they are handed
+(:class:`services.video.VideoFile`: the blob store's path and the limits it is decoded
+under); the rest are pure. ``stage_params`` turns an experiment's metadata and a run's
+overrides into every stage's validated params.
 """
 
 from __future__ import annotations
@@ -42,7 +43,14 @@ from pipeline.stages import (
 from pipeline.stereo import camera_track_document, track_csv
 from pipeline.tolerances import TOL
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
-from services.video import VideoError, frame_count_hint, probe_video, read_frames
+from services.video import (
+    VideoError,
+    VideoFile,
+    VideoLimits,
+    frame_count_hint,
+    probe_video,
+    read_frames,
+)
 
 T = TypeVar("T")
 #: the two cameras, in the order their errors are told
@@ -69,12 +77,20 @@ def _both_cameras(work: Callable[[str, Progress], T], progress: Progress) -> dic
         return {camera: future.result() for camera, future in futures.items()}
 
 
+def _video(inputs: Mapping[str, Any], camera: str) -> VideoFile:
+    """The camera's video among a stage's inputs; a bare path is decoded under the default
+    limits."""
+    video = inputs[f"{camera}.video"]
+    return video if isinstance(video, VideoFile) else VideoFile(Path(video))
+
+
 def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progress) -> dict:
     sizes = {"side": params.side_size, "iso": params.iso_size}
 
     def probe(camera: str, progress: Progress) -> dict[str, Any]:
+        video = _video(inputs, camera)
         try:
-            info = probe_video(Path(inputs[f"{camera}.video"]), expected_size=sizes[camera])
+            info = probe_video(video.path, expected_size=sizes[camera], limits=video.limits)
         except VideoError as e:
             # the reason alone: the path is the blob store's, and a job's error is shown to users
             raise StageFailed(f"{camera} video: {e.reason}") from None
@@ -95,9 +111,14 @@ INGEST = Stage("ingest", 1, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_in
 
 
 def track_camera(
-    path: Path, camera: str, params: TrackParams, progress: Progress
+    path: Path,
+    camera: str,
+    params: TrackParams,
+    progress: Progress,
+    limits: VideoLimits | None = None,
 ) -> dict[str, Any]:
-    """One camera's pixel track document, reading its video frame by frame."""
+    """One camera's pixel track document, reading its video frame by frame (under ``limits``,
+    the settings' defaults when left out)."""
     size = params.side_size if camera == "side" else params.iso_size
     # read_frames checks the size and the end itself; ingest has decoded the video whole
     total = frame_count_hint(path)
@@ -106,7 +127,7 @@ def track_camera(
     described: list = []
 
     def images():
-        for frame in read_frames(path, expected_size=size, described=described):
+        for frame in read_frames(path, expected_size=size, described=described, limits=limits):
             times.append(frame.t_s)
             yield frame.image
 
@@ -142,13 +163,15 @@ def track_camera(
 
 
 def track_cameras(
-    videos: Mapping[str, Path], params: TrackParams, progress: Progress
+    videos: Mapping[str, VideoFile], params: TrackParams, progress: Progress
 ) -> dict[str, dict[str, Any]]:
     """Both cameras' pixel track documents (:func:`track_camera`), tracked at once."""
-    return _both_cameras(
-        lambda camera, progress: track_camera(Path(videos[camera]), camera, params, progress),
-        progress,
-    )
+
+    def track(camera: str, progress: Progress) -> dict[str, Any]:
+        video = videos[camera]
+        return track_camera(video.path, camera, params, progress, video.limits)
+
+    return _both_cameras(track, progress)
 
 
 def body_px(params: TrackParams, camera: str) -> np.ndarray | None:
@@ -164,7 +187,7 @@ def body_px(params: TrackParams, camera: str) -> np.ndarray | None:
 
 
 def run_track(inputs: Mapping[str, Any], params: TrackParams, progress: Progress) -> dict:
-    videos = {camera: inputs[f"{camera}.video"] for camera in CAMERAS}
+    videos = {camera: _video(inputs, camera) for camera in CAMERAS}
     documents = track_cameras(videos, params, progress)
     return {f"{camera}_track.json": canonical_json(documents[camera]) for camera in CAMERAS}
 
@@ -191,11 +214,12 @@ def make_export(inputs: Mapping[str, Any], params: ExportParams, names: tuple[st
     """The export's deferred outputs ``names``: figures, and the record with the videos' frames."""
 
     def images() -> dict[str, Any]:
+        videos = {camera: _video(inputs, camera) for camera in CAMERAS}
         return {
             camera: (
-                (frame.t_s, frame.image) for frame in read_frames(Path(inputs[f"{camera}.video"]))
+                (frame.t_s, frame.image) for frame in read_frames(video.path, limits=video.limits)
             )
-            for camera in ("side", "iso")
+            for camera, video in videos.items()
         }
 
     try:
@@ -203,7 +227,7 @@ def make_export(inputs: Mapping[str, Any], params: ExportParams, names: tuple[st
             inputs, params, names, images if params.record_images else None
         )
     except VideoError as e:
-        camera = "side" if str(e.path) == str(inputs["side.video"]) else "iso"
+        camera = "side" if str(e.path) == str(_video(inputs, "side").path) else "iso"
         raise StageFailed(f"record.mcap images: {camera} video: {e.reason}") from None
     except ValueError as e:  # documents the record or a figure cannot be drawn from
         raise StageFailed(f"export: {e}") from None

@@ -29,6 +29,7 @@ from services.jobs.catalogue import IMPORTED_TRACK, STAGES, pipeline_of, stage_p
 from services.jobs.lease import Heartbeat, Lease, LeaseLost, claim, finish, retry_or_fail
 from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
 from services.version import commit
+from services.video import VideoFile, VideoLimits
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
 PROGRESS_EVERY_S = 0.5
@@ -58,11 +59,14 @@ def library_versions() -> dict[str, str]:
 
 @dataclass(frozen=True)
 class RunnerContext:
-    """What a worker needs: sessions, the blob store, its lease and a stage's time budget."""
+    """What a worker needs: sessions, the blob store, its lease, what a video may cost and
+    a stage's time budget."""
 
     sessions: sessionmaker[Session]
     blobs: BlobStore
     lease: Lease
+    #: the settings' limits of a video the stages decode
+    limits: VideoLimits
     #: how long one stage may run, s (HELIXLAB_MAX_STAGE_S): past it the stage fails, saying so,
     #: the next time it reports progress
     max_stage_s: float = 3600.0
@@ -235,7 +239,7 @@ def _start(run: JobRun, step: Step, digests: Mapping[str, str]) -> _Started:
             row.finished_at, row.duration_s = utcnow(), 0.0
             return _Started(-1, {}, dict(cached.outputs))
         session.flush()
-        return _Started(row.id, _inputs(session, run.ctx.blobs, stage, digests))
+        return _Started(row.id, _inputs(session, run.ctx, stage, digests))
 
 
 def _end_stage(session: Session, run_id: int, **values: Any) -> None:
@@ -276,12 +280,14 @@ def _progress_writer(run: JobRun, stage_run_id: int) -> Callable[[float], None]:
 
 
 def _inputs(
-    session: Session, blobs: BlobStore, stage: Stage, digests: Mapping[str, str]
+    session: Session, ctx: RunnerContext, stage: Stage, digests: Mapping[str, str]
 ) -> dict[str, Any]:
+    """What ``stage`` runs on: its videos' files (with the limits they are decoded under)
+    and its other inputs' bytes."""
     values: dict[str, Any] = {}
     for name in stage.inputs:
         if name in VIDEO_INPUTS:
-            values[name] = blobs.path(digests[name])
+            values[name] = VideoFile(ctx.blobs.path(digests[name]), ctx.limits)
         else:
             if session.get(Artifact, digests[name]) is None:
                 raise RuntimeError(f"artifact {name} ({digests[name]}) is missing")
@@ -315,7 +321,7 @@ def deferred_output(ctx: RunnerContext, run_id: int, name: str) -> str:
                 return run.outputs[name]
             digest = made_by_another(session, run, name)
             if digest is None:
-                inputs = _inputs(session, ctx.blobs, stage, run.inputs)
+                inputs = _inputs(session, ctx, stage, run.inputs)
                 params = params_from_dict(stage.params, run.params, f"params.{stage.name}")
         if digest is None:
             data = stage.make(inputs, params, (name,))[name]

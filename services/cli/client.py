@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from services.cli.parser import EXIT_QUALITY_FAILED, add_command
+
 EXIT_JOB_FAILED = 1
-#: the job succeeded but its track failed the quality gates (the same as ``helixlab track``)
-EXIT_QUALITY_FAILED = 3
 
 
 class Refused(ValueError):
@@ -25,10 +24,12 @@ class Refused(ValueError):
 
 def _client(args: argparse.Namespace):
     from helixlab.client import Client
+    from services.settings import ClientSettings
 
     # the environment is the fallback; a token on the command line wins
-    url = args.url or os.environ.get("HELIXLAB_URL")
-    token = args.token or os.environ.get("HELIXLAB_TOKEN")
+    settings = ClientSettings()
+    url = args.url or settings.url
+    token = args.token or settings.token
     if not url:
         raise Refused("no service: --url URL or HELIXLAB_URL")
     if not token:
@@ -143,8 +144,10 @@ def add_parsers(commands: Any) -> None:
         )
         parser.add_argument("--token", default=None, help="an API token (default: $HELIXLAB_TOKEN)")
 
-    submit = commands.add_parser(
+    submit = add_command(
+        commands,
         "submit",
+        run_submit,
         help="upload a run to a service",
         description="Upload two videos (or one MCAP recording) with their metadata to a "
         "helixlab service and print {experiment_id, job_id} as JSON. With --wait, follow the "
@@ -168,10 +171,11 @@ def add_parsers(commands: Any) -> None:
         "--wait", action="store_true", help="wait for the job; exit with its status"
     )
     service(submit)
-    submit.set_defaults(run=run_submit)
 
-    get = commands.add_parser(
+    get = add_command(
+        commands,
         "get",
+        run_get,
         help="save every result of an experiment",
         description="Save an experiment's every result into DIR: experiment.json, track.json "
         "and .csv, fit.json, reconstruction.json, the meshes, record.mcap, the figures and "
@@ -180,4 +184,3 @@ def add_parsers(commands: Any) -> None:
     get.add_argument("experiment", help="the experiment's id")
     get.add_argument("--out", type=Path, required=True, help="output folder")
     service(get)
-    get.set_defaults(run=run_get)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -12,18 +11,20 @@ from pathlib import Path
 from typing import Any
 
 import services.blas  # noqa: F401  first: it sets BLAS's threads before anything loads NumPy
+from services.cli.parser import add_command, finite_float, positive_int, subcommands
 from services.db import migrate, session_scope
 from services.files import InputError
 from services.settings import Settings
 from services.tokens import create_token, has_tokens
 
 
-def _settings(args: argparse.Namespace) -> Settings:
+def _settings(args: argparse.Namespace, **given: Any) -> Settings:
+    """The settings from the environment, with what the command line gives on top (the data
+    folder of ``--data-dir``, and ``given``)."""
     if getattr(args, "data_dir", None) is not None:
-        # the one way the command line sets the data folder for the processes it starts
-        os.environ["HELIXLAB_DATA_DIR"] = str(args.data_dir)
+        given["data_dir"] = args.data_dir
     try:
-        return Settings()
+        return Settings(**given)
     except Exception as e:
         raise InputError(f"bad setting: {' '.join(str(e).split())}") from None
 
@@ -48,9 +49,10 @@ def run_token(args: argparse.Namespace) -> None:
 def run_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
+    from api.main import create
     from services.context import build
 
-    settings = _settings(args)
+    settings = _settings(args, embedded_worker=not args.no_worker)
     migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     with session_scope(services.sessions) as session:
@@ -64,21 +66,16 @@ def run_serve(args: argparse.Namespace) -> None:
     else:
         # always a second line: whoever reads two lines for a token must not wait forever
         print("tokens: made already; helixlab token create makes another", flush=True)
-    os.environ["HELIXLAB_EMBEDDED_WORKER"] = "1" if not args.no_worker else "0"
-    uvicorn.run(
-        "api.main:create_from_env",
-        factory=True,
-        host=args.host,
-        port=args.port,
-        log_level="warning",
-    )
+    uvicorn.run(create(settings), host=args.host, port=args.port, log_level="warning")
 
 
 def run_worker(args: argparse.Namespace) -> None:
     from services.context import build
     from services.jobs.queue import Worker
+    from services.video import quiet_decoders
 
     settings = _settings(args)
+    quiet_decoders()
     migrate(settings.resolved_database_url, settings.resolved_blob_dir)
     services = build(settings)
     print(f"helixlab worker {services.runner.lease.worker_id} taking jobs", flush=True)
@@ -98,7 +95,7 @@ def run_demo(args: argparse.Namespace) -> None:
     """Render the paper's three diameters at two voltages and submit them."""
     import httpx
 
-    from services import synth
+    from services.cli import synth
 
     if not args.token:
         raise InputError("a write token is needed: --token T (helixlab serve prints one)")
@@ -158,7 +155,7 @@ def run_demo(args: argparse.Namespace) -> None:
     print()
 
 
-def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -> None:
+def add_parsers(commands: Any) -> None:
     def data_dir(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(
             "--data-dir",
@@ -167,34 +164,33 @@ def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -
             help="HELIXLAB_DATA_DIR: the SQLite file, the queue and the blobs",
         )
 
-    serve = commands.add_parser("serve", help="the service: API and a worker")
+    serve = add_command(commands, "serve", run_serve, help="the service: API and a worker")
     serve.add_argument("--host", default="127.0.0.1", help="the address to listen on")
     serve.add_argument("--port", type=positive_int, default=8000, help="the port to listen on")
     serve.add_argument("--no-worker", action="store_true", help="the API alone (scale-out)")
     data_dir(serve)
-    serve.set_defaults(run=run_serve)
 
-    worker = commands.add_parser("worker", help="a worker alone, for scale-out")
+    worker = add_command(commands, "worker", run_worker, help="a worker alone, for scale-out")
     data_dir(worker)
-    worker.set_defaults(run=run_worker)
 
-    token = commands.add_parser("token", help="API tokens")
-    token_commands = token.add_subparsers(
-        dest="token_command", required=True, parser_class=parser_class
+    token = add_command(commands, "token", None, help="API tokens")
+    create = add_command(
+        subcommands(token, "token_command"), "create", run_token, help="print a new token"
     )
-    create = token_commands.add_parser("create", help="print a new token")
     create.add_argument(
         "--scope", choices=("read", "write"), required=True, help="write also posts runs"
     )
     create.add_argument("--name", default=None, help="a note on whose token it is")
     data_dir(create)
-    create.set_defaults(run=run_token)
 
-    migration = commands.add_parser("migrate", help="bring the database schema up to date")
+    migration = add_command(
+        commands, "migrate", run_migrate, help="bring the database schema up to date"
+    )
     data_dir(migration)
-    migration.set_defaults(run=run_migrate)
 
-    demo = commands.add_parser("demo", help="submit the paper's diameters at two voltages")
+    demo = add_command(
+        commands, "demo", run_demo, help="submit the paper's diameters at two voltages"
+    )
     demo.add_argument("--url", default="http://127.0.0.1:8000", help="the service's URL")
     demo.add_argument("--token", default=None, help="a write token")
     demo.add_argument(
@@ -206,4 +202,3 @@ def add_parsers(commands: Any, parser_class: type, positive_int, finite_float) -
         default=0.0,
         help="seconds to wait for the jobs to finish (0: do not wait)",
     )
-    demo.set_defaults(run=run_demo)

@@ -54,9 +54,10 @@ from pipeline.render import (
 from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 from pipeline.tolerances import TOL
+from services.cli.parser import Parser, add_command
 from services.files import InputError, make_staging
 from services.progress import Bar
-from services.video import write_video
+from services.video import quiet_decoders, write_video
 
 OUTPUTS = ("side.mp4", "iso.mp4", "metadata.json", "truth.json")
 METHODS = ("marker", "markerless")
@@ -161,18 +162,18 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``synth`` with the ``helixlab`` command's subparsers."""
-    parser = subparsers.add_parser(
+def add_parsers(commands: Any) -> None:
+    """Add ``synth`` to the ``helixlab`` command's ``commands``."""
+    parser = add_command(
+        commands,
         "synth",
+        run,
         help="render a synthetic dual-camera experiment",
         description="Render side.mp4 and iso.mp4 of a simulated actuation with metadata.json "
         "(docs/rig-and-metadata.md) and truth.json (the true tip, pixels and helix of every "
         "frame).",
     )
     _add_options(parser)
-    parser.set_defaults(run=run)
-    return parser
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,6 +349,7 @@ def _helix_record(helix: Helix, k: int) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> None:
     """Render the experiment ``args`` asks for into ``args.out``."""
+    quiet_decoders()
     plan = _plan(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -465,13 +467,13 @@ def _counted(frames: Iterator[np.ndarray], count: int, view: int, bar: Bar) -> I
         yield frame
 
 
-class _Parser(argparse.ArgumentParser):
+class _Refusing(Parser):
     def error(self, message: str) -> NoReturn:
         raise InputError(message)
 
 
 def parse(argv: Sequence[str]) -> argparse.Namespace:
     """The synth options from ``argv`` (for ``helixlab demo``); InputError when they are bad."""
-    parser = _Parser(prog="helixlab synth")
+    parser = _Refusing(prog="helixlab synth")
     _add_options(parser)
     return parser.parse_args(argv)
