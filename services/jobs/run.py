@@ -130,8 +130,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: Heartbeat) -> None:
             iso = session.get(Upload, experiment.iso_upload_id)
             digests = {"side.video": side.digest, "iso.video": iso.digest}
         done = {
-            run.name: run
-            for run in session.scalars(select(StageRun).where(StageRun.job_id == job_id))
+            row.name: row
+            for row in session.scalars(select(StageRun).where(StageRun.job_id == job_id))
         }
 
     for position, stage in enumerate(pipeline):
@@ -152,9 +152,8 @@ def _run_stages(ctx: RunnerContext, job_id: str, heartbeat: Heartbeat) -> None:
     if run.force:  # what is compared must exist on both sides
         _make_reference_outputs(ctx, job_id)
     with session_scope(ctx.sessions) as session:
+        run.check_owner(session)
         job = session.get(Job, job_id)
-        if job is None or job.lease_owner != ctx.lease.worker_id:  # taken over, or deleted
-            raise LeaseLost("the job's lease was taken over")  # with its experiment
         # a run's parameter set enters the lists; every job's status is in /experiments
         kinds = (lists.PARAMETER_SETS,) if job.kind == "run" else ()
         lists.changed(session, *kinds, lists.EXPERIMENTS)
