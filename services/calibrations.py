@@ -50,10 +50,10 @@ from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.lazy import lazy
 from pipeline.rig import BaseFrame, check_common_view
 from services.blobs import BlobStore
+from services.db import utcnow
 from services.errors import Invalid, NotFound, UnsupportedMedia
 from services.metadata import BaseFrameModel, another_world, check_in_front
 from services.models import Calibration
-from services.runner import utcnow
 from services.uploads import UploadedFile
 from services.video import jpeg_size
 

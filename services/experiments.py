@@ -16,8 +16,6 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from helixlab.names import MESH_NAMES, run_prefix
@@ -36,9 +34,21 @@ from pipeline.stages import (
     params_from_dict,
 )
 from services import lists
-from services.artifacts import artifact_bytes, artifact_path, store_artifact
 from services.blobs import BlobStore
+from services.db import insert_unless_present, utcnow
 from services.errors import Conflict, Invalid, NotFound, TooLarge, UnsupportedMedia
+from services.jobs.cache import artifact_bytes, artifact_path, store_artifact
+from services.jobs.catalogue import (
+    IMPORT,
+    IMPORTED_PIPELINE,
+    IMPORTED_TRACK,
+    PIPELINE,
+    STAGES,
+    Stage,
+    pipeline_of,
+    stage_params,
+)
+from services.jobs.run import RunnerContext, deferred_output
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
@@ -57,21 +67,10 @@ from services.models import (
     Upload,
 )
 from services.recording import RecordingError, split_recording
-from services.runner import RunnerContext, deferred_output, utcnow
-from services.stages import (
-    IMPORT,
-    IMPORTED_PIPELINE,
-    IMPORTED_TRACK,
-    PIPELINE,
-    STAGES,
-    Stage,
-    pipeline_of,
-    stage_params,
-)
 from services.tracks import TrackError, import_track
 from services.uploads import MultipartUpload, UploadedFile
 from services.variants import VariantCache
-from services.video import VideoError, check_start
+from services.video import VideoError, VideoLimits, check_start
 
 #: vertices a mesh request may build, its four meshes together: it is built while the request
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
@@ -81,13 +80,9 @@ REQUEST_MESH_VERTICES = 2_000_000
 MAX_TRACK_BYTES = 64 * 1024**2
 
 
-def _insert(session: Session):
-    return pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-
-
 def _get_or_create(session: Session, model: type, keys: Mapping[str, Any], values: Mapping):
     """The row with ``keys``, inserted with ``values`` unless it exists (race-free)."""
-    session.execute(_insert(session)(model).values(**keys, **values).on_conflict_do_nothing())
+    insert_unless_present(session, model, **keys, **values)
     return session.scalar(select(model).filter_by(**keys))
 
 
@@ -116,9 +111,11 @@ def _cameras(
         raise Invalid(f"metadata: {message}") from None
 
 
-def _probe(blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int]) -> None:
+def _probe(
+    blobs: BlobStore, upload: UploadedFile, camera: str, size: list[int], limits: VideoLimits
+) -> None:
     try:
-        check_start(blobs.path(upload.blob.digest), expected_size=size)
+        check_start(blobs.path(upload.blob.digest), expected_size=size, limits=limits)
     except VideoError as e:
         kind = UnsupportedMedia if e.reason.startswith("not a video") else Invalid
         # the reason alone: the path is the store's, not the client's
@@ -146,13 +143,15 @@ def create_from_upload(
     *,
     token_id: int | None,
     bind: Callable[[str], None],
+    limits: VideoLimits,
 ) -> tuple[str, str, bool, str | None]:
     """The experiment of a ``POST /experiments`` upload: its two videos, one recording, or a
     track (:func:`create_imported_experiment`), and its job.
 
     ``bind`` is told the job's id before the session commits (the request's slot counts the
-    job once). Returns the experiment's and the job's ids, whether they are new, and the
-    experiment an identical upload duplicates (None unless it does).
+    job once); the videos' start is checked under ``limits``. Returns the experiment's and the
+    job's ids, whether they are new, and the experiment an identical upload duplicates (None
+    unless it does).
 
     Raises
     ------
@@ -187,6 +186,7 @@ def create_from_upload(
             idempotency_key,
             recording=upload.files.get("recording"),
             token_id=token_id,
+            limits=limits,
         )
     bind(job.id)
     return experiment.id, job.id, created, duplicate_of
@@ -201,6 +201,8 @@ def create_experiment(
     idempotency_key: str | None,
     recording: UploadedFile | None = None,
     token_id: int | None = None,
+    *,
+    limits: VideoLimits,
 ) -> tuple[Experiment, Job, bool, str | None]:
     """The experiment and its first job (queued), whether they are new, and the experiment
     this upload duplicates (then returned instead of a new one), if it does.
@@ -211,7 +213,8 @@ def create_experiment(
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
     is a conflict (409) if it is not. Videos and metadata equal to an existing experiment's
-    return that experiment, unless the metadata asks for a ``replicate``.
+    return that experiment, unless the metadata asks for a ``replicate``. The videos' start
+    is checked under ``limits`` (the settings') before the job is queued.
     """
     if recording is not None and (side is not None or iso is not None):
         raise Invalid("give either side and iso videos or one recording, not both")
@@ -248,8 +251,8 @@ def create_experiment(
     cameras, placement = _cameras(session, metadata)
     if recording is not None:
         side, iso = _split(blobs, recording, metadata)
-    _probe(blobs, side, "side", cameras["side"]["image_size"])
-    _probe(blobs, iso, "iso", cameras["iso"]["image_size"])
+    _probe(blobs, side, "side", cameras["side"]["image_size"], limits)
+    _probe(blobs, iso, "iso", cameras["iso"]["image_size"], limits)
     try:
         defaults = stage_defaults(metadata, cameras)
         stage_params(defaults)
@@ -291,24 +294,22 @@ def create_experiment(
     # insert-or-return: a request with the same key may have passed the check above at the
     # same time; the key's unique constraint decides which one made the experiment (the
     # other waits for its commit, then finds it)
-    session.execute(
-        _insert(session)(Experiment)
-        .values(
-            id=experiment_id,
-            label=metadata.label,
-            actuator_id=actuator.id,
-            voltage_v=metadata.voltage_v,
-            metadata_doc=document,
-            stage_defaults=defaults,
-            side_upload_id=uploads[0].id,
-            iso_upload_id=uploads[1].id,
-            calibration_id=metadata.calibration_id,
-            base_frame=placement,
-            idempotency_key=idempotency_key,
-            request_digest=request_digest,
-            created_at=utcnow(),
-        )
-        .on_conflict_do_nothing()
+    insert_unless_present(
+        session,
+        Experiment,
+        id=experiment_id,
+        label=metadata.label,
+        actuator_id=actuator.id,
+        voltage_v=metadata.voltage_v,
+        metadata_doc=document,
+        stage_defaults=defaults,
+        side_upload_id=uploads[0].id,
+        iso_upload_id=uploads[1].id,
+        calibration_id=metadata.calibration_id,
+        base_frame=placement,
+        idempotency_key=idempotency_key,
+        request_digest=request_digest,
+        created_at=utcnow(),
     )
     experiment = session.get(Experiment, experiment_id)
     if experiment is None:
@@ -672,7 +673,7 @@ def run_result(
     """The output ``name`` of the run :func:`run_of` chooses.
 
     A stage's deferred output (the figures, the record) is made on this first request and
-    stored, with ``ctx``'s sessions and blob store (``services.runner.deferred_output``).
+    stored, with ``ctx``'s sessions and blob store (``services.jobs.run.deferred_output``).
     """
     job = run_of(session, experiment_id, run)
     for stage_run in stage_runs(session, job.id):

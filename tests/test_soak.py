@@ -26,8 +26,8 @@ import sqlalchemy
 from sqlalchemy.pool import NullPool
 
 from pipeline.stages import JOB_MESH_NAMES
-from services import synth as synth_command
-from services.stages import PIPELINE
+from services.cli import synth as synth_command
+from services.jobs.catalogue import PIPELINE
 from tests.service import API, Server, postgres_database, serve, start_worker
 
 DATABASE_URL = os.environ.get("DATABASE_URL")

@@ -81,6 +81,7 @@ async def post_experiment(
                 idempotency_key,
                 token_id=slot.token_id,
                 bind=slot.bind,
+                limits=services.limits,
             )
 
     experiment_id, job_id, created, duplicate_of = await run_in_threadpool(create)

@@ -29,5 +29,5 @@ router = APIRouter(prefix=V1)
 )
 async def post_preview(request: Request, services: ServicesDep, _token: WriteToken) -> Response:
     """A video's first frame (multipart ``video``) as PNG, as the pipeline decodes it."""
-    data = await first_frame_png(request, services.settings.max_upload_bytes)
+    data = await first_frame_png(request, services.settings.max_upload_bytes, services.limits)
     return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
