@@ -154,9 +154,10 @@ def upload_peak(url: str, token: str, pid: int, size: int) -> tuple[int, int, fl
 
 def imported(data_dir: Path) -> list[str]:
     """The heavy packages that building the served application imports (``api.main``, as
-    uvicorn calls it), in a process of its own."""
+    ``helixlab serve`` builds it), in a process of its own."""
     code = (
-        "import sys, api.main; api.main.create_from_env(); "
+        "import sys, api.main, services.settings; "
+        "api.main.create(services.settings.Settings()); "
         f"print(' '.join(n for n in {HEAVY!r} if n in sys.modules))"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("DATABASE_URL", "REDIS_URL")}

@@ -91,7 +91,8 @@ def test_the_served_application_holds_none_of_the_heavy_libraries(tmp_path):
     neither OpenCV, SciPy, Matplotlib, trimesh nor the MCAP libraries: a job or a drawing
     request imports them when it first needs them (issue 14: an idle API under 150 MB)."""
     code = (
-        "import sys, api.main; api.main.create_from_env(); "
+        "import sys, api.main, services.settings; "
+        "api.main.create(services.settings.Settings()); "
         "print(sorted(m for m in ('cv2', 'scipy', 'matplotlib', 'trimesh', 'mcap', "
         "'google.protobuf') if m in sys.modules))"
     )

@@ -15,6 +15,7 @@ import numpy as np
 import psycopg
 import pytest
 
+from pipeline.stages import JOB_MESH_NAMES
 from tests.service import synth, truth
 from tests.test_soak import cluster as start_cluster
 
@@ -86,7 +87,8 @@ def test_a_worker_killed_while_tracking_leaves_the_job_to_the_other(cluster, tmp
     assert job["attempts"] == 2
     final_owner = _sql(database, "SELECT lease_owner FROM jobs WHERE id = %s", ids["job_id"])
     assert int(final_owner[0][0].split(":")[1]) != pid
-    # once: one stage run per stage, one parameter set, one index row per mesh
+    # once: one stage run per stage, one parameter set, one index row per mesh the job made
+    # (the animation is indexed when its first request makes it)
     assert (
         _sql(database, "SELECT count(*) FROM stage_runs WHERE job_id = %s", ids["job_id"])[0][0]
         == 6
@@ -103,7 +105,7 @@ def test_a_worker_killed_while_tracking_leaves_the_job_to_the_other(cluster, tmp
         _sql(
             database, "SELECT count(*) FROM meshes WHERE experiment_id = %s", ids["experiment_id"]
         )[0][0]
-        == 4
+        == len(JOB_MESH_NAMES)
     )
     # resumed after its last succeeded stage: ingest ran once, on the first attempt
     ingest = _sql(
