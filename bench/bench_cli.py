@@ -9,7 +9,9 @@ Measured in one run, best of ``--repeat`` each (the machine is shared and noisy)
 2. ``helixlab track`` on an 11 s, 640×480, 30 fps marker run (``helixlab synth``), as a fresh
    process, against the baseline of decoding its two videos in this process
    (``services.video.read_frames``, frames consumed and nothing else) plus the command line's
-   start (1.). Target (issue 14): ≤ 1.3 × (decode + start).
+   start (1.). Target (issue 14): ≤ 1.3 × (decode + start). Then, in this process, its two
+   parts timed apart (both cameras tracked at once, the triangulation with the calibration's
+   refinement), so that a miss names what limits it.
 """
 
 from __future__ import annotations
@@ -65,11 +67,44 @@ def main() -> None:
 
         decode_s = best(max(2, args.repeat // 2), decode)
         track_s = best(max(2, args.repeat // 2), track)
+        parts = phases(run, max(2, args.repeat // 2))
     ratio = track_s / (decode_s + help_s)
     print(
         f"helixlab track, 11 s 640x480: {track_s:.2f} s; decode of both videos {decode_s:.2f} s "
         f"+ start {help_s:.3f} s; ratio {ratio:.2f} (target <= 1.3)"
     )
+    print(
+        "  where it goes, in this process (x the decode): "
+        + ", ".join(
+            f"{name} {seconds:.2f} s ({seconds / decode_s:.2f}x)" for name, seconds in parts
+        )
+        + "; the rest is the interpreter, the imports and writing the files"
+    )
+
+
+def phases(run: Path, repeat: int) -> list[tuple[str, float]]:
+    """What ``helixlab track`` does after its start, timed apart: both cameras tracked at once
+    (decoding included), then the triangulation with the calibration's refinement."""
+    from pipeline.stages import triangulate_document
+    from services.jobs.catalogue import stage_params, track_cameras
+    from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
+    from services.video import VideoFile
+
+    metadata = parse_metadata((run / "metadata.json").read_bytes())
+    cameras, _ = cameras_in_base_frame(metadata, metadata.cameras.model_dump())
+    params = stage_params(stage_defaults(metadata, cameras))
+    videos = {camera: VideoFile(run / f"{camera}.mp4") for camera in ("side", "iso")}
+    documents = {}
+
+    def track() -> None:
+        documents.update(track_cameras(videos, params["track"], lambda fraction: None))
+
+    track_s = best(repeat, track)
+    triangulate_s = best(
+        repeat,
+        lambda: triangulate_document(documents["side"], documents["iso"], params["triangulate"]),
+    )
+    return [("tracking", track_s), ("triangulation and refinement", triangulate_s)]
 
 
 if __name__ == "__main__":

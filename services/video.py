@@ -243,6 +243,44 @@ def probe_video(
     return _info(decoder)
 
 
+def scan_video(
+    path: Path, expected_size: Sequence[int] | None = None, *, limits: VideoLimits | None = None
+) -> VideoInfo:
+    """Describe a whole video from its container: its first frame decoded, every other frame
+    counted and timed from its packet (:func:`probe_video` decodes them all).
+
+    Some 20 times cheaper than decoding: the ingest stage's description of a job's videos,
+    whose frames the track stage decodes next, with :func:`read_frames`' checks. Truncation,
+    the frame count and a variable rate are known from the packets; what only decoding can
+    find (a frame that does not decode, or decodes to another size) is found there.
+
+    Parameters
+    ----------
+    path, expected_size, limits
+        As :func:`probe_video`.
+
+    Returns
+    -------
+    info : VideoInfo
+
+    Raises
+    ------
+    VideoError
+        Not a video, fewer than 2 frames, truncated, or a first frame of the wrong size.
+    """
+    decoder = _Decoder(Path(path), expected_size, images=False, limits=limits, packets=True)
+    try:
+        for _ in decoder:
+            pass
+    except _NoRawMode:  # a backend that cannot hand packets over undecoded
+        return probe_video(path, expected_size, limits=limits)
+    return _info(decoder)
+
+
+class _NoRawMode(Exception):
+    """FFmpeg's raw mode (packets, not frames) is not available for a file."""
+
+
 def _info(decoder: _Decoder) -> VideoInfo:
     """What a finished pass of ``decoder`` found."""
     return VideoInfo(
@@ -337,8 +375,10 @@ class _Decoder:
     """One pass over a video: frames with their times, then the end-of-video checks.
 
     With ``images`` False only the first frame is converted to BGR (``grab`` without
-    ``retrieve`` after it), so probing costs the decoding alone. After a full pass ``count``,
-    ``size``, ``fps``, ``source`` and ``untimed_frames`` describe the video.
+    ``retrieve`` after it), so probing costs the decoding alone; with ``packets`` too, only the
+    first frame is decoded and the others are counted and timed from the container's packets
+    (:func:`scan_video`). After a full pass ``count``, ``size``, ``fps``, ``source`` and
+    ``untimed_frames`` describe the video.
     """
 
     def __init__(
@@ -348,10 +388,12 @@ class _Decoder:
         *,
         images: bool,
         limits: VideoLimits | None = None,
+        packets: bool = False,
     ):
         self.path = path
         self.expected_size = None if expected_size is None else tuple(int(v) for v in expected_size)
         self.images = images
+        self.packets = packets and not images
         self.limits = limits if limits is not None else VideoLimits()
         self.count = 0
         self.size = (0, 0)
@@ -389,7 +431,14 @@ class _Decoder:
                 declared_fps = 25.0  # FFmpeg's own assumption; only untimed frames use it
             timeline = _Timeline(declared_fps, raw=raw)
             first_shape: tuple[int, ...] | None = None
-            while True:
+            if self.packets:
+                ok, image = capture.read()
+                capture.release()  # the first frame's size is all this pass decodes
+                if ok:
+                    self.size = image.shape[1], image.shape[0]
+                    self._check_size()
+                    yield from self._packet_times(timeline)
+            while not self.packets:
                 if self.images or first_shape is None:
                     ok, image = capture.read()
                 else:
@@ -423,6 +472,28 @@ class _Decoder:
             raise VideoError(path, "only 1 frame decodes, at least 2 are needed")
         self.source, self.untimed_frames = timeline.source, timeline.untimed
         self.fps = declared_fps if self.source == "frame-rate" else (self.count - 1) / timeline.t_s
+
+    def _packet_times(self, timeline: _Timeline) -> Iterator[tuple[int, float, None]]:
+        """Every frame counted and timed from its packet, none decoded (FFmpeg's raw mode).
+
+        Packets come in the order they are decoded, which with B-frames is not the order they
+        are shown: their times, sorted, are the frames' (a missing time, 0, stays first, where
+        the timeline takes it for untimed)."""
+        path = self.path
+        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        try:
+            if not (capture.isOpened() and capture.set(cv2.CAP_PROP_FORMAT, -1)):
+                raise _NoRawMode
+            times = []
+            while capture.grab():
+                times.append(capture.get(cv2.CAP_PROP_POS_MSEC))
+                self.limits.check_frames(path, len(times), f"frame {len(times)} is read")
+        finally:
+            capture.release()
+        first = times[:1]
+        for pos_ms in first + sorted(times[1:]):
+            self.count += 1
+            yield from timeline.add(pos_ms, None)
 
     def _recording(self) -> Iterator[tuple[int, float, np.ndarray]]:
         """The frames of one camera's MCAP (``services.recording``), checked as a video's are;

@@ -207,7 +207,7 @@ def test_track_exits_3_when_the_gates_fail_and_writes_its_outputs(run, tmp_path)
     )
     assert code == 3, terminal
     assert "quality failed: reprojection RMS" in stdout
-    assert "track iso [" in terminal
+    assert "track side + iso [" in terminal
     track = json.loads((tmp_path / "out" / "track.json").read_text())
     assert not track["quality"]["passed"]
     assert (tmp_path / "out" / "track.csv").is_file()

@@ -243,7 +243,8 @@ def test_frames_per_video(run, tmp_path):
         assert job["status"] == "failed", job
         ingest = job["stages"][0]
         assert ingest["name"] == "ingest" and ingest["status"] == "failed"
-        assert "frame 31 decodes, more than the 30 frames" in ingest["error"], ingest
+        # the ingest counts the frames from their packets; the track stage decodes them
+        assert "frame 31 is read, more than the 30 frames" in ingest["error"], ingest
 
 
 def test_jobs_in_flight_per_token(run, tmp_path):

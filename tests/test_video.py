@@ -10,6 +10,7 @@ can: H.264 with B-frames at irregular times, an MP4 with its index first, a soun
 from __future__ import annotations
 
 import fractions
+import re
 import struct
 import tracemalloc
 
@@ -23,6 +24,7 @@ from services.video import (
     VideoFrame,
     probe_video,
     read_frames,
+    scan_video,
     write_video,
 )
 
@@ -442,3 +444,85 @@ def test_write_video_refuses_what_it_cannot_encode(tmp_path):
         write_video(tmp_path / "none.mp4", [], fps=30.0)
     with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
         write_video(tmp_path / "grey.mp4", [np.zeros((8, 8), np.uint8)], fps=30.0)
+
+
+# -- describing a video from its packets (the ingest stage) --------------------------------
+
+
+def _mp4(path, count: int = 24):
+    write_video(path, frames(count), fps=30.0)
+    return path
+
+
+def _vfr_mp4(path):
+    write_video(path, frames(12), fps=30.0)
+    retime_mp4(path, [512, 256, 1280, 512, 1024, 512, 384, 256, 256, 512, 384, 256])
+    return path
+
+
+def _repeats_mp4(path):
+    write_video(path, frames(12), fps=30.0)
+    retime_mp4(path, [512, 512, 512, 0, 1024, 512, 512, 0, 0, 1536, 512, 512])
+    return path
+
+
+def _b_frames_mp4(path):
+    pts_ms = [0, 33, 66, 100, 150, 183, 200, 300, 333, 366, 400, 410, 420, 430, 500, 533, 700]
+    encode_with_pyav(path, "libx264", pts_ms, bf="2", preset="ultrafast")
+    return path
+
+
+def _faststart_cut(path):
+    av = pytest.importorskip("av")
+    with av.open(str(path), "w", options={"movflags": "faststart"}) as container:
+        stream = container.add_stream("mpeg4", rate=30)
+        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        for image in frames(30):
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return cut_in_half(path)
+
+
+#: (file name, how it is made): every kind of timing probe_video is tested on above
+DESCRIBED = {
+    "constant rate": ("run.mp4", _mp4),
+    "avi": ("run.avi", lambda p: write_cv2(p, "MJPG", 12, fps=24.0)),
+    "variable rate": ("phone.mp4", _vfr_mp4),
+    "repeated timestamps": ("repeats.mp4", _repeats_mp4),
+    "b-frames, variable rate": ("phone.mp4", _b_frames_mp4),
+    "raw h264": ("run.h264", lambda p: write_raw_h264(p, 50)),
+}
+#: (file name, how it is made): files probe_video refuses for what their packets show
+REFUSED = {
+    "cut mp4": ("run.mp4", lambda p: cut_in_half(_mp4(p))),
+    "cut avi": ("run.avi", lambda p: cut_in_half(write_cv2(p, "MJPG", 30))),
+    "cut faststart mp4": ("phone.mp4", _faststart_cut),
+    "one frame": ("still.mp4", lambda p: _mp4(p, 1)),
+    "text": ("notes.mp4", lambda p: p.write_text("not a video") and p),
+}
+
+
+@pytest.mark.parametrize("kind", list(DESCRIBED))
+def test_the_packets_describe_a_video_as_decoding_it_does(tmp_path, kind):
+    name, make = DESCRIBED[kind]
+    path = make(tmp_path / name)
+    assert scan_video(path, expected_size=[WIDTH, HEIGHT]) == probe_video(path)
+
+
+@pytest.mark.parametrize("kind", list(REFUSED))
+def test_the_packets_refuse_what_decoding_refuses_for_them(tmp_path, kind):
+    name, make = REFUSED[kind]
+    path = make(tmp_path / name)
+    with pytest.raises(VideoError) as decoded:
+        probe_video(path)
+    with pytest.raises(VideoError) as scanned:
+        scan_video(path)
+    # the counts may differ by one: the frame a cut goes through is a packet, but no frame
+    assert re.sub(r"\d+", "N", scanned.value.reason) == re.sub(r"\d+", "N", decoded.value.reason)
+
+
+def test_the_packets_check_the_first_frames_size(mp4):
+    with pytest.raises(VideoError, match=r"frames are 160×120 px, .* 640×480 px"):
+        scan_video(mp4, expected_size=[640, 480])

@@ -76,10 +76,10 @@ def run_track(args: argparse.Namespace) -> int:
     from pipeline.stages import triangulate_document
     from pipeline.stereo import track_csv
     from services.files import InputError, write_folder
-    from services.jobs.catalogue import stage_params, track_camera
+    from services.jobs.catalogue import stage_params, track_cameras
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
     from services.progress import Bar
-    from services.video import VideoLimits, quiet_decoders
+    from services.video import VideoFile, VideoLimits, quiet_decoders
 
     try:
         text = Path(args.metadata).read_bytes()
@@ -101,17 +101,11 @@ def run_track(args: argparse.Namespace) -> int:
     params = stage_params(stage_defaults(metadata, cameras))
     limits = VideoLimits.of(settings())
     quiet_decoders()
-    documents = {}
-    with Bar("track side") as bar:
-        for view, (camera, path) in enumerate((("side", args.side), ("iso", args.iso))):
-            bar.update(view / 2, f"track {camera}")
-            documents[camera] = track_camera(
-                Path(path),
-                camera,
-                params["track"],
-                lambda fraction, view=view: bar.update((view + fraction) / 2),
-                limits,
-            )
+    videos = {"side": VideoFile(Path(args.side), limits), "iso": VideoFile(Path(args.iso), limits)}
+    # both at once, as a job's track stage does: decoding lets go of the GIL, so the two
+    # videos take about one video's time on two cores
+    with Bar("track side + iso") as bar:
+        documents = track_cameras(videos, params["track"], bar.update)
     document = triangulate_document(documents["side"], documents["iso"], params["triangulate"])
     write_folder(
         args.out, {"track.csv": track_csv(document), "track.json": canonical_json(document)}

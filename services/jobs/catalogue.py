@@ -48,8 +48,8 @@ from services.video import (
     VideoFile,
     VideoLimits,
     frame_count_hint,
-    probe_video,
     read_frames,
+    scan_video,
 )
 
 T = TypeVar("T")
@@ -90,7 +90,7 @@ def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progre
     def probe(camera: str, progress: Progress) -> dict[str, Any]:
         video = _video(inputs, camera)
         try:
-            info = probe_video(video.path, expected_size=sizes[camera], limits=video.limits)
+            info = scan_video(video.path, expected_size=sizes[camera], limits=video.limits)
         except VideoError as e:
             # the reason alone: the path is the blob store's, and a job's error is shown to users
             raise StageFailed(f"{camera} video: {e.reason}") from None
@@ -107,7 +107,9 @@ def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progre
     return {"ingest.json": canonical_json(_both_cameras(probe, progress))}
 
 
-INGEST = Stage("ingest", 1, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_ingest)
+# 2: the videos described from their packets (services.video.scan_video), the first frame
+# decoded; the track stage decodes the rest, with its checks
+INGEST = Stage("ingest", 2, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_ingest)
 
 
 def track_camera(
@@ -120,7 +122,8 @@ def track_camera(
     """One camera's pixel track document, reading its video frame by frame (under ``limits``,
     the settings' defaults when left out)."""
     size = params.side_size if camera == "side" else params.iso_size
-    # read_frames checks the size and the end itself; ingest has decoded the video whole
+    # read_frames checks the size, every frame and the end itself: ingest decoded only the
+    # first frame (scan_video)
     total = frame_count_hint(path)
     times: list[float] = []
 
