@@ -135,13 +135,7 @@ class ReconstructionDocument:
     @classmethod
     def from_dict(cls, document: object) -> ReconstructionDocument:
         """The document as made or after a JSON round trip; ValueError names the field."""
-        if not isinstance(document, Mapping):
-            raise ValueError(
-                f"reconstruction document must be an object, got {type(document).__name__}"
-            )
-        frames = document.get("frames")
-        if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
-            raise ValueError("reconstruction document: frames must be a non-empty list")
+        frames = _frames(document)
         if not isinstance(document.get("actuator"), Mapping):
             raise ValueError("reconstruction document: actuator must be an object")
         actuator = Actuator.from_dict(document["actuator"])
@@ -173,6 +167,18 @@ class ReconstructionDocument:
         return cls(rec, column["t_s"], actuator, links, infeasible, rest, final)
 
 
+def _frames(document: object) -> Sequence[Any]:
+    """The frames of a reconstruction document, or the ValueError that says it has none."""
+    if not isinstance(document, Mapping):
+        raise ValueError(
+            f"reconstruction document must be an object, got {type(document).__name__}"
+        )
+    frames = document.get("frames")
+    if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
+        raise ValueError("reconstruction document: frames must be a non-empty list")
+    return frames
+
+
 def reconstruction_document(
     reconstruction: Reconstruction, t_s: np.ndarray, actuator: Actuator, links: int = 60
 ) -> dict[str, Any]:
@@ -186,14 +192,7 @@ def final_shape(document: object) -> tuple[float, float]:
     Reads that frame alone (a comparison reads it of every run it compares), with the
     messages of :meth:`ReconstructionDocument.from_dict`.
     """
-    if not isinstance(document, Mapping):
-        raise ValueError(
-            f"reconstruction document must be an object, got {type(document).__name__}"
-        )
-    frames = document.get("frames")
-    if not isinstance(frames, Sequence) or isinstance(frames, str) or not frames:
-        raise ValueError("reconstruction document: frames must be a non-empty list")
-    last = frames[-1]
+    last = _frames(document)[-1]
     values = []
     for key in ("height_mm", "rotation_rad"):
         value = last.get(key) if isinstance(last, Mapping) else None

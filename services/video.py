@@ -237,10 +237,7 @@ def probe_video(
     VideoError
         Not a video, fewer than 2 decodable frames, truncated, or the wrong frame size.
     """
-    decoder = _Decoder(Path(path), expected_size, images=False, limits=limits)
-    for _ in decoder:
-        pass
-    return _info(decoder)
+    return _passed(_Decoder(Path(path), expected_size, images=False, limits=limits))
 
 
 def scan_video(
@@ -268,12 +265,18 @@ def scan_video(
     VideoError
         Not a video, fewer than 2 frames, truncated, or a first frame of the wrong size.
     """
-    decoder = _Decoder(Path(path), expected_size, images=False, limits=limits, packets=True)
     try:
-        for _ in decoder:
-            pass
+        return _passed(
+            _Decoder(Path(path), expected_size, images=False, limits=limits, packets=True)
+        )
     except _NoRawMode:  # a backend that cannot hand packets over undecoded
         return probe_video(path, expected_size, limits=limits)
+
+
+def _passed(decoder: _Decoder) -> VideoInfo:
+    """What one whole pass of ``decoder`` found."""
+    for _ in decoder:
+        pass
     return _info(decoder)
 
 
