@@ -40,7 +40,7 @@ COPY --from=web /web/node_modules /src/tools/web/node_modules
 RUN cp pyproject.toml README.md /src/ \
     && python /src/tools/web/build.py && rm -r /src/tools/web/node_modules \
     && pip install --no-deps /src && rm -r /src \
-    && python -c "from services.db import MIGRATIONS; assert (MIGRATIONS / 'versions').is_dir(), MIGRATIONS" \
+    && python -c "from services.storage.db import MIGRATIONS; assert (MIGRATIONS / 'versions').is_dir(), MIGRATIONS" \
     && helixlab --help > /dev/null
 
 # a fixed uid, so the named volumes' files have one owner across rebuilds; the volume mount

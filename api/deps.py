@@ -11,8 +11,8 @@ from sqlalchemy.orm import Session
 
 from api.limits import JobSlot, Limits
 from services.context import Services
-from services.db import session_scope
 from services.errors import Forbidden, Unauthorized
+from services.storage.db import session_scope
 from services.tokens import Bearer
 
 bearer = HTTPBearer(auto_error=False, description="a token made by `helixlab token create`")

@@ -18,9 +18,9 @@ from contextlib import contextmanager
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.db import session_scope
 from services.errors import TooManyRequests
 from services.settings import Settings
+from services.storage.db import session_scope
 from services.tokens import active_jobs
 
 

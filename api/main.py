@@ -9,9 +9,9 @@ from fastapi import FastAPI
 
 from api.app import create_app
 from services.context import build
-from services.db import migrate
 from services.jobs.queue import Worker
 from services.settings import Settings
+from services.storage.db import migrate
 from services.video import quiet_decoders
 
 

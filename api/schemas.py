@@ -15,7 +15,7 @@ from pydantic_core import PydanticCustomError
 
 from pipeline.stages import FIGURE_FILES
 from services import experiments as ex
-from services.models import Experiment, Job
+from services.storage.models import Experiment, Job
 
 #: the prefix of every REST path (docs/rest.md)
 V1 = "/api/v1"

@@ -1,9 +1,10 @@
-"""Alembic environment: the URL comes from the caller's config (services.db.alembic_config)."""
+"""Alembic environment: the URL comes from the caller's config
+(``services.storage.db.alembic_config``)."""
 
 from alembic import context
 
-from services.db import make_engine
-from services.models import Base
+from services.storage.db import make_engine
+from services.storage.models import Base
 
 config = context.config
 target_metadata = Base.metadata

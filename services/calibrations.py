@@ -49,12 +49,12 @@ from pipeline.calibration import calibrate_stereo, cameras_from_anipose_toml
 from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.lazy import lazy
 from pipeline.rig import BaseFrame, check_common_view
-from services.blobs import BlobStore
-from services.db import utcnow
 from services.errors import Invalid, NotFound, UnsupportedMedia
 from services.metadata import BaseFrameModel, another_world, check_in_front
-from services.models import Calibration
-from services.uploads import UploadedFile
+from services.storage.blobs import BlobStore
+from services.storage.db import utcnow
+from services.storage.models import Calibration
+from services.storage.uploads import UploadedFile
 from services.video import jpeg_size
 
 cv2 = lazy("cv2")

@@ -10,14 +10,14 @@ from dataclasses import dataclass, field
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.blobs import BlobStore
-from services.db import make_engine, session_factory
 from services.jobs.lease import Lease
 from services.jobs.queue import Queue, make_huey
 from services.jobs.run import RunnerContext
 from services.settings import Settings
+from services.storage.blobs import BlobStore
+from services.storage.db import make_engine, session_factory
+from services.storage.variants import VariantCache
 from services.tokens import KnownTokens
-from services.variants import VariantCache
 from services.video import VideoLimits
 
 
@@ -29,7 +29,7 @@ class Services:
     blobs: BlobStore
     queue: Queue
     runner: RunnerContext
-    #: mesh variants and figures at another width, made on request (``services.variants``)
+    #: mesh variants and figures at another width, made on request (``services.storage.variants``)
     variants: VariantCache
     #: what a video may cost to decode: an upload's, a preview's and a job's
     limits: VideoLimits

@@ -18,11 +18,11 @@ from collections.abc import Iterable
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
-from services import lists
-from services.blobs import BlobStore
-from services.db import utcnow
 from services.experiments import get_experiment
-from services.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
+from services.storage import lists
+from services.storage.blobs import BlobStore
+from services.storage.db import utcnow
+from services.storage.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
 
 #: what a job of a deleted experiment that was still queued or running says, while it lasts
 CANCELLED = "cancelled: its experiment was deleted"
@@ -38,7 +38,7 @@ def delete_experiment(session: Session, experiment_id: str) -> list[str]:
         No such experiment.
     """
     experiment = get_experiment(session, experiment_id)
-    # it leaves every list; first, before any lock (services.lists)
+    # it leaves every list; first, before any lock (services.storage.lists)
     lists.changed(session, lists.PARAMETER_SETS, lists.EXPERIMENTS)
     jobs = select(Job.id).where(Job.experiment_id == experiment_id)
     # first lock the rows that a worker's new stage, mesh or parameter set would refer to: a

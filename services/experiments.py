@@ -33,9 +33,6 @@ from pipeline.stages import (
     mesh_files,
     params_from_dict,
 )
-from services import lists
-from services.blobs import BlobStore
-from services.db import insert_unless_present, utcnow
 from services.errors import Conflict, Invalid, NotFound, TooLarge, UnsupportedMedia
 from services.jobs.cache import artifact_bytes, artifact_path, store_artifact
 from services.jobs.catalogue import (
@@ -56,7 +53,11 @@ from services.metadata import (
     parse_metadata,
     stage_defaults,
 )
-from services.models import (
+from services.recording import RecordingError, split_recording
+from services.storage import lists
+from services.storage.blobs import BlobStore
+from services.storage.db import insert_unless_present, utcnow
+from services.storage.models import (
     Actuator,
     Artifact,
     Calibration,
@@ -66,10 +67,9 @@ from services.models import (
     StageRun,
     Upload,
 )
-from services.recording import RecordingError, split_recording
+from services.storage.uploads import MultipartUpload, UploadedFile
+from services.storage.variants import VariantCache
 from services.tracks import TrackError, import_track
-from services.uploads import MultipartUpload, UploadedFile
-from services.variants import VariantCache
 from services.video import VideoError, VideoLimits, check_start
 
 #: vertices a mesh request may build, its four meshes together: it is built while the request
@@ -909,9 +909,9 @@ def per_version(
     session: Session, key: Hashable, make: Callable[[], Value], name: str = lists.PARAMETER_SETS
 ) -> Value:
     """``make()``, kept by ``key`` and the version of the list ``name``'s rows
-    (:mod:`services.lists`): for the parameter sets, made again only once a run's results are
-    recorded or an experiment is deleted; for the experiments, once a job is made or its
-    status changes. ``make`` must read nothing else that changes (the runs' documents,
+    (:mod:`services.storage.lists`): for the parameter sets, made again only once a run's
+    results are recorded or an experiment is deleted; for the experiments, once a job is made
+    or its status changes. ``make`` must read nothing else that changes (the runs' documents,
     verdicts and labels never do)."""
     version = lists.version(session, name)  # before the rows: what is made is at least as new
     if version is None:

@@ -22,7 +22,7 @@ from services.experiments import (
     variant_key,
 )
 from services.jobs.run import RunnerContext
-from services.variants import VariantCache
+from services.storage.variants import VariantCache
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2

@@ -23,9 +23,9 @@ import numpy as np
 from starlette.requests import Request
 
 from pipeline.lazy import lazy
-from services.blobs import BlobStore
 from services.errors import BlobStoreError, Invalid, UnsupportedMedia
-from services.uploads import read_multipart
+from services.storage.blobs import BlobStore
+from services.storage.uploads import read_multipart
 from services.video import VideoError, VideoLimits, read_frames
 
 cv2 = lazy("cv2")

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from services.blobs import BlobInfo, BlobStore, BlobWriter
 from services.errors import BlobStoreError
+from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
 
 # the mcap libraries (and protobuf under them) are imported by the functions that read or
 # write a recording: every process that can take an upload imports this module, few read one

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from services.models import Job, Token
+from services.storage.models import Job, Token
 
 SCOPES = ("read", "write")
 PREFIX = "hlx_"

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.blobs import BlobInfo, BlobStore, BlobTooLarge, InvalidDigest
 from services.errors import BlobStoreError
+from services.storage.blobs import BlobInfo, BlobStore, BlobTooLarge, InvalidDigest
 
 EMPTY_SHA256 = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
 

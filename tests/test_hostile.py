@@ -30,9 +30,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from pipeline.camera import look_at
-from services.blobs import BlobStore, InvalidDigest
 from services.metadata import parse_metadata
-from services.uploads import display_filename
+from services.storage.blobs import BlobStore, InvalidDigest
+from services.storage.uploads import display_filename
 from tests.pipeline.test_calibration import anipose_toml
 from tests.service import API, broken_metadata, metadata_of, serve, served_run, start_worker
 

@@ -13,10 +13,10 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.blobs import BlobStore
-from services.db import insert_unless_present, make_engine, migrate, session_factory, utcnow
 from services.jobs.lease import LAPSED, Lease, claim, retry_or_fail, sweep
-from services.models import Actuator, Experiment, Job
+from services.storage.blobs import BlobStore
+from services.storage.db import insert_unless_present, make_engine, migrate, session_factory, utcnow
+from services.storage.models import Actuator, Experiment, Job
 from tests.service import postgres_database
 
 LEASE = Lease(worker_id="this worker", lease_s=30.0, heartbeat_s=5.0, max_attempts=3)

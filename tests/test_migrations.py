@@ -1,5 +1,5 @@
 """The models and the migrations agree: ``upgrade head`` on a fresh SQLite file and on a fresh
-PostgreSQL database builds exactly the schema ``services.models`` declares, under the names
+PostgreSQL database builds exactly the schema ``services.storage.models`` declares, under the names
 its naming convention gives."""
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from sqlalchemy import CheckConstraint, Connection, ForeignKeyConstraint, Unique
 from sqlalchemy import text as sql
 
 from pipeline.stages import media_type
-from services.blobs import BlobStore
-from services.db import alembic_config, make_engine, migrate
-from services.models import Base
+from services.storage.blobs import BlobStore
+from services.storage.db import alembic_config, make_engine, migrate
+from services.storage.models import Base
 from tests.service import postgres_database
 
 # PostgreSQL's NAMEDATALEN - 1; a longer name is cut short without an error, and a later
@@ -349,8 +349,8 @@ def test_0005_refuses_a_row_whose_bytes_are_not_its_digest(fresh_url: str, tmp_p
 def test_0006_starts_the_versions_of_the_lists_and_raises_them(fresh_url: str, tmp_path) -> None:
     from alembic import command
 
-    from services import lists
-    from services.db import session_factory
+    from services.storage import lists
+    from services.storage.db import session_factory
 
     migrate(fresh_url, tmp_path / "blobs")
     engine = make_engine(fresh_url)

@@ -24,8 +24,8 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from services.blobs import BlobStore
 from services.recording import RecordingError, read_images, split_recording
+from services.storage.blobs import BlobStore
 from tests.service import serve, synth, truth
 
 #: the recording's clock at the side camera's first frame: a Unix time, as a recorder logs

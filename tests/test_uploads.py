@@ -21,9 +21,9 @@ from fastapi.responses import JSONResponse
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.blobs import BlobStore
 from services.errors import ServiceError
-from services.uploads import MAX_FILENAME_CHARS, display_filename, read_multipart
+from services.storage.blobs import BlobStore
+from services.storage.uploads import MAX_FILENAME_CHARS, display_filename, read_multipart
 
 ROOT = Path(__file__).resolve().parents[1]
 MIB = 1 << 20

@@ -1,4 +1,4 @@
-"""The cache of files made on request (``services.variants``): bounded, least recently used
+"""The cache of files made on request (``services.storage.variants``): bounded, least recently used
 dropped first, a file two entries share kept while one of them is."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import hashlib
 import os
 import time
 
-from services.variants import VariantCache
+from services.storage.variants import VariantCache
 
 
 def key(text: str) -> str:

@@ -13,10 +13,10 @@ from api.deps import ReadToken, ServicesDep, SessionDep, WriteToken
 from api.params import V1
 from api.schemas import multipart_body
 from services import calibrations as cal
-from services.db import session_scope
 from services.metadata import BaseFrameModel, CamerasModel
-from services.models import Calibration
-from services.uploads import read_multipart
+from services.storage.db import session_scope
+from services.storage.models import Calibration
+from services.storage.uploads import read_multipart
 
 router = APIRouter(prefix=V1, tags=["calibrations"])
 

@@ -21,10 +21,11 @@ from api.schemas import (
     experiment_out,
     experiments_json,
 )
-from services import deletion, lists
+from services import deletion
 from services import experiments as ex
-from services.db import session_scope
-from services.uploads import read_multipart
+from services.storage import lists
+from services.storage.db import session_scope
+from services.storage.uploads import read_multipart
 
 router = APIRouter(prefix=V1)
 

@@ -24,7 +24,7 @@ from api.schemas import (
     job_out,
 )
 from services import experiments as ex
-from services.db import session_scope
+from services.storage.db import session_scope
 
 router = APIRouter(prefix=V1)
 

@@ -10,7 +10,7 @@ Downgrading adds the column back and reads every row's bytes from the store (a r
 blob is gone stops it, naming the digest); the blobs stay where they are.
 
 The blob store is the service's: ``blob_dir`` of the alembic config
-(``services.db.alembic_config``), else ``HELIXLAB_BLOB_DIR`` / ``HELIXLAB_DATA_DIR`` of the
+(``services.storage.db.alembic_config``), else ``HELIXLAB_BLOB_DIR`` / ``HELIXLAB_DATA_DIR`` of the
 environment (``services.settings``), as the service finds it.
 
 Revision ID: 0005
@@ -24,7 +24,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from alembic import context, op
 
-from services.blobs import BlobStore
+from services.storage.blobs import BlobStore
 
 revision = "0005"
 down_revision = "0004"

@@ -12,9 +12,9 @@ from typing import Any
 
 import services.blas  # noqa: F401  first: it sets BLAS's threads before anything loads NumPy
 from services.cli.parser import add_command, finite_float, positive_int, subcommands
-from services.db import migrate, session_scope
 from services.files import InputError
 from services.settings import Settings
+from services.storage.db import migrate, session_scope
 from services.tokens import create_token, has_tokens
 
 

@@ -5,10 +5,10 @@ input digests; a succeeded run of the same key lends its outputs to every later 
 The outputs are artifacts: files in the blob store, named by their sha256, whose row holds only
 the digest, the size and the media type.
 
-A session finds the store in its ``info`` (``services.db.session_factory`` puts it there), so
-that whatever reads a row can read its bytes without being handed the store through every
-call in between. The blob is written before its row is inserted: a committed row always has
-its file, and a crash between the two leaves a blob no row refers to, which
+A session finds the store in its ``info`` (``services.storage.db.session_factory`` puts it
+there), so that whatever reads a row can read its bytes without being handed the store through
+every call in between. The blob is written before its row is inserted: a committed row always
+has its file, and a crash between the two leaves a blob no row refers to, which
 ``services.deletion.collect_blobs`` removes after its grace period.
 """
 
@@ -20,9 +20,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.stages import media_type
-from services.blobs import BlobStore
-from services.db import BLOBS, insert_unless_present
-from services.models import Artifact, StageRun
+from services.storage.blobs import BlobStore
+from services.storage.db import BLOBS, insert_unless_present
+from services.storage.models import Artifact, StageRun
 
 
 def cached_run(session: Session, key: str) -> StageRun | None:

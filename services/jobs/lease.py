@@ -18,9 +18,9 @@ from datetime import timedelta
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from services import lists
-from services.db import session_scope, utcnow
-from services.models import Job
+from services.storage import lists
+from services.storage.db import session_scope, utcnow
+from services.storage.models import Job
 
 #: why a job whose lease lapsed is failed when it is out of attempts
 LAPSED = "the worker running it stopped answering (its lease lapsed)"
@@ -65,7 +65,7 @@ def claim(sessions: sessionmaker[Session], lease: Lease, job_id: str) -> bool:
     """Take the job's lease if it is free; False when another worker has it or it is done."""
     now = utcnow()
     with session_scope(sessions) as session:
-        lists.changed(session, lists.EXPERIMENTS)  # first: see services.lists
+        lists.changed(session, lists.EXPERIMENTS)  # first: see services.storage.lists
         result = session.execute(
             update(Job)
             .where(
@@ -172,7 +172,8 @@ def sweep(
             select(Job).where(Job.status == "running", Job.lease_expires_at < now)
         ).all()
         if any(lease.spent(job) for job in lapsed):
-            lists.changed(session, lists.EXPERIMENTS)  # before the jobs' rows: services.lists
+            # before the jobs' rows: services.storage.lists
+            lists.changed(session, lists.EXPERIMENTS)
         again = [job.id for job in lapsed if not lease.fail_spent(job, LAPSED)]
         waiting = session.scalars(
             select(Job).where(

@@ -15,10 +15,10 @@ import threading
 
 from huey import Huey, RedisHuey, SqliteHuey
 
-from services.db import session_scope
 from services.jobs.lease import sweep
 from services.jobs.run import RunnerContext, execute
 from services.settings import Settings
+from services.storage.db import session_scope
 
 log = logging.getLogger("helixlab.queue")
 TASK = "helixlab.run_job"

@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from services.blobs import BlobInfo, BlobStore
+from services.storage.blobs import BlobInfo, BlobStore
 
 #: a temporary file of the cache's store older than this was left by a process that died
 TEMPORARY_MAX_AGE_S = 3600.0

@@ -13,9 +13,10 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.blobs import BlobStore
+from services.storage.blobs import BlobStore
 
-MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
+# beside services/, in a checkout and in site-packages alike (this file is services/storage/db.py)
+MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 #: the key of a session's ``info`` that holds its blob store (``services.jobs.cache``)
 BLOBS = "blobs"
 

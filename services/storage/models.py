@@ -240,7 +240,7 @@ class Mesh(Base):
 
 class ListVersion(Base):
     """How often a list's rows have changed: ``/models`` and ``/comparisons`` keep their
-    answers by the version of ``parameter_sets`` (services.lists), so one read of this row
+    answers by the version of ``parameter_sets`` (services.storage.lists), so one read of this row
     tells whether a kept answer is still the one the rows give."""
 
     __tablename__ = "list_versions"

@@ -29,8 +29,8 @@ from python_multipart.multipart import (
 )
 from starlette.requests import ClientDisconnect, Request
 
-from services.blobs import BlobInfo, BlobStore, BlobWriter
 from services.errors import Invalid, Malformed, TooLarge, UnsupportedMedia
+from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
 
 MAX_FILENAME_CHARS = 255
 # file bytes gathered before one hop to a worker thread writes and hashes them: big enough

@@ -12,7 +12,7 @@ from __future__ import annotations
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from services.models import ListVersion
+from services.storage.models import ListVersion
 
 PARAMETER_SETS = "parameter_sets"
 #: ``/experiments``: made of the experiments' rows and their jobs' statuses
