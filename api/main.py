@@ -10,9 +10,9 @@ from fastapi import FastAPI
 from api.app import create_app
 from services.context import build
 from services.jobs.queue import Worker
+from services.media.video import quiet_decoders
 from services.settings import Settings
 from services.storage.db import migrate
-from services.video import quiet_decoders
 
 
 def create(settings: Settings) -> FastAPI:

@@ -8,7 +8,7 @@ Measured in one run, best of ``--repeat`` each (the machine is shared and noisy)
    interpreter's own start). Target (issue 14): ≤ 0.3 s.
 2. ``helixlab track`` on an 11 s, 640×480, 30 fps marker run (``helixlab synth``), as a fresh
    process, against the baseline of decoding its two videos in this process
-   (``services.video.read_frames``, frames consumed and nothing else) plus the command line's
+   (``services.media.video.read_frames``, frames consumed and nothing else) plus the command line's
    start (1.). Target (issue 14): ≤ 1.3 × (decode + start). Then, in this process, its two
    parts timed apart (both cameras tracked at once, the triangulation with the calibration's
    refinement), so that a miss names what limits it.
@@ -43,7 +43,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
-    from services.video import read_frames
+    from services.media.video import read_frames
 
     python = best(args.repeat, lambda: quiet(sys.executable, "-c", "pass"))
     help_s = best(args.repeat, lambda: quiet(HELIXLAB, "--help"))
@@ -87,8 +87,8 @@ def phases(run: Path, repeat: int) -> list[tuple[str, float]]:
     (decoding included), then the triangulation with the calibration's refinement."""
     from pipeline.stages import triangulate_document
     from services.jobs.catalogue import stage_params, track_cameras
+    from services.media.video import VideoFile
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
-    from services.video import VideoFile
 
     metadata = parse_metadata((run / "metadata.json").read_bytes())
     cameras, _ = cameras_in_base_frame(metadata, metadata.cameras.model_dump())

@@ -12,7 +12,7 @@ with a temporary data folder, as the end-to-end tests start it. A 2 s run is pos
 waited for, so that what a process loads for its first job is not in any figure. Then, per
 repeat and per run, in alternation:
 
-- the baseline: both videos decoded to BGR with ``services.video.read_frames`` in this process
+- the baseline: both videos decoded to BGR with ``services.media.video.read_frames`` in this process
   (what any job must do at least once);
 - the job: the run rendered with the repeat's seed (other noise and texture: other videos,
   other tracks, so no stage is a cache hit) is posted; the time from sending the POST to
@@ -44,7 +44,7 @@ from pathlib import Path
 # tests/ is not an installed package: the servers are started as the end-to-end tests do
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.video import read_frames
+from services.media.video import read_frames
 from tests.service import Server, serve, synth
 
 RUNS = {

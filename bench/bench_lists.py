@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from load import under_load
 
-from services.files import format_tip_csv
+from services.media.files import format_tip_csv
 from tests.service import Server, postgres_database, serve
 from tests.test_imported_tracks import metadata, track_of
 

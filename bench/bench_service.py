@@ -17,7 +17,7 @@ everything below runs against it in order, and it is stopped and the folder remo
 2. One job. A 10 s, 30 fps, 640×480 dual-camera run (``helixlab synth``, 17 mm, 1.5 V,
    marker, noise 2), three seeds so that nothing is a cache hit: from sending the POST to
    ``GET /api/v1/jobs/{id}`` (polled every 0.2 s) saying succeeded, against decoding its two
-   videos with ``services.video.read_frames`` in this process (best of 3). Ratio job / decode,
+   videos with ``services.media.video.read_frames`` in this process (best of 3). Ratio job / decode,
    target ≤ 2; each stage's ``duration_s`` from ``/provenance``.
 3. Reads under load. The seed-0 run posted again with other labels until the database holds
    100 experiments (the blobs are stored once and every stage is a cache hit, so the jobs are
@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import load
 
-from services.video import read_frames
+from services.media.video import read_frames
 from tests.service import API, Server, serve, synth
 
 UPLOAD_BYTES = 500 * 1000**2

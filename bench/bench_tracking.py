@@ -7,14 +7,14 @@
    on a cluttered bench (``--conditions clutter,shadow``, and the red lead for the marker).
    Timed: what ``helixlab track`` does between reading the metadata and writing its files —
    ``services.jobs.catalogue.track_camera`` for the side and then the iso video, then
-   ``pipeline.stages.triangulate_document`` — against the baseline of ``services.video.read_frames``
-   over the same two files, consumed and nothing else, in the same run; best of 3 each,
-   interleaved. The figure is baseline time / tracking time, so 1 would mean tracking costs
-   nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone over the two
-   files is printed beside it: ``track_camera`` calls it before reading the frames. Each
-   clip is tracked by this checkout's trackers and by the trackers before issue 10
-   (``bench_footage.BASELINE``); target (issue 10): the robustness costs at most 20 % on
-   clean footage, i.e. ratio after / ratio before ≥ 0.8.
+   ``pipeline.stages.triangulate_document`` — against the baseline of
+   ``services.media.video.read_frames`` over the same two files, consumed and nothing else, in the
+   same run; best of 3 each, interleaved. The figure is baseline time / tracking time, so 1 would
+   mean tracking costs nothing on top of decoding. Target (issue 3): ≥ 0.8. ``probe_video`` alone
+   over the two files is printed beside it: ``track_camera`` calls it before reading the frames.
+   Each clip is tracked by this checkout's trackers and by the trackers before issue 10
+   (``bench_footage.BASELINE``); target (issue 10): the robustness costs at most 20 % on clean
+   footage, i.e. ratio after / ratio before ≥ 0.8.
 2. Memory. Peak RSS of ``helixlab track`` on a 60 s run against a 6 s one (640×480, marker),
    each a fresh subprocess whose own peak comes from ``os.wait4``'s rusage for that child
    (``RUSAGE_CHILDREN`` would report the largest of every child so far, the renderers
@@ -30,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from services.video import probe_video, read_frames
+from services.media.video import probe_video, read_frames
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_footage import Trackers, track  # a script beside this one

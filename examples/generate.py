@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse, tip_track
-from services.files import format_tip_csv
+from services.media.files import format_tip_csv
 
 HERE = Path(__file__).resolve().parent
 NOISE_MM = 0.02

@@ -187,7 +187,7 @@ class TrackDocument:
     """``track.json``: the 3D tip track (docs/rest.md ``GET .../track``).
 
     Written by :func:`track_document` (from the two cameras) and by the track import
-    (``services.tracks``); read by the fit, reconstruct and export stages, the figures and
+    (``services.media.tracks``); read by the fit, reconstruct and export stages, the figures and
     the record through :meth:`from_dict` and :meth:`tips`, so that all of them see the same
     frames.
     """

@@ -50,12 +50,12 @@ from pipeline.camera import CalibrationError, Camera, check_distances
 from pipeline.lazy import lazy
 from pipeline.rig import BaseFrame, check_common_view
 from services.errors import Invalid, NotFound, UnsupportedMedia
+from services.media.video import jpeg_size
 from services.metadata import BaseFrameModel, another_world, check_in_front
 from services.storage.blobs import BlobStore
 from services.storage.db import utcnow
 from services.storage.models import Calibration
 from services.storage.uploads import UploadedFile
-from services.video import jpeg_size
 
 cv2 = lazy("cv2")
 

@@ -13,12 +13,12 @@ from sqlalchemy.orm import Session, sessionmaker
 from services.jobs.lease import Lease
 from services.jobs.queue import Queue, make_huey
 from services.jobs.run import RunnerContext
+from services.media.video import VideoLimits
 from services.settings import Settings
 from services.storage.blobs import BlobStore
 from services.storage.db import make_engine, session_factory
 from services.storage.variants import VariantCache
 from services.tokens import KnownTokens
-from services.video import VideoLimits
 
 
 @dataclass

@@ -46,6 +46,9 @@ from services.jobs.catalogue import (
     stage_params,
 )
 from services.jobs.run import RunnerContext, deferred_output
+from services.media.recording import RecordingError, split_recording
+from services.media.tracks import TrackError, import_track
+from services.media.video import VideoError, VideoLimits, check_start
 from services.metadata import (
     ExperimentMetadata,
     cameras_in_base_frame,
@@ -53,7 +56,6 @@ from services.metadata import (
     parse_metadata,
     stage_defaults,
 )
-from services.recording import RecordingError, split_recording
 from services.storage import lists
 from services.storage.blobs import BlobStore
 from services.storage.db import insert_unless_present, utcnow
@@ -69,8 +71,6 @@ from services.storage.models import (
 )
 from services.storage.uploads import MultipartUpload, UploadedFile
 from services.storage.variants import VariantCache
-from services.tracks import TrackError, import_track
-from services.video import VideoError, VideoLimits, check_start
 
 #: vertices a mesh request may build, its four meshes together: it is built while the request
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
@@ -209,7 +209,7 @@ def create_experiment(
 
     The cameras come as two videos, ``side`` and ``iso``, or as one MCAP ``recording`` whose
     image topics the metadata's ``recording`` names; its topics, split into an MCAP file each
-    (``services.recording``), stand in for the videos.
+    (``services.media.recording``), stand in for the videos.
 
     An ``Idempotency-Key`` seen before returns what it made, if the request is the same, and
     is a conflict (409) if it is not. Videos and metadata equal to an existing experiment's
@@ -358,7 +358,7 @@ def create_imported_experiment(
     idempotency_key: str | None,
     token_id: int | None = None,
 ) -> tuple[Experiment, Job, bool]:
-    """An experiment of a tip track the lab already has (``services.tracks``), and its first
+    """An experiment of a tip track the lab already has (``services.media.tracks``), and its first
     job (queued), and whether they are new: only fit, reconstruct and export run.
 
     The metadata needs ``track_import`` (``{}`` for a ``t_s,x_mm,y_mm,z_mm`` CSV, the body

@@ -691,7 +691,8 @@ def stage_defaults(metadata: ExperimentMetadata, cameras: dict[str, Any]) -> dic
         cameras["iso"].get("offset_s") if metadata.cameras is not None else metadata.iso_offset_s
     )
     if iso_offset is None and metadata.recording is not None:
-        iso_offset = 0.0  # a recording's frame times are all on its one clock (services.recording)
+        # a recording's frame times are all on its one clock (services.media.recording)
+        iso_offset = 0.0
     roi = metadata.roi_px
     # where the tip rests in each view: the marker tracker's first search (None when the
     # camera has it behind itself)

@@ -9,7 +9,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 GIB = 1024**3
-#: what one video may cost by default (``services.video.VideoLimits``)
+#: what one video may cost by default (``services.media.video.VideoLimits``)
 MAX_VIDEO_FRAMES = 100_000
 MAX_FRAME_PIXELS = 4096 * 4096
 

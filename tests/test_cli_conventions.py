@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from services.files import current_umask, write_folder
+from services.media.files import current_umask, write_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 HELIXLAB = Path(sys.executable).with_name("helixlab")

@@ -22,7 +22,7 @@ from pipeline.synthetic import StepResponse, tip_track
 
 #: fields of a document that its response model leaves out, each with its reason
 UNDESCRIBED = {
-    # an imported track's provenance (services.tracks); the experiment's ``imported`` says it
+    # an imported track's provenance (services.media.tracks); the experiment's ``imported`` says it
     TrackDocument: {"imported"},
 }
 

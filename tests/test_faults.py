@@ -32,7 +32,7 @@ from huey import RedisHuey
 
 from services.cli import synth as synth_command
 from services.experiments import MESH_NAMES
-from services.video import read_frames, write_video
+from services.media.video import read_frames, write_video
 from tests.service import API, Server, serve, start_worker
 from tests.test_soak import (
     DATABASE_URL,

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse, tip_track
-from services.files import format_tip_csv
+from services.media.files import format_tip_csv
 from tests.service import serve
 
 FPS = 30.0

@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from api.limits import RateLimiter
+from services.media.video import VideoError, VideoLimits, probe_video, read_frames
 from services.settings import Settings
-from services.video import VideoError, VideoLimits, probe_video, read_frames
 from tests.service import API, helixlab, serve, start_worker, synth
 
 LIMIT_VARIABLES = (

@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from services.video import read_frames
+from services.media.video import read_frames
 from tests.service import helixlab, serve, synth
 
 

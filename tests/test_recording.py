@@ -24,7 +24,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from services.recording import RecordingError, read_images, split_recording
+from services.media.recording import RecordingError, read_images, split_recording
 from services.storage.blobs import BlobStore
 from tests.service import serve, synth, truth
 

@@ -34,7 +34,7 @@ from hypothesis.stateful import (
     run_state_machine_as_test,
 )
 
-from services.files import format_tip_csv
+from services.media.files import format_tip_csv
 from tests.service import Server, metadata_of, synth
 from tests.test_deletion import BACKENDS, backend
 from tests.test_imported_tracks import metadata, post_track, track_of

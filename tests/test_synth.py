@@ -17,7 +17,7 @@ from pipeline.footage import NAMES
 from pipeline.synthetic import PAPER_ACTUATORS
 from services import cli
 from services.cli import synth
-from services.video import read_frames
+from services.media.video import read_frames
 from tests.pipeline.test_render import marker_centroid
 
 FPS = 30

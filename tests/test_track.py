@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.video import read_frames, write_video
+from services.media.video import read_frames, write_video
 
 HELIXLAB = Path(sys.executable).with_name("helixlab")
 DIAMETERS = (8.5, 10.5, 17.0)

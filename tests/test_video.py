@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.video import (
+from services.media.video import (
     MAX_UNTIMED_RUN,
     VideoError,
     VideoFrame,
@@ -158,7 +158,7 @@ def baseline_sps(timing: tuple[int, int] | None) -> bytes:
 
 
 def test_the_sps_rate_is_time_scale_over_two_ticks():
-    from services.video import h264_sps_fps
+    from services.media.video import h264_sps_fps
 
     assert h264_sps_fps(baseline_sps((1001, 60000))) == pytest.approx(29.97, abs=0.001)
     assert h264_sps_fps(baseline_sps((1, 50))) == 25.0

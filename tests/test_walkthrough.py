@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.compare import rise_time
-from services.files import format_tip_csv
+from services.media.files import format_tip_csv
 from tests.service import serve
 from tests.test_imported_tracks import metadata, post_track, track_of
 

@@ -363,7 +363,7 @@ def webm(source: Path, out: Path) -> Path:
     av = pytest.importorskip("av")
     from fractions import Fraction
 
-    from services.video import read_frames
+    from services.media.video import read_frames
 
     millisecond = Fraction(1, 1000)
     with av.open(str(out), "w") as container:
@@ -702,7 +702,7 @@ def test_the_page_lists_every_page_of_experiments(tmp_path, browser):
     """Past the API's page of 100, the list follows each answer's Link to the next page: a lab
     with more runs than one page sees them all, newest first, as the API lists them."""
     required("the built vendor folder (tools/web/build.py)", web.vendor_missing() is None)
-    from services.files import format_tip_csv
+    from services.media.files import format_tip_csv
     from tests.test_imported_tracks import metadata, track_of
 
     track = format_tip_csv(*track_of(17.0, 1.5))

@@ -8,7 +8,7 @@ from fastapi.responses import Response
 from api.deps import ServicesDep, WriteToken
 from api.params import V1
 from api.schemas import PREVIEW_UPLOAD, errors
-from services.previews import first_frame_png
+from services.media.previews import first_frame_png
 
 router = APIRouter(prefix=V1)
 

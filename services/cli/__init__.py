@@ -92,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already printed on one line
         return int(e.code or 0)
-    from services.files import InputError
+    from services.media.files import InputError
 
     try:
         status = args.run(args)

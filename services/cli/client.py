@@ -17,7 +17,7 @@ EXIT_JOB_FAILED = 1
 class Refused(ValueError):
     """Bad input or a refusal of the service: ``helixlab``'s one line on stderr, exit 2.
 
-    A ValueError, which the command line reports as it does ``services.files.InputError``;
+    A ValueError, which the command line reports as it does ``services.media.files.InputError``;
     not that class itself, whose module loads numpy, so that ``helixlab --help`` stays quick.
     """
 

@@ -16,7 +16,7 @@ MODELS = ("fixed-length", "fixed-radii")
 
 def settings():  # -> services.settings.Settings
     """The service's settings from the environment: a video's limits hold here too."""
-    from services.files import InputError
+    from services.media.files import InputError
     from services.settings import Settings
 
     try:
@@ -27,7 +27,7 @@ def settings():  # -> services.settings.Settings
 
 def run_model(args: argparse.Namespace) -> None:
     """Fit, reconstruct and mesh a measured tip trajectory."""
-    from services.files import write_folder
+    from services.media.files import write_folder
     from services.progress import Bar
 
     with Bar("model: fit") as bar:
@@ -41,7 +41,7 @@ def _model_files(args: argparse.Namespace, bar) -> dict[str, bytes]:
     from pipeline.fit import FailedFit, check_track, fit_trajectory
     from pipeline.model import export_meshes, reconstruct, reconstruction_document
     from pipeline.serialize import canonical_json
-    from services.files import InputError, read_json, read_tip_csv
+    from services.media.files import InputError, read_json, read_tip_csv
 
     data = read_json(args.actuator, "actuator")
     try:
@@ -75,11 +75,11 @@ def run_track(args: argparse.Namespace) -> int:
     from pipeline.serialize import canonical_json
     from pipeline.stages import triangulate_document
     from pipeline.stereo import track_csv
-    from services.files import InputError, write_folder
     from services.jobs.catalogue import stage_params, track_cameras
+    from services.media.files import InputError, write_folder
+    from services.media.video import VideoFile, VideoLimits, quiet_decoders
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
     from services.progress import Bar
-    from services.video import VideoFile, VideoLimits, quiet_decoders
 
     try:
         text = Path(args.metadata).read_bytes()

@@ -12,7 +12,7 @@ from typing import Any
 
 import services.blas  # noqa: F401  first: it sets BLAS's threads before anything loads NumPy
 from services.cli.parser import add_command, finite_float, positive_int, subcommands
-from services.files import InputError
+from services.media.files import InputError
 from services.settings import Settings
 from services.storage.db import migrate, session_scope
 from services.tokens import create_token, has_tokens
@@ -72,7 +72,7 @@ def run_serve(args: argparse.Namespace) -> None:
 def run_worker(args: argparse.Namespace) -> None:
     from services.context import build
     from services.jobs.queue import Worker
-    from services.video import quiet_decoders
+    from services.media.video import quiet_decoders
 
     settings = _settings(args)
     quiet_decoders()

@@ -55,9 +55,9 @@ from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 from pipeline.tolerances import TOL
 from services.cli.parser import Parser, add_command
-from services.files import InputError, make_staging
+from services.media.files import InputError, make_staging
+from services.media.video import quiet_decoders, write_video
 from services.progress import Bar
-from services.video import quiet_decoders, write_video
 
 OUTPUTS = ("side.mp4", "iso.mp4", "metadata.json", "truth.json")
 METHODS = ("marker", "markerless")
@@ -65,7 +65,7 @@ METHODS = ("marker", "markerless")
 REST_S = 1.0
 #: longest run rendered; 10 minutes is far past any actuation and still a bounded job
 MAX_DURATION_S = 600.0
-#: the writers of ``services.video.write_video``, and H.264's default and largest CRF
+#: the writers of ``services.media.video.write_video``, and H.264's default and largest CRF
 CODECS = ("mpeg4", "h264")
 DEFAULT_CRF = 28
 MAX_CRF = 51

@@ -1,7 +1,7 @@
 """The whole job, stage by stage: the two that read videos, then ``pipeline.stages``'s.
 
 ``ingest`` and ``track`` open the video files they are handed
-(:class:`services.video.VideoFile`: the blob store's path and the limits it is decoded
+(:class:`services.media.video.VideoFile`: the blob store's path and the limits it is decoded
 under); the rest are pure. ``stage_params`` turns an experiment's metadata and a run's
 overrides into every stage's validated params.
 """
@@ -43,7 +43,7 @@ from pipeline.stages import (
 from pipeline.stereo import camera_track_document, track_csv
 from pipeline.tolerances import TOL
 from pipeline.tracking import interpolate_gaps, track_marker, track_markerless
-from services.video import (
+from services.media.video import (
     VideoError,
     VideoFile,
     VideoLimits,
@@ -107,7 +107,7 @@ def run_ingest(inputs: Mapping[str, Any], params: IngestParams, progress: Progre
     return {"ingest.json": canonical_json(_both_cameras(probe, progress))}
 
 
-# 2: the videos described from their packets (services.video.scan_video), the first frame
+# 2: the videos described from their packets (services.media.video.scan_video), the first frame
 # decoded; the track stage decodes the rest, with its checks
 INGEST = Stage("ingest", 2, IngestParams, VIDEO_INPUTS, ("ingest.json",), run_ingest)
 
@@ -253,9 +253,9 @@ PIPELINE: tuple[Stage, ...] = (INGEST, TRACK, TRIANGULATE, FIT, RECONSTRUCT, EXP
 STAGES = {stage.name: stage for stage in PIPELINE}
 
 
-# -- imported tracks (services.tracks) --------------------------------------------------------
+# -- imported tracks (services.media.tracks) --------------------------------------------------
 
-#: the input of an imported track's run: the document ``services.tracks`` made at upload
+#: the input of an imported track's run: the document ``services.media.tracks`` made at upload
 IMPORTED_TRACK = "imported_track.json"
 
 

@@ -25,12 +25,12 @@ from pipeline.stages import VIDEO_INPUTS, Stage, StageFailed, params_from_dict
 from services.jobs.cache import artifact_bytes, cached_run, made_by_another, store_artifact
 from services.jobs.catalogue import IMPORTED_TRACK, STAGES, pipeline_of, stage_params
 from services.jobs.lease import Heartbeat, Lease, LeaseLost, claim, finish, retry_or_fail
+from services.media.video import VideoFile, VideoLimits
 from services.storage import lists
 from services.storage.blobs import BlobStore
 from services.storage.db import insert_unless_present, session_scope, utcnow
 from services.storage.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
 from services.version import commit
-from services.video import VideoFile, VideoLimits
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
 PROGRESS_EVERY_S = 0.5

@@ -28,7 +28,7 @@ from pipeline.tracking import (
     track_marker,
     track_markerless,
 )
-from services.video import read_frames, write_video
+from services.media.video import read_frames, write_video
 
 WIDTH, HEIGHT, FPS, FRAMES = 640, 480, 30.0, 90
 # red wraps through hue 0: this range takes in hue 170–179 as well as 0–10

@@ -5,7 +5,7 @@ The page shows each chosen video's first frame so that the user can click the cl
 tip and the start of a markerless track on it. A browser decodes H.264, VP9 and AV1 itself,
 but not MPEG-4 Part 2 (OpenCV's ``mp4v``, what ``helixlab synth`` writes) nor many codecs labs
 record in; for those it sends the file here, and gets back the very frame the pipeline will
-see, decoded by the same reader (``services.video``), at the video's own size.
+see, decoded by the same reader (``services.media.video``), at the video's own size.
 
 The upload is streamed to a scratch folder of its own (the system's temporary folder,
 ``TMPDIR``), never into the blob store, and removed with the folder once the frame is encoded:
@@ -24,9 +24,9 @@ from starlette.requests import Request
 
 from pipeline.lazy import lazy
 from services.errors import BlobStoreError, Invalid, UnsupportedMedia
+from services.media.video import VideoError, VideoLimits, read_frames
 from services.storage.blobs import BlobStore
 from services.storage.uploads import read_multipart
-from services.video import VideoError, VideoLimits, read_frames
 
 cv2 = lazy("cv2")
 

@@ -30,7 +30,7 @@ duration × rate that a variable frame rate makes wrong, so there nothing is cla
 nothing checked), and when its frames are not the camera's ``image_size``.
 
 A file that starts with MCAP's magic bytes is one camera's topic of a recording
-(``services.recording``): its frames are its JPEG (or PNG) images, their times the recording's
+(``services.media.recording``): its frames are its JPEG (or PNG) images, their times the recording's
 log times, and the same checks hold (the size, at least 2 frames, times that increase).
 
 A video may cost only so much (:class:`VideoLimits`, which whoever holds the settings passes
@@ -56,7 +56,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from pipeline.lazy import lazy
-from services import recording
+from services.media import recording
 from services.settings import MAX_FRAME_PIXELS, MAX_VIDEO_FRAMES
 
 if TYPE_CHECKING:
@@ -499,7 +499,7 @@ class _Decoder:
             yield from timeline.add(pos_ms, None)
 
     def _recording(self) -> Iterator[tuple[int, float, np.ndarray]]:
-        """The frames of one camera's MCAP (``services.recording``), checked as a video's are;
+        """The frames of one camera's MCAP (``services.media.recording``), checked as a video's are;
         their times are the recording's log times, which need no repair."""
         path, limits = self.path, self.limits
         listed = recording.frame_count(path)

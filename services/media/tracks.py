@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from services.files import TIP_COLUMNS
+from services.media.files import TIP_COLUMNS
 
 #: the anipose pose-3d columns of a body part, after ``<bodypart>_``
 ANIPOSE_SUFFIXES = ("x", "y", "z", "error", "ncams", "score")

@@ -6,7 +6,7 @@ Foxglove's ``foxglove.CompressedImage`` (protobuf). The metadata names the two t
 (``recording.side_topic``, ``recording.iso_topic``). :func:`split_recording` copies each topic
 (its schema, channel and messages, byte for byte) into an MCAP file of its own in the blob
 store; those two files are the job's ``side.video`` and ``iso.video``, and
-``services.video`` reads them as it reads videos (decoding the images :func:`read_images`
+``services.media.video`` reads them as it reads videos (decoding the images :func:`read_images`
 gives it), so the rest of the pipeline runs unchanged.
 
 **Times.** A frame's time is its message's *log time*, not its header stamp: the recorder
@@ -22,7 +22,7 @@ nanoseconds of log time; a one-topic MCAP without it counts from its own first f
 Every refusal is a :class:`RecordingError` naming the reason: not an MCAP, not readable (a
 corrupt or truncated file), a topic that is not there (with the topics that are), a topic that
 is not compressed images, fewer than 2 frames, two frames at one time. (An image that does not
-decode is ``services.video``'s to refuse, as a video's frame is.)
+decode is ``services.media.video``'s to refuse, as a video's frame is.)
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ IMAGE_SCHEMAS = (
 )
 #: the metadata record of a split file, and its key: the log time its ``t_s = 0`` is at
 ORIGIN_RECORD, ORIGIN_KEY = "helixlab.recording", "time_origin_ns"
-#: the split files' header; a fixed name, so the same recording splits to the same bytes
+#: the split files' header; a fixed name (this module's path when it was written), so the same
+#: recording splits to the same bytes, and a run of it to the same cache key, as it always has
 LIBRARY = "helixlab services.recording"
 NS_PER_S = 1_000_000_000
 
@@ -329,7 +330,7 @@ class EncodedImage:
 def read_images(path: Path) -> Iterator[EncodedImage]:
     """The compressed images of a one-topic MCAP (a split recording), in log-time order.
 
-    ``services.video`` decodes them, with a video's checks.
+    ``services.media.video`` decodes them, with a video's checks.
 
     Raises
     ------
