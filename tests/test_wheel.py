@@ -45,6 +45,13 @@ RUNTIME_FILES = {
     "services/py.typed",
     "pipeline/py.typed",
 }
+#: every module of the checkout's packages: a subpackage the package list misses (services'
+#: storage/, media/, jobs/, cli/) would be left out of the wheel without a word
+MODULES = {
+    path.relative_to(ROOT).as_posix()
+    for package in ("api", "services", "pipeline", "helixlab", "migrations")
+    for path in (ROOT / package).rglob("*.py")
+}
 
 
 def run(*args, **kwargs) -> subprocess.CompletedProcess:
@@ -112,6 +119,7 @@ def wheel_files(wheel: Path) -> set[str]:
 def test_the_wheel_and_the_sdist_carry_what_the_service_needs(dist):
     files = wheel_files(dist["wheel"])
     assert files >= RUNTIME_FILES, sorted(RUNTIME_FILES - files)
+    assert files >= MODULES, sorted(MODULES - files)
     # every file the vendor manifest lists, and nothing of node_modules or tests
     vendored = {f for f in files if f.startswith("api/static/vendor/")}
     with zipfile.ZipFile(dist["wheel"]) as archive:

@@ -41,7 +41,7 @@ class _JobProgress:
     """A bar from the job's stages on a terminal; a line per stage change otherwise."""
 
     def __init__(self) -> None:
-        from services.progress import Bar
+        from services.cli.progress import Bar
 
         self.bar = Bar("queued")
         self.seen: dict[str, str] = {}

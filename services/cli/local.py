@@ -27,8 +27,8 @@ def settings():  # -> services.settings.Settings
 
 def run_model(args: argparse.Namespace) -> None:
     """Fit, reconstruct and mesh a measured tip trajectory."""
+    from services.cli.progress import Bar
     from services.media.files import write_folder
-    from services.progress import Bar
 
     with Bar("model: fit") as bar:
         files = _model_files(args, bar)
@@ -75,11 +75,11 @@ def run_track(args: argparse.Namespace) -> int:
     from pipeline.serialize import canonical_json
     from pipeline.stages import triangulate_document
     from pipeline.stereo import track_csv
+    from services.cli.progress import Bar
     from services.jobs.catalogue import stage_params, track_cameras
     from services.media.files import InputError, write_folder
     from services.media.video import VideoFile, VideoLimits, quiet_decoders
     from services.metadata import cameras_in_base_frame, parse_metadata, stage_defaults
-    from services.progress import Bar
 
     try:
         text = Path(args.metadata).read_bytes()

@@ -55,9 +55,9 @@ from pipeline.serialize import canonical_json
 from pipeline.synthetic import PAPER_ACTUATORS, StepResponse
 from pipeline.tolerances import TOL
 from services.cli.parser import Parser, add_command
+from services.cli.progress import Bar
 from services.media.files import InputError, make_staging
 from services.media.video import quiet_decoders, write_video
-from services.progress import Bar
 
 OUTPUTS = ("side.mp4", "iso.mp4", "metadata.json", "truth.json")
 METHODS = ("marker", "markerless")
