@@ -155,6 +155,52 @@ def test_help_answers_without_the_science_or_the_database():
     assert "--conditions" in subcommand_help("synth")
 
 
+#: what the BLAS libraries read their thread counts from (services.blas)
+BLAS_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: a process that notes the BLAS variables as NumPy starts to load, after importing
+#: services.blas (which sets nothing) and running ``helixlab <argv>``
+AS_NUMPY_LOADS = """
+import os, sys
+import services.blas
+names = services.blas.VARIABLES
+imported = [os.environ.get(name) for name in names]
+seen = []
+
+class Watch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy" and not seen:
+            seen.append([os.environ.get(name) for name in names])
+
+sys.meta_path.insert(0, Watch())
+from services import cli
+cli.main(sys.argv[1:])
+import numpy
+print(imported, seen)
+"""
+
+
+@pytest.mark.parametrize(
+    ("argv", "given", "expected"),
+    [
+        (["serve", "--help"], {}, ["1", "1", "1"]),
+        (["worker", "--help"], {"OPENBLAS_NUM_THREADS": "4"}, ["4", "1", "1"]),
+        (["track", "--help"], {}, [None, None, None]),
+    ],
+)
+def test_the_service_commands_ask_for_one_blas_thread_before_numpy_loads(argv, given, expected):
+    """serve and worker (the service's commands) set the BLAS libraries' thread counts, where
+    the environment gives none, before anything loads NumPy, which reads them only then; a
+    count the environment gives stands, a local command such as track is left alone, and
+    importing services.blas sets nothing."""
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_VARIABLES} | given
+    result = subprocess.run(
+        [sys.executable, "-c", AS_NUMPY_LOADS, *argv], capture_output=True, text=True, env=env
+    )
+    assert result.returncode == 0, result.stderr
+    imported = [given.get(name) for name in BLAS_VARIABLES]
+    assert result.stdout.strip().splitlines()[-1] == f"{imported} {[expected]}", result.stdout
+
+
 def test_the_listed_commands_say_what_their_modules_say():
     from pipeline.kinematics import MODELS
     from services import cli

@@ -87,7 +87,14 @@ def _command(argv: Sequence[str]) -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(_command(argv))
+    command = _command(argv)
+    if command in LAZY_COMMANDS["services.cli.service"]:
+        # before the command's module is imported: it loads NumPy, and OpenBLAS reads its
+        # thread count only then
+        from services.blas import one_thread_each
+
+        one_thread_each()
+    parser = build_parser(command)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already printed on one line

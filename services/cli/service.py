@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import services.blas  # noqa: F401  first: it sets BLAS's threads before anything loads NumPy
 from services.cli.parser import add_command, finite_float, positive_int, subcommands
 from services.media.files import InputError
 from services.settings import Settings
