@@ -39,7 +39,7 @@ import uuid
 import zipfile
 import zlib
 from collections.abc import Mapping
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -52,10 +52,12 @@ from pipeline.rig import BaseFrame, check_common_view
 from services.errors import Invalid, NotFound, UnsupportedMedia
 from services.media.video import jpeg_size
 from services.metadata import BaseFrameModel, another_world, check_in_front
-from services.storage.blobs import BlobStore
 from services.storage.db import utcnow
 from services.storage.models import Calibration
-from services.storage.uploads import UploadedFile
+
+if TYPE_CHECKING:  # handed in by the route
+    from services.storage.blobs import BlobStore
+    from services.storage.uploads import UploadedFile
 
 cv2 = lazy("cv2")
 

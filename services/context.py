@@ -6,6 +6,7 @@ import os
 import socket
 import uuid
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -14,11 +15,13 @@ from services.jobs.lease import Lease
 from services.jobs.queue import Queue, make_huey
 from services.jobs.run import RunnerContext
 from services.media.video import VideoLimits
-from services.settings import Settings
 from services.storage.blobs import BlobStore
 from services.storage.db import make_engine, session_factory
 from services.storage.variants import VariantCache
 from services.tokens import KnownTokens
+
+if TYPE_CHECKING:  # read at the edge and handed in
+    from services.settings import Settings
 
 
 @dataclass

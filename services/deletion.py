@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from services.experiments import get_experiment
 from services.storage import lists
-from services.storage.blobs import BlobStore
 from services.storage.db import utcnow
 from services.storage.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
+
+if TYPE_CHECKING:  # the store is handed in
+    from services.storage.blobs import BlobStore
 
 #: what a job of a deleted experiment that was still queued or running says, while it lasts
 CANCELLED = "cancelled: its experiment was deleted"

@@ -12,7 +12,7 @@ from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 from sqlalchemy import select
@@ -45,7 +45,6 @@ from services.jobs.catalogue import (
     pipeline_of,
     stage_params,
 )
-from services.jobs.run import RunnerContext, deferred_output
 from services.media.recording import RecordingError, split_recording
 from services.media.tracks import TrackError, import_track
 from services.media.video import VideoError, VideoLimits, check_start
@@ -57,7 +56,6 @@ from services.metadata import (
     stage_defaults,
 )
 from services.storage import lists
-from services.storage.blobs import BlobStore
 from services.storage.db import insert_unless_present, utcnow
 from services.storage.models import (
     Actuator,
@@ -70,7 +68,11 @@ from services.storage.models import (
     Upload,
 )
 from services.storage.uploads import MultipartUpload, UploadedFile
-from services.storage.variants import VariantCache
+
+if TYPE_CHECKING:  # handed in by the caller, who built them
+    from services.jobs.run import RunnerContext
+    from services.storage.blobs import BlobStore
+    from services.storage.variants import VariantCache
 
 #: vertices a mesh request may build, its four meshes together: it is built while the request
 #: waits, in the API's process (a job's export may build pipeline.mesh.MAX_MESH_VERTICES); a
@@ -683,6 +685,9 @@ def run_result(
         if stage is not None and name in stage.deferred and stage_run.status == "succeeded":
             if ctx is None:
                 raise RuntimeError(f"{name} is made on request: the caller must pass ctx")
+            # the runner for one thing only, an output made on its first request
+            from services.jobs.run import deferred_output
+
             try:
                 digest = deferred_output(ctx, stage_run.id, name)
             except StageFailed as e:  # the run's documents or videos cannot make it

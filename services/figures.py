@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections import defaultdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session
 
@@ -21,8 +21,10 @@ from services.experiments import (
     run_result,
     variant_key,
 )
-from services.jobs.run import RunnerContext
-from services.storage.variants import VariantCache
+
+if TYPE_CHECKING:  # handed in by the route
+    from services.jobs.run import RunnerContext
+    from services.storage.variants import VariantCache
 
 #: runs the figure's footnote names one by one; the rest are counted
 FOOTNOTE_RUNS = figures.FOOTNOTE_MAX_LINES - 2

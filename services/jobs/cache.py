@@ -15,14 +15,17 @@ has its file, and a crash between the two leaves a blob no row refers to, which
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pipeline.stages import media_type
-from services.storage.blobs import BlobStore
 from services.storage.db import BLOBS, insert_unless_present
 from services.storage.models import Artifact, StageRun
+
+if TYPE_CHECKING:  # the store comes with the session
+    from services.storage.blobs import BlobStore
 
 
 def cached_run(session: Session, key: str) -> StageRun | None:

@@ -12,13 +12,16 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from typing import TYPE_CHECKING
 
 from huey import Huey, RedisHuey, SqliteHuey
 
 from services.jobs.lease import sweep
-from services.jobs.run import RunnerContext, execute
-from services.settings import Settings
 from services.storage.db import session_scope
+
+if TYPE_CHECKING:  # built at the edge and handed in
+    from services.jobs.run import RunnerContext
+    from services.settings import Settings
 
 log = logging.getLogger("helixlab.queue")
 TASK = "helixlab.run_job"
@@ -49,6 +52,9 @@ class Queue:
         def run_job(job_id: str) -> None:
             if self.context is None:
                 raise RuntimeError("this process enqueues jobs; it does not run them")
+            # the runner where a job runs: the queue itself carries only ids
+            from services.jobs.run import execute
+
             execute(self.context, job_id)
 
         self._task = huey.task(name=TASK)(run_job)

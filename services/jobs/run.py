@@ -15,7 +15,7 @@ import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from importlib import metadata as package_metadata
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -27,10 +27,12 @@ from services.jobs.catalogue import IMPORTED_TRACK, STAGES, pipeline_of, stage_p
 from services.jobs.lease import Heartbeat, Lease, LeaseLost, claim, finish, retry_or_fail
 from services.media.video import VideoFile, VideoLimits
 from services.storage import lists
-from services.storage.blobs import BlobStore
 from services.storage.db import insert_unless_present, session_scope, utcnow
 from services.storage.models import Artifact, Experiment, Job, Mesh, ParameterSet, StageRun, Upload
 from services.version import commit
+
+if TYPE_CHECKING:  # the runner's context is built at the edge and handed in
+    from services.storage.blobs import BlobStore
 
 LIBRARIES = ("numpy", "scipy", "opencv-python-headless", "trimesh", "helixlab")
 PROGRESS_EVERY_S = 0.5

@@ -35,13 +35,15 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from services.errors import BlobStoreError
-from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
 
 # the mcap libraries (and protobuf under them) are imported by the functions that read or
-# write a recording: every process that can take an upload imports this module, few read one
+# write a recording: every process that can take an upload imports this module, few read one;
+# the blob store is only handed to split_recording
 if TYPE_CHECKING:
     from mcap.reader import SeekingReader
     from mcap.records import Channel, Schema
+
+    from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: the compressed-image schemas a camera topic may have: (schema name, schema encoding,

@@ -6,14 +6,15 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.storage.blobs import BlobStore
+if TYPE_CHECKING:  # only handed in, to go with the sessions
+    from services.storage.blobs import BlobStore
 
 # beside services/, in a checkout and in site-packages alike (this file is services/storage/db.py)
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"

@@ -17,6 +17,7 @@ import unicodedata
 from collections.abc import Callable, Collection
 from contextlib import aclosing
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import anyio.to_thread
 from python_multipart.exceptions import FormParserError
@@ -30,7 +31,9 @@ from python_multipart.multipart import (
 from starlette.requests import ClientDisconnect, Request
 
 from services.errors import Invalid, Malformed, TooLarge, UnsupportedMedia
-from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
+
+if TYPE_CHECKING:  # the store is handed in
+    from services.storage.blobs import BlobInfo, BlobStore, BlobWriter
 
 MAX_FILENAME_CHARS = 255
 # file bytes gathered before one hop to a worker thread writes and hashes them: big enough
