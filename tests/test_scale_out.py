@@ -101,12 +101,9 @@ def test_a_worker_killed_while_tracking_leaves_the_job_to_the_other(cluster, tmp
         )[0][0]
         == 1
     )
-    assert (
-        _sql(
-            database, "SELECT count(*) FROM meshes WHERE experiment_id = %s", ids["experiment_id"]
-        )[0][0]
-        == len(JOB_MESH_NAMES)
-    )
+    assert _sql(
+        database, "SELECT count(*) FROM meshes WHERE experiment_id = %s", ids["experiment_id"]
+    )[0][0] == len(JOB_MESH_NAMES)
     # resumed after its last succeeded stage: ingest ran once, on the first attempt
     ingest = _sql(
         database,
