@@ -384,29 +384,80 @@ def refine_cameras(
             len(used),
         )
 
-    observed = np.stack([side_px[used], iso_px[used]], axis=1)
-    sigma_px = np.full(len(used), TOL.refine_pixel_sigma_px)
+    problem = _problem(given, side_px[used], iso_px[used], len(rest_rows), actuator, base_points_px)
+    directions = _directions(problem)
+    problem = dataclasses.replace(problem, prior_root=directions.root)
+    solution, refined = _solve(problem, directions.free, given)
+    tri_after = triangulate(refined["side"], refined["iso"], side_px, iso_px)
+    after = tri_after.reprojection_rms_px
+    changes = {
+        view: _change(
+            given[view], refined[view], bool(directions.freed_focal[k]), directions.focal_sigma[k]
+        )
+        for k, view in enumerate(VIEWS)
+    }
+    applied, reason = _verdict(solution, directions, tri_after, before, problem.clamp is not None)
+    return Refinement(
+        applied=applied,
+        reason=reason,
+        rms_before_px=before,
+        rms_after_px=after,
+        changes=changes,
+        determined=directions.determined,
+        rest_frames=len(rest_rows),
+        frames=len(used),
+        cameras=refined if applied else given,
+        proposed=refined,
+    )
+
+
+def _problem(
+    given: Mapping[str, Camera],
+    side_px: np.ndarray,
+    iso_px: np.ndarray,
+    rest: int,
+    actuator: Actuator,
+    base_points_px: Mapping[str, Any] | None,
+) -> _Problem:
+    """The residuals of the frames used (the ``rest`` first of them at rest), with the
+    clicked clamp as one more observation when its rays meet in front of both cameras."""
+    observed = np.stack([side_px, iso_px], axis=1)
+    sigma_px = np.full(len(observed), TOL.refine_pixel_sigma_px)
     clamp = None
     if base_points_px is not None:
         clicked = np.array([base_points_px[view]["clamp"] for view in VIEWS], dtype=np.float64)
         if triangulate(given["side"], given["iso"], clicked[:1], clicked[1:]).valid[0]:
             # (rays that do not meet in front of both cameras say nothing)
-            clamp = len(used)
+            clamp = len(observed)
             observed = np.concatenate([observed, clicked[None]])
             sigma_px = np.append(sigma_px, TOL.refine_click_sigma_px)
-    problem = _Problem(
+    return _Problem(
         cameras=(given["side"], given["iso"]),
         observed=observed,
         sigma_px=sigma_px,
-        rest=np.arange(len(rest_rows)),
+        rest=np.arange(rest),
         rest_tip=rest_tip_mm(actuator),
         clamp=clamp,
     )
+
+
+@dataclass(frozen=True)
+class _Directions:
+    """What the run determines of the cameras' parameters."""
+
+    free: np.ndarray  # (2·PER_CAMERA,) bool: the parameters solved for
+    freed_focal: np.ndarray  # (2,) bool
+    focal_sigma: np.ndarray  # (2,) relative
+    determined: int  # directions with information over TOL.refine_min_information
+    root: np.ndarray  # the prior's square root that holds the others
+
+
+def _directions(problem: _Problem) -> _Directions:
+    """The information the data and the rest geometry give on the cameras' parameters, in
+    units of the prior's (whose own is the identity): which focal lengths are freed, and the
+    prior that holds the directions the run does not determine."""
     n = 2 * PER_CAMERA
     zero = np.zeros((2, PER_CAMERA))
-
-    # what the run determines: the information the data and the rest geometry give on the
-    # cameras' parameters, in units of the prior's (whose own is the identity)
     J = problem.evaluate(zero, prior=False, robust=False)[1] * np.tile(_prior_sigma(), 2)
     information = J.T @ J
     # each focal length's, the poses marginalised with their prior
@@ -425,7 +476,6 @@ def refine_cameras(
     free[POSE::PER_CAMERA] = freed_focal
     eigen, vectors = np.linalg.eigh(information[np.ix_(free, free)])
     held = eigen < TOL.refine_min_information
-    determined = int(np.sum(~held))
     # the directions the run does not determine (the whole rig turned or scaled, and what
     # a narrow view confuses with it) are held at the given cameras: there the data hold
     # only the trackers' small biases, which a weak prior would let move the tips
@@ -433,7 +483,15 @@ def refine_cameras(
     sub = vectors * np.sqrt(np.where(held, TOL.refine_hold_weight, 1.0))
     root[np.ix_(free, free)] = sub.T
     root[~free, ~free] = 1.0
-    problem = dataclasses.replace(problem, prior_root=root)
+    return _Directions(free, freed_focal, focal_sigma, int(np.sum(~held)), root)
+
+
+def _solve(
+    problem: _Problem, free: np.ndarray, given: Mapping[str, Camera]
+) -> tuple[Any, dict[str, Camera]]:
+    """Bounded, robust least squares over the ``free`` parameters: the solution and the
+    cameras it moves the given ones to."""
+    n = 2 * PER_CAMERA
 
     def deltas_of(z: np.ndarray) -> np.ndarray:
         d = np.zeros(n)
@@ -461,59 +519,47 @@ def refine_cameras(
     )
     deltas = deltas_of(solution.x)
     refined = {view: _moved(given[view], deltas[k]) for k, view in enumerate(VIEWS)}
-    tri_after = triangulate(refined["side"], refined["iso"], side_px, iso_px)
+    return solution, refined
+
+
+def _verdict(
+    solution: Any, directions: _Directions, tri_after: Any, before: float, clamped: bool
+) -> tuple[bool, str]:
+    """Whether the refined cameras are applied, and why (or why not), in one sentence."""
     after = tri_after.reprojection_rms_px
     # a calibration error moves every frame's rays; frames the refined cameras still do not
     # explain are frames the tracker got wrong (a same-coloured lead, a far blob), and a
     # refinement fitted around them must not make the track look good
     errors = tri_after.combined_error_px[tri_after.valid]
     outliers = float(np.mean(errors > TOL.refine_outlier_px)) if errors.size else 1.0
-    changes = {
-        view: _change(given[view], refined[view], bool(freed_focal[k]), focal_sigma[k])
-        for k, view in enumerate(VIEWS)
-    }
-    at_bound = np.abs(solution.x) >= (1 - 1e-3) * bound
-    applied = False
-    if determined == 0:
-        reason = "the motion determines none of the cameras' parameters"
-    elif not solution.success:
-        reason = f"the solver did not converge: {solution.message}"
-    elif at_bound.any():
-        reason = (
+    bound = np.tile(_bounds(), 2)[directions.free]
+    if directions.determined == 0:
+        return False, "the motion determines none of the cameras' parameters"
+    if not solution.success:
+        return False, f"the solver did not converge: {solution.message}"
+    if (np.abs(solution.x) >= (1 - 1e-3) * bound).any():
+        return False, (
             "a camera parameter reached the refinement's bound: the calibration is off by "
             "more than a refinement may change"
         )
-    elif outliers > TOL.refine_max_outlier_fraction:
-        reason = (
+    if outliers > TOL.refine_max_outlier_fraction:
+        return False, (
             f"{100 * outliers:.3g} % of the frames stay over {TOL.refine_outlier_px:g} px "
             "with the refined cameras: the track disagrees with itself, not with the "
             "calibration"
         )
-    elif not (
+    if not (
         before - after >= TOL.refine_min_gain_px and after <= (1 - TOL.refine_min_gain) * before
     ):
-        reason = (
+        return False, (
             f"it would take the reprojection RMS from {before:.3g} to {after:.3g} px, "
             "not a meaningful improvement"
         )
-    else:
-        applied = True
-        reason = f"it takes the reprojection RMS from {before:.3g} to {after:.3g} px"
-        if clamp is None:
-            # measured: 0.24-0.97 % of the diameter left without the clamp, 0.08-0.36 % with it
-            reason += (
-                "; without the clamp clicked in both views (base_points_px), the rig's height "
-                "and its turn about the rest tip stay as the given cameras have them"
-            )
-    return Refinement(
-        applied=applied,
-        reason=reason,
-        rms_before_px=before,
-        rms_after_px=after,
-        changes=changes,
-        determined=determined,
-        rest_frames=len(rest_rows),
-        frames=len(used),
-        cameras=refined if applied else given,
-        proposed=refined,
-    )
+    reason = f"it takes the reprojection RMS from {before:.3g} to {after:.3g} px"
+    if not clamped:
+        # measured: 0.24-0.97 % of the diameter left without the clamp, 0.08-0.36 % with it
+        reason += (
+            "; without the clamp clicked in both views (base_points_px), the rig's height "
+            "and its turn about the rest tip stay as the given cameras have them"
+        )
+    return True, reason
