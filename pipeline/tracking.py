@@ -1304,7 +1304,10 @@ def _likeness(bgr: np.ndarray, colour: np.ndarray) -> np.ndarray:
     d = bgr.astype(np.float32)
     d -= colour
     d *= d
-    power = d.sum(axis=2)
+    # the channels added as sum(axis=2) adds them, (B + G) + R, bit for bit, at half its cost
+    # (a reduction over an axis of three is mostly overhead; this runs on every frame)
+    power = d[..., 0] + d[..., 1]
+    power += d[..., 2]
     power *= -0.5 / TOL.silhouette_colour_sigma**2
     np.exp(power, out=power)
     power *= 255.0
